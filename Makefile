@@ -3,14 +3,17 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# Extra pip flags for the torch step only, e.g. an index that serves CPU-only wheels on
+# machines that have no local CPU wheel (see README, "Installing torch").
+TORCH_PIP_FLAGS ?=
 
 .PHONY: serve test install bench-quality bench-http bench-paper clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	# torch is pinned to 2.13.0 in pyproject.toml; pip takes the CPU wheel from the local
-	# wheel directory when one is configured, instead of a multi-GB CUDA build.
+	# torch first, pinned exactly: pip takes the CPU wheel from the machine's local wheel
+	# directory, and the project install below then finds torch already satisfied.
+	$(BIN)/pip install --quiet $(TORCH_PIP_FLAGS) torch==2.13.0
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 

@@ -1,0 +1,54 @@
+"""Python client for the LOGNN allocation service, free of the service's heavy dependencies.
+
+Only httpx and pydantic are needed: this package never imports torch.
+
+>>> from clients import LognnClient, AllocateRequest
+>>> with LognnClient(base_url="http://127.0.0.1:8000") as client:   # doctest: +SKIP
+...     result = client.allocate(AllocateRequest(
+...         users=[{"id": "u1", "task_size": 0.42}], servers=[{"id": "s1", "cpu": 0.8}],
+...         channel_gains=[[0.31]]))
+"""
+
+from clients.client import AsyncLognnClient, LognnClient
+from clients.errors import (
+    ApiError,
+    Conflict,
+    Forbidden,
+    LognnError,
+    NotFound,
+    Overloaded,
+    PayloadTooLarge,
+    ResponseFormatError,
+    ServerError,
+    TransportError,
+    Unauthorized,
+    ValidationError,
+    WaitTimeout,
+)
+from clients.models import (
+    AllocateRequest,
+    AllocateResponse,
+    DelaySummary,
+    FinetuneAccepted,
+    FinetuneRequest,
+    Health,
+    Job,
+    JobProgress,
+    JobValidation,
+    Link,
+    LinkAllocation,
+    ModelList,
+    ModelVersion,
+    Params,
+    Server,
+    User,
+    UserDelay,
+)
+
+__all__ = [
+    "AllocateRequest", "AllocateResponse", "ApiError", "AsyncLognnClient", "Conflict", "DelaySummary",
+    "FinetuneAccepted", "FinetuneRequest", "Forbidden", "Health", "Job", "JobProgress", "JobValidation",
+    "Link", "LinkAllocation", "LognnClient", "LognnError", "ModelList", "ModelVersion", "NotFound", "Overloaded",
+    "Params", "PayloadTooLarge", "ResponseFormatError", "ServerError", "TransportError", "Unauthorized",
+    "User", "UserDelay", "ValidationError", "WaitTimeout",
+]

@@ -379,8 +379,9 @@ def make_feasible(batch: Batch, offload: torch.Tensor, power: torch.Tensor,
                   cpu_share: torch.Tensor | None = None) -> Allocation:
     """Turn any non-negative output into an exactly feasible allocation with finite delay.
 
-    - offload: negatives, non-finite values and absent links are zeroed, links without
-      power are dropped (they could never finish), and each user's row is renormalised;
+    - offload: negatives, non-finite values and absent links are zeroed, links whose rate
+      is 0 (no power, or a power that underflows) are dropped (they could never finish),
+      and each user's row is renormalised;
       a user left with nothing goes whole to its strongest link, at full power;
     - power: zero wherever nothing is offloaded (it would only interfere), scaled down to p_max;
     - cpu: the KKT split when ``cpu_share`` is None, otherwise the given shares on carrying
@@ -390,7 +391,9 @@ def make_feasible(batch: Batch, offload: torch.Tensor, power: torch.Tensor,
     present = batch.link_mask
     offload = torch.nan_to_num(offload, nan=0.0, posinf=0.0).clamp(min=0.0) * present
     power = torch.nan_to_num(power, nan=0.0, posinf=0.0).clamp(min=0.0) * present
-    offload = offload * (power > 0)
+    # A power so small that the rate underflows to 0 (e.g. 1e-320 * h) cannot carry data
+    # either; dropping such links only removes interference, so the other rates do not fall.
+    offload = offload * (transmission_rates(batch, power) > 0)
     row = offload.sum(-1, keepdim=True)
     fallback = one_hot_association(batch, best_link(batch))
     stranded = (row <= 0) & batch.user_mask.unsqueeze(-1)
@@ -472,6 +475,84 @@ def _keep_best(candidate: torch.Tensor, power: torch.Tensor, best: torch.Tensor,
     return torch.where(improved, candidate, best), torch.where(improved.unsqueeze(-2), power.detach(), best_power)
 
 
+# Received SNRs below this carry no useful rate; the floor keeps logs and steps finite.
+_LOG_FLOOR = math.log(1e-30)
+
+
+def server_power_control(task_size: torch.Tensor, snr: torch.Tensor, members: torch.Tensor,
+                         bandwidth: float = 1.0, steps: int = 30,
+                         initial: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Power control for ``C`` independent groups of users, each sharing one server's band.
+
+    ``task_size`` [C, K] and ``snr`` [C, K] describe each group's members: task size and the
+    SNR of the member's link at full power, h p_max / sigma2; ``members`` [C, K] bool marks
+    real members (padding slots are ignored). Returns the power of every member as a
+    fraction of p_max [C, K] (0 on padding) and each group's total transmission delay [C],
+    sum_k d_k / (b log2(1 + SINR_k)), which is what :func:`link_delays` gives for those powers.
+
+    Received powers are optimised in log space with Adam-style normalised steps on an
+    analytic gradient, from two starts at once -- every member received at the weakest
+    member's full-power level (a good start when interference dominates, as with the
+    paper's gains), and full power (good when noise dominates) -- plus ``initial`` [C, K]
+    (fractions of p_max) when given. The best iterate of any start is returned, so the
+    answer is never worse than any start; the step schedule does not depend on ``steps``,
+    so more steps never give a worse answer.
+    """
+    snr = snr * members
+    level = snr.masked_fill(~members, math.inf).amin(-1, keepdim=True).expand_as(snr)
+    starts = [level, snr] + ([initial.clamp(max=1.0) * snr] if initial is not None else [])
+    count = len(starts)
+    mask = members.repeat(count, 1)
+    log_cap = snr.repeat(count, 1).clamp(min=1e-300).log()
+    log_received = torch.minimum(torch.cat(starts).clamp(min=1e-300).log().clamp(min=_LOG_FLOOR), log_cap)
+    received = log_received.exp() * mask
+    scaled_bits = (task_size * members).repeat(count, 1) * (LN2 / bandwidth)
+    padding = (~mask).to(received.dtype)
+    best_delay = torch.full((received.shape[0],), math.inf, dtype=received.dtype)
+    best_received = received
+    moment = torch.zeros_like(received)
+    second = torch.zeros_like(received)
+    step_size = 0.5
+    for step in range(steps + 1):
+        delay, gradient = _group_delay_and_gradient(scaled_bits, received, padding)
+        improved = delay < best_delay
+        best_delay = torch.where(improved, delay, best_delay)
+        best_received = torch.where(improved.unsqueeze(-1), received, best_received)
+        if step == steps:
+            break
+        moment.mul_(0.8).add_(gradient, alpha=0.2)
+        second.mul_(0.95).addcmul_(gradient, gradient, value=0.05)
+        scale = step_size / (1 - 0.8 ** (step + 1))
+        denominator = (second / (1 - 0.95 ** (step + 1))).sqrt_().add_(1e-12)
+        log_received = torch.minimum((log_received - scale * moment / denominator).clamp_(min=_LOG_FLOOR), log_cap)
+        received = log_received.exp() * mask
+        step_size *= 0.93
+    delay, choice = best_delay.reshape(count, -1).min(0)
+    received = best_received.reshape(count, *snr.shape).gather(0, choice.reshape(1, -1, 1).expand(1, *snr.shape))[0]
+    fraction = torch.where(members, received / snr.clamp(min=1e-300), torch.zeros_like(received)).clamp(max=1.0)
+    return fraction, delay
+
+
+def _group_delay_and_gradient(scaled_bits: torch.Tensor, received: torch.Tensor,
+                              padding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """[C] transmission delay of groups with received SNRs ``received`` [C, K], and its
+    gradient [C, K] with respect to log ``received``; ``scaled_bits`` = d ln2 / b (0 on
+    padding), ``padding`` = 1.0 on padding slots.
+
+    With I = 1 + sum_k q_k, member k's rate in nats is L_k = log1p(q_k / (I - q_k)); the
+    derivative of sum_i d_i ln2 / (b L_i) in q_k is A - w_k / (I - q_k), where
+    w_i = d_i ln2 / (b L_i^2) and A = sum_i w_i q_i / (I (I - q_i)).
+    """
+    total = received.sum(-1, keepdim=True)
+    others = (total - received).clamp_(min=0.0).add_(1.0)
+    nats = torch.log1p(received / others).add_(padding)
+    per_member = scaled_bits / nats
+    weight = per_member / nats
+    shared = (weight * received / others).sum(-1, keepdim=True) / (1.0 + total)
+    gradient = received * (shared - weight / others)
+    return per_member.sum(-1), gradient.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+
+
 @dataclass(frozen=True)
 class Scale:
     """How a scenario was mapped to canonical units, so allocations map back exactly.
@@ -510,3 +591,32 @@ def denormalise(allocation: Allocation, scale: Scale) -> Allocation:
     power = allocation.power * _column(scale.p_max, allocation.power)
     cpu = allocation.cpu_share * _column(scale.cpu_unit, allocation.cpu_share)
     return Allocation(allocation.offload, power, cpu)
+
+
+def relaxed_user_delays(batch: Batch, offload: torch.Tensor, power: torch.Tensor,
+                        rate_floor: float = 1e-9, sqrt_eps: float = 1e-12) -> UserDelays:
+    """A smooth relaxation of the objective for training, exact at one-hot offloads.
+
+    ``power`` [B, N, M] is each link's power *if it carries data*. A link's power interferes
+    at its server in proportion to the offload it carries, i.e. the expected interference
+    when each user picks one server with probabilities ``offload``; at a one-hot offload
+    that is exactly the true interference with idle links silent. The CPU is split by KKT.
+
+    Numerics: a ``rate_floor`` is *added* to every rate (not clamped, so the gradient still
+    pushes power up on a starved link) and ``sqrt_eps`` keeps the KKT square root
+    differentiable at x = 0; with both, delays and gradients stay finite in float64 even
+    at h -> 0 or power -> 0. Call it with float64 tensors.
+    """
+    mask = batch.link_mask
+    offload = offload * mask
+    received = power * batch.gain * mask
+    heard = offload * received
+    interference = (heard.sum(dim=-2, keepdim=True) - heard).clamp(min=0.0)
+    sinr = received / (interference + _column(batch.noise_power, received))
+    rate = _column(batch.bandwidth, received) * torch.log1p(sinr) / LN2 + rate_floor
+    bits = batch.task_size.unsqueeze(-1) * offload
+    transmission = torch.where(mask, bits / rate, torch.zeros_like(bits))
+    cpu = kkt_cpu_split(batch, offload, eps=sqrt_eps)
+    cpu = torch.where(mask, cpu, torch.ones_like(cpu))
+    computing = torch.where(mask, _column(batch.cycles_per_bit, bits) * bits / cpu, torch.zeros_like(bits))
+    return UserDelays(transmission.sum(-1), computing.sum(-1), batch.user_mask)

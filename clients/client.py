@@ -1,0 +1,402 @@
+"""Sync and async HTTP clients for the LOGNN allocation service (SPEC section 3).
+
+Both clients share one description of every endpoint (:class:`_Call`) and one error and
+retry policy (:class:`_Policy`); they differ only in how they wait and send. A 429 or 503
+answer is retried up to ``retries`` times, waiting what ``Retry-After`` says (else an
+exponential backoff), never longer than ``max_backoff`` per wait.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import email.utils
+import inspect
+import math
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from typing import Any, Awaitable, Callable, Generic, Mapping, TypeVar
+
+import httpx
+import pydantic
+
+from clients.errors import ApiError, Overloaded, ResponseFormatError, TransportError, WaitTimeout, error_class
+from clients.models import (
+    AllocateRequest,
+    AllocateResponse,
+    FinetuneAccepted,
+    FinetuneRequest,
+    Health,
+    Job,
+    ModelList,
+    ModelVersion,
+)
+
+DEFAULT_BASE_URL = "http://127.0.0.1:8000"
+T = TypeVar("T")
+ProgressCallback = Callable[[Job], Any]
+
+
+@dataclass(frozen=True)
+class _Call(Generic[T]):
+    """One HTTP exchange: what to send, and how to read a successful answer."""
+
+    method: str
+    path: str
+    parse: Callable[[httpx.Response], T]
+    json: Any = None
+    admin: bool = False
+    # Statuses handed to ``parse`` instead of raised, e.g. /readyz's 503 "not ready yet".
+    passthrough: frozenset[int] = field(default_factory=frozenset)
+    retry: bool = True
+
+
+def _json(response: httpx.Response) -> Any:
+    try:
+        return response.json()
+    except ValueError as exc:
+        raise ResponseFormatError(f"{response.request.method} {response.request.url.path}: "
+                                  f"answer is not JSON: {response.text[:200]!r}") from exc
+
+
+def _model(model: type[pydantic.BaseModel]) -> Callable[[httpx.Response], Any]:
+    def parse(response: httpx.Response) -> Any:
+        try:
+            return model.model_validate(_json(response))
+        except pydantic.ValidationError as exc:
+            raise ResponseFormatError(f"{response.request.url.path}: unexpected {model.__name__} body: {exc}") from exc
+    return parse
+
+
+def _health(response: httpx.Response) -> Health:
+    """A health body, or the SPEC error body that /readyz sends while not ready."""
+    try:
+        body = response.json()
+    except ValueError:
+        body = {"detail": response.text[:500]}
+    if not isinstance(body, dict):
+        body = {"detail": str(body)[:500]}
+    if isinstance(body.get("error"), dict):
+        body = {"status": body["error"].get("code"), "detail": body["error"].get("message")}
+    status, version, detail = body.get("status"), body.get("model_version"), body.get("detail")
+    return Health(ok=response.is_success, status_code=response.status_code, status=str(status or ""),
+                  model_version=None if version is None else str(version),
+                  detail=None if detail is None else str(detail))
+
+
+def retry_after_seconds(value: str | None) -> float | None:
+    """``Retry-After`` as seconds: either delta-seconds or an HTTP date."""
+    if not value:
+        return None
+    try:
+        seconds = float(value)
+    except ValueError:
+        try:
+            when = email.utils.parsedate_to_datetime(value)
+        except (TypeError, ValueError):
+            return None
+        seconds = (when - datetime.now(timezone.utc)).total_seconds()
+    return max(seconds, 0.0) if math.isfinite(seconds) else None
+
+
+def error_from_response(response: httpx.Response) -> ApiError:
+    """Build the typed error for a 4xx/5xx answer, reading the SPEC body when there is one."""
+    code, message, details = f"http_{response.status_code}", response.reason_phrase or "error", []
+    try:
+        body = response.json()
+    except ValueError:
+        body = None
+        message = response.text.strip()[:500] or message
+    if isinstance(body, dict) and isinstance(body.get("error"), dict):
+        error = body["error"]
+        code = str(error.get("code", code))
+        message = str(error.get("message", message))
+        details = error.get("details") or []
+    elif isinstance(body, dict) and "detail" in body:
+        message = str(body["detail"])
+    return error_class(response.status_code)(
+        response.status_code, code, message, details if isinstance(details, list) else [details],
+        retry_after=retry_after_seconds(response.headers.get("Retry-After")))
+
+
+@dataclass(frozen=True)
+class _Policy:
+    """Where to send, which token to present and when to retry."""
+
+    base_url: str | None
+    token: str | None
+    admin_token: str | None
+    retries: int
+    backoff: float
+    max_backoff: float
+
+    def url(self, path: str) -> str:
+        return f"{self.base_url.rstrip('/')}{path}" if self.base_url else path
+
+    def headers(self, call: _Call[Any]) -> dict[str, str]:
+        token = (self.admin_token or self.token) if call.admin else self.token
+        headers = {"Accept": "application/json"}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
+        return headers
+
+    def result(self, call: _Call[T], response: httpx.Response) -> T:
+        if response.is_success or response.status_code in call.passthrough:
+            return call.parse(response)
+        raise error_from_response(response)
+
+    def retry_delay(self, call: _Call[Any], attempt: int, error: ApiError) -> float | None:
+        """Seconds to wait before retry number ``attempt + 1``, or None to give up."""
+        if not (call.retry and isinstance(error, Overloaded) and attempt < self.retries):
+            return None
+        wait = error.retry_after if error.retry_after is not None else self.backoff * 2 ** attempt
+        return min(wait, self.max_backoff)
+
+
+def _allocate(request: AllocateRequest | Mapping[str, Any], solver: str | None) -> _Call[AllocateResponse]:
+    body = request.body() if isinstance(request, AllocateRequest) else dict(request)
+    if solver is not None:
+        body["solver"] = solver
+    return _Call("POST", "/allocate", _model(AllocateResponse), json=body)
+
+
+def _finetune(request: FinetuneRequest | Mapping[str, Any] | None) -> _Call[FinetuneAccepted]:
+    if request is None:
+        body: dict[str, Any] = {}
+    else:
+        body = request.body() if isinstance(request, FinetuneRequest) else dict(request)
+    return _Call("POST", "/finetune", _model(FinetuneAccepted), json=body, admin=True)
+
+
+def _get_job(job_id: str) -> _Call[Job]:
+    return _Call("GET", f"/finetune/{job_id}", _model(Job), admin=True)
+
+
+def _cancel_job(job_id: str) -> _Call[Job]:
+    return _Call("DELETE", f"/finetune/{job_id}", _model(Job), admin=True)
+
+
+def _models() -> _Call[ModelList]:
+    return _Call("GET", "/models", _model(ModelList))
+
+
+def _active_model() -> _Call[ModelVersion]:
+    return _Call("GET", "/models/active", _model(ModelVersion))
+
+
+def _activate(version: str) -> _Call[ModelVersion]:
+    return _Call("POST", f"/models/{version}/activate", _model(ModelVersion), admin=True)
+
+
+def _health_call(path: str) -> _Call[Health]:
+    return _Call("GET", path, _health, passthrough=frozenset({503}), retry=False)
+
+
+def _metrics() -> _Call[str]:
+    return _Call("GET", "/metrics", lambda response: response.text)
+
+
+class _Base:
+    def __init__(self, *, base_url: str | None, token: str | None, admin_token: str | None,
+                 retries: int, backoff: float, max_backoff: float, injected: bool) -> None:
+        if retries < 0:
+            raise ValueError("retries must be >= 0")
+        # An injected client keeps its own base_url unless the caller gives one.
+        url = base_url if base_url is not None or injected else DEFAULT_BASE_URL
+        self._policy = _Policy(url, token, admin_token, retries, backoff, max_backoff)
+
+
+class LognnClient(_Base):
+    """Blocking client. Use as a context manager, or call :meth:`close`.
+
+    ``token`` is sent as a bearer token on /allocate and the read-only routes;
+    ``admin_token`` (falling back to ``token``) on /finetune, job status and cancellation,
+    and activation. ``timeout`` applies to a
+    client this object creates; an injected ``http_client`` keeps its own timeouts and, if
+    ``base_url`` is not given, its own base URL.
+    """
+
+    def __init__(self, *, base_url: str | None = None, token: str | None = None,
+                 admin_token: str | None = None, timeout: float = 30.0, retries: int = 3,
+                 backoff: float = 0.5, max_backoff: float = 10.0,
+                 http_client: httpx.Client | None = None) -> None:
+        super().__init__(base_url=base_url, token=token, admin_token=admin_token, retries=retries,
+                         backoff=backoff, max_backoff=max_backoff, injected=http_client is not None)
+        self._owns_http = http_client is None
+        self._http = http_client or httpx.Client(timeout=timeout)
+
+    def __enter__(self) -> "LognnClient":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._owns_http:
+            self._http.close()
+
+    def _sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+    def _send(self, call: _Call[T]) -> T:
+        attempt = 0
+        while True:
+            try:
+                response = self._http.request(call.method, self._policy.url(call.path), json=call.json,
+                                              headers=self._policy.headers(call))
+            except httpx.TransportError as exc:
+                raise TransportError(f"{call.method} {call.path}: {exc!r}") from exc
+            try:
+                return self._policy.result(call, response)
+            except ApiError as error:
+                delay = self._policy.retry_delay(call, attempt, error)
+                if delay is None:
+                    raise
+            self._sleep(delay)
+            attempt += 1
+
+    def allocate(self, request: AllocateRequest | Mapping[str, Any], *, solver: str | None = None) -> AllocateResponse:
+        """``POST /allocate``; ``solver`` overrides the request's own."""
+        return self._send(_allocate(request, solver))
+
+    def finetune(self, request: FinetuneRequest | Mapping[str, Any] | None = None) -> FinetuneAccepted:
+        """``POST /finetune``: start a background job (202)."""
+        return self._send(_finetune(request))
+
+    def get_job(self, job_id: str) -> Job:
+        return self._send(_get_job(job_id))
+
+    def cancel_job(self, job_id: str) -> Job:
+        return self._send(_cancel_job(job_id))
+
+    def wait_for_job(self, job_id: str, *, poll_interval: float = 0.5, timeout: float = 600.0,
+                     progress: ProgressCallback | None = None) -> Job:
+        """Poll until the job finishes; ``progress(job)`` sees every polled state.
+
+        Raises :class:`WaitTimeout` (carrying the last state) after ``timeout`` seconds.
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            job = self.get_job(job_id)
+            if progress is not None:
+                progress(job)
+            if job.finished:
+                return job
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise WaitTimeout(f"job {job_id} still {job.status} after {timeout:g} s", job)
+            self._sleep(min(poll_interval, remaining))
+
+    def models(self) -> ModelList:
+        return self._send(_models())
+
+    def active_model(self) -> ModelVersion:
+        return self._send(_active_model())
+
+    def activate(self, version: str) -> ModelVersion:
+        return self._send(_activate(version))
+
+    def health(self) -> Health:
+        """``GET /healthz`` (liveness)."""
+        return self._send(_health_call("/healthz"))
+
+    def ready(self) -> Health:
+        """``GET /readyz``: ``ok`` is False while the model is still loading (503)."""
+        return self._send(_health_call("/readyz"))
+
+    def metrics(self) -> str:
+        """``GET /metrics`` as Prometheus text."""
+        return self._send(_metrics())
+
+
+class AsyncLognnClient(_Base):
+    """The asyncio twin of :class:`LognnClient`, over an ``httpx.AsyncClient``.
+
+    ``wait_for_job``'s ``progress`` may be a plain function or a coroutine function.
+    """
+
+    def __init__(self, *, base_url: str | None = None, token: str | None = None,
+                 admin_token: str | None = None, timeout: float = 30.0, retries: int = 3,
+                 backoff: float = 0.5, max_backoff: float = 10.0,
+                 http_client: httpx.AsyncClient | None = None) -> None:
+        super().__init__(base_url=base_url, token=token, admin_token=admin_token, retries=retries,
+                         backoff=backoff, max_backoff=max_backoff, injected=http_client is not None)
+        self._owns_http = http_client is None
+        self._http = http_client or httpx.AsyncClient(timeout=timeout)
+
+    async def __aenter__(self) -> "AsyncLognnClient":
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        if self._owns_http:
+            await self._http.aclose()
+
+    async def _sleep(self, seconds: float) -> None:
+        await asyncio.sleep(seconds)
+
+    async def _send(self, call: _Call[T]) -> T:
+        attempt = 0
+        while True:
+            try:
+                response = await self._http.request(call.method, self._policy.url(call.path), json=call.json,
+                                                    headers=self._policy.headers(call))
+            except httpx.TransportError as exc:
+                raise TransportError(f"{call.method} {call.path}: {exc!r}") from exc
+            try:
+                return self._policy.result(call, response)
+            except ApiError as error:
+                delay = self._policy.retry_delay(call, attempt, error)
+                if delay is None:
+                    raise
+            await self._sleep(delay)
+            attempt += 1
+
+    async def allocate(self, request: AllocateRequest | Mapping[str, Any], *,
+                       solver: str | None = None) -> AllocateResponse:
+        return await self._send(_allocate(request, solver))
+
+    async def finetune(self, request: FinetuneRequest | Mapping[str, Any] | None = None) -> FinetuneAccepted:
+        return await self._send(_finetune(request))
+
+    async def get_job(self, job_id: str) -> Job:
+        return await self._send(_get_job(job_id))
+
+    async def cancel_job(self, job_id: str) -> Job:
+        return await self._send(_cancel_job(job_id))
+
+    async def wait_for_job(self, job_id: str, *, poll_interval: float = 0.5, timeout: float = 600.0,
+                           progress: Callable[[Job], Any | Awaitable[Any]] | None = None) -> Job:
+        deadline = time.monotonic() + timeout
+        while True:
+            job = await self.get_job(job_id)
+            if progress is not None:
+                outcome = progress(job)
+                if inspect.isawaitable(outcome):
+                    await outcome
+            if job.finished:
+                return job
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise WaitTimeout(f"job {job_id} still {job.status} after {timeout:g} s", job)
+            await self._sleep(min(poll_interval, remaining))
+
+    async def models(self) -> ModelList:
+        return await self._send(_models())
+
+    async def active_model(self) -> ModelVersion:
+        return await self._send(_active_model())
+
+    async def activate(self, version: str) -> ModelVersion:
+        return await self._send(_activate(version))
+
+    async def health(self) -> Health:
+        return await self._send(_health_call("/healthz"))
+
+    async def ready(self) -> Health:
+        return await self._send(_health_call("/readyz"))
+
+    async def metrics(self) -> str:
+        return await self._send(_metrics())

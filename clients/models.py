@@ -1,0 +1,173 @@
+"""Typed request and response bodies of the HTTP contract (SPEC section 3).
+
+Request models forbid unknown fields, as the service does, so a typo fails on the caller's
+side. Response models ignore fields they do not know, so a newer service that adds a
+field does not break an older client.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+JOB_ACTIVE_STATUSES = frozenset({"queued", "running"})
+JOB_STATUSES = JOB_ACTIVE_STATUSES | {"succeeded", "rejected", "failed", "cancelled"}
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    def body(self) -> dict[str, Any]:
+        """The JSON body: unset optional fields are left out so the service applies its defaults."""
+        return self.model_dump(mode="json", exclude_none=True)
+
+
+class _Response(BaseModel):
+    model_config = ConfigDict(extra="ignore", protected_namespaces=())
+
+
+class User(_Request):
+    id: str
+    task_size: float
+
+
+class Server(_Request):
+    id: str
+    cpu: float
+
+
+class Link(_Request):
+    user: str
+    server: str
+    gain: float
+
+
+class Params(_Request):
+    bandwidth: float = 1.0
+    noise_power: float = 1e-9
+    cycles_per_bit: float = 1.0
+    p_max: float = 1.0
+
+
+class AllocateRequest(_Request):
+    """``POST /allocate``: give exactly one of ``channel_gains`` (dense N×M) or ``links``."""
+
+    users: list[User]
+    servers: list[Server]
+    channel_gains: list[list[float]] | None = None
+    links: list[Link] | None = None
+    params: Params | None = None
+    solver: str | None = None
+
+
+class FinetuneRequest(_Request):
+    """``POST /finetune``: every field is optional; the service fills in its defaults."""
+
+    scenarios: list[AllocateRequest] | None = None
+    use_recent_traffic: bool | None = None
+    steps: int | None = None
+    learning_rate: float | None = None
+    seed: int | None = None
+
+
+class LinkAllocation(_Response):
+    user: str
+    server: str
+    offload: float
+    power: float
+    cpu: float
+
+
+class UserDelay(_Response):
+    id: str
+    delay: float
+    transmission_delay: float
+    computing_delay: float
+
+
+class DelaySummary(_Response):
+    mean: float
+    total: float
+    max: float
+
+
+class AllocateResponse(_Response):
+    model_version: str | None
+    solver: str
+    allocations: list[LinkAllocation]
+    users: list[UserDelay]
+    predicted_delay: DelaySummary
+    inference_ms: float
+
+
+class FinetuneAccepted(_Response):
+    job_id: str
+    status_url: str
+
+
+class JobProgress(_Response):
+    step: int = 0
+    total: int = 0
+
+
+class JobValidation(_Response):
+    active: float | None = None
+    candidate: float | None = None
+
+
+class Job(_Response):
+    """``GET /finetune/{id}``."""
+
+    job_id: str
+    status: str
+    progress: JobProgress = Field(default_factory=JobProgress)
+    loss: list[float] = Field(default_factory=list)
+    validation: JobValidation = Field(default_factory=JobValidation)
+    model_version: str | None = None
+    base_version: str | None = None
+    data: dict[str, Any] = Field(default_factory=dict)
+    error: str | None = None
+    created_at: str | None = None
+    started_at: str | None = None
+    finished_at: str | None = None
+
+    @property
+    def finished(self) -> bool:
+        """True once the job can no longer change (any status but queued or running)."""
+        return self.status not in JOB_ACTIVE_STATUSES
+
+
+class ModelVersion(_Response):
+    """One version of the model store, with its metrics and lineage."""
+
+    version: str
+    active: bool = False
+    serving: bool = False
+    good: bool = True
+    error: str | None = None
+    parent: str | None = None
+    lineage: list[str] = Field(default_factory=list)
+    created_at: str | None = None
+    metrics: dict[str, Any] = Field(default_factory=dict)
+    training_data: dict[str, Any] = Field(default_factory=dict)
+    config: dict[str, Any] = Field(default_factory=dict)
+    sha256: str | None = None
+
+
+class ModelList(_Response):
+    """``GET /models``: the store's active pointer, the version serving requests, every version."""
+
+    active: str | None = None
+    serving: str | None = None
+    versions: list[ModelVersion] = Field(default_factory=list)
+
+
+class Health(_Response):
+    """``GET /healthz`` or ``GET /readyz``; ``ok`` and ``status_code`` come from the HTTP answer."""
+
+    ok: bool
+    status_code: int
+    status: str = ""
+    model_version: str | None = None
+    detail: str | None = None

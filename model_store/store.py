@@ -1,0 +1,251 @@
+"""Versioned LOGNN checkpoints on disk: atomic publishing, sha256 checks, an active pointer.
+
+Layout under ``root``::
+
+    ACTIVE                      the active version id, one line (replaced atomically)
+    versions/<v>/weights.pt     torch.save({"config": ..., "state_dict": ...})
+    versions/<v>/manifest.json  config, sha256 of weights.pt, parent, training data, metrics
+
+A version is built in ``versions/.tmp-*`` (weights first, manifest last) and renamed into
+place, so a reader sees either no version or a whole one. A directory without a readable
+manifest, or whose weights do not match the manifest's sha256, is refused; :meth:`ModelStore.active`
+then falls back to the newest good version and says so in the log.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+import threading
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import torch
+
+from service.model import LOGNN, LOGNNConfig
+
+log = logging.getLogger(__name__)
+
+WEIGHTS_FILE = "weights.pt"
+MANIFEST_FILE = "manifest.json"
+ACTIVE_FILE = "ACTIVE"
+MANIFEST_FORMAT = 1
+
+
+class StoreError(Exception):
+    """Base of every model store error."""
+
+
+class UnknownVersion(StoreError, LookupError):
+    """The version does not exist in the store."""
+
+
+class CorruptVersion(StoreError):
+    """The version exists but is partial, fails its sha256 check or does not rebuild."""
+
+
+class NoGoodVersion(StoreError):
+    """The store holds no loadable version at all."""
+
+
+@dataclass(frozen=True)
+class LoadedVersion:
+    version: str
+    model: LOGNN
+    manifest: dict
+
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _write_durably(path: Path, data: bytes) -> None:
+    with path.open("wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+class ModelStore:
+    """Reads and writes the versions under ``root``; safe to share between threads."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self.versions_dir = self.root / "versions"
+        self._lock = threading.Lock()
+
+    # -- reading -------------------------------------------------------------------------
+
+    def version_ids(self) -> list[str]:
+        """Every version directory's id, oldest first (good or not)."""
+        if not self.versions_dir.is_dir():
+            return []
+        ids = [p.name for p in self.versions_dir.iterdir() if p.is_dir() and p.name.isdigit()]
+        return sorted(ids, key=int)
+
+    def manifest(self, version: str) -> dict:
+        """The version's manifest after checking its weights against the recorded sha256."""
+        directory = self._directory(version)
+        try:
+            manifest = json.loads((directory / MANIFEST_FILE).read_text())
+        except FileNotFoundError:
+            raise CorruptVersion(f"model version {version} is partial: {MANIFEST_FILE} is missing") from None
+        except (OSError, ValueError) as error:
+            raise CorruptVersion(f"model version {version} has an unreadable manifest: {error}") from None
+        if not isinstance(manifest, dict) or "sha256" not in manifest or "config" not in manifest:
+            raise CorruptVersion(f"model version {version} has a manifest without sha256 or config")
+        weights = directory / WEIGHTS_FILE
+        if not weights.is_file():
+            raise CorruptVersion(f"model version {version} is partial: {WEIGHTS_FILE} is missing")
+        actual = sha256_of(weights)
+        if actual != manifest["sha256"]:
+            raise CorruptVersion(f"model version {version} is corrupt: {WEIGHTS_FILE} has sha256 "
+                                 f"{actual[:12]}..., manifest says {str(manifest['sha256'])[:12]}...")
+        return manifest
+
+    def load(self, version: str) -> LoadedVersion:
+        """Rebuild the version's LOGNN on the CPU, in eval mode; raises :class:`CorruptVersion`."""
+        manifest = self.manifest(version)
+        try:
+            checkpoint = torch.load(self._directory(version) / WEIGHTS_FILE, map_location="cpu",
+                                    weights_only=True)
+            model = LOGNN(LOGNNConfig.from_dict(checkpoint["config"]))
+            model.load_state_dict(checkpoint["state_dict"])
+        except Exception as error:  # any failure to rebuild means the version is unusable
+            raise CorruptVersion(f"model version {version} does not rebuild: {error}") from None
+        model.eval()
+        return LoadedVersion(version, model, manifest)
+
+    def active_version(self) -> str | None:
+        """The id the active pointer names, or None when there is no pointer."""
+        try:
+            value = (self.root / ACTIVE_FILE).read_text().strip()
+        except FileNotFoundError:
+            return None
+        return value or None
+
+    def active(self) -> LoadedVersion:
+        """The active version, or else the newest good version, logging why it fell back."""
+        pointer = self.active_version()
+        if pointer is not None:
+            try:
+                return self.load(pointer)
+            except StoreError as error:
+                log.error("active model version %s refused (%s); falling back to the newest good version",
+                          pointer, error)
+        for version in reversed(self.version_ids()):
+            if version == pointer:
+                continue
+            try:
+                loaded = self.load(version)
+            except CorruptVersion as error:
+                log.error("model version %s refused: %s", version, error)
+                continue
+            log.warning("serving model version %s (active pointer: %s)", version, pointer)
+            return loaded
+        raise NoGoodVersion(f"no loadable model version under {self.versions_dir}")
+
+    def versions(self) -> list[dict]:
+        """Every version, oldest first: its manifest, lineage, whether it is good and active."""
+        pointer = self.active_version()
+        manifests: dict[str, dict] = {}
+        entries = []
+        for version in self.version_ids():
+            entry: dict = {"version": version, "active": version == pointer}
+            try:
+                manifest = self.manifest(version)
+            except CorruptVersion as error:
+                entry.update(good=False, error=str(error))
+            else:
+                manifests[version] = manifest
+                entry.update(manifest, good=True, error=None)
+                entry["version"] = version
+            entries.append(entry)
+        for entry in entries:
+            entry["lineage"] = self._lineage(entry["version"], manifests)
+        return entries
+
+    # -- writing -------------------------------------------------------------------------
+
+    def publish(self, model: LOGNN, *, parent: str | None, training_data: dict, metrics: dict,
+                activate: bool = True) -> str:
+        """Write ``model`` as a new version (id one above the highest) and return its id."""
+        self.versions_dir.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".tmp-", dir=self.versions_dir))
+        try:
+            weights = staging / WEIGHTS_FILE
+            state = {name: tensor.detach().cpu().clone() for name, tensor in model.state_dict().items()}
+            torch.save({"config": model.config.to_dict(), "state_dict": state}, weights)
+            manifest = {
+                "format": MANIFEST_FORMAT,
+                "config": model.config.to_dict(),
+                "sha256": sha256_of(weights),
+                "weights_bytes": weights.stat().st_size,
+                "parent": parent,
+                "training_data": training_data,
+                "metrics": metrics,
+                "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            }
+            with self._lock:
+                version = self._rename_into_place(staging, manifest)
+                if activate:
+                    self._write_pointer(version)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        log.info("published model version %s (parent %s)%s", version, parent, ", activated" if activate else "")
+        return version
+
+    def activate(self, version: str) -> None:
+        """Point the store at ``version`` after checking that it loads."""
+        self.load(version)
+        with self._lock:
+            self._write_pointer(version)
+        log.info("activated model version %s", version)
+
+    # -- internals -----------------------------------------------------------------------
+
+    def _directory(self, version: str) -> Path:
+        if not str(version).isdigit() or not (self.versions_dir / str(version)).is_dir():
+            raise UnknownVersion(f"unknown model version {version!r}")
+        return self.versions_dir / str(version)
+
+    def _rename_into_place(self, staging: Path, manifest: dict) -> str:
+        # Another process may claim the same id first; rename then fails and we take the next.
+        while True:
+            ids = self.version_ids()
+            version = str(int(ids[-1]) + 1 if ids else 1)
+            manifest["version"] = version
+            _write_durably(staging / MANIFEST_FILE, json.dumps(manifest, indent=2, sort_keys=True).encode())
+            try:
+                os.rename(staging, self.versions_dir / version)
+            except OSError:
+                if (self.versions_dir / version).exists():
+                    continue
+                raise
+            return version
+
+    def _write_pointer(self, version: str) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        temporary = self.root / f".{ACTIVE_FILE}.tmp"
+        _write_durably(temporary, f"{version}\n".encode())
+        os.replace(temporary, self.root / ACTIVE_FILE)
+
+    @staticmethod
+    def _lineage(version: str, manifests: dict[str, dict]) -> list[str]:
+        """``version`` and its ancestors, newest first, as far as good manifests reach."""
+        chain = [version]
+        parent = manifests.get(version, {}).get("parent")
+        while parent is not None and parent not in chain:
+            chain.append(str(parent))
+            parent = manifests.get(str(parent), {}).get("parent")
+        return chain

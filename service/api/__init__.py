@@ -1,0 +1,1 @@
+"""The HTTP layer: schemas, routes, errors, middleware and logs of the service."""

@@ -1,0 +1,105 @@
+"""The SPEC error body ``{"error": {"code", "message", "details"}}`` and the handlers that make it.
+
+Every failure, from a pydantic location to an unknown route, leaves the service as this
+one shape, so clients need a single parser.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Iterable
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger(__name__)
+
+STATUS_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
+                405: "method_not_allowed", 409: "conflict", 413: "payload_too_large",
+                415: "unsupported_media_type", 422: "invalid_input", 429: "overloaded",
+                500: "internal_error", 503: "not_ready"}
+
+
+class ApiError(Exception):
+    """An error answer: HTTP status, machine code, human message, per-field details."""
+
+    def __init__(self, status: int, message: str, *, code: str | None = None,
+                 details: Iterable[dict] = (), headers: dict[str, str] | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.code = code or STATUS_CODES.get(status, "error")
+        self.message = message
+        self.details = list(details)
+        self.headers = headers or {}
+
+
+def invalid(problems: list[tuple[str | None, str]], status: int = 422, code: str | None = None) -> ApiError:
+    """One error for a list of ``(field, message)`` problems; the first one leads the message."""
+    details = [{"field": field, "message": message} for field, message in problems]
+    lead = problems[0][1]
+    message = lead if len(problems) == 1 else f"{lead} (and {len(problems) - 1} more problems)"
+    return ApiError(status, message, code=code, details=details)
+
+
+def error_response(error: ApiError) -> JSONResponse:
+    body = {"error": {"code": error.code, "message": error.message, "details": error.details}}
+    return JSONResponse(body, status_code=error.status, headers=error.headers)
+
+
+def field_path(location: Iterable[str | int]) -> str:
+    """``("users", 2, "task_size")`` → ``users[2].task_size``."""
+    path = ""
+    for part in location:
+        if isinstance(part, int):
+            path += f"[{part}]"
+        else:
+            path += f".{part}" if path else str(part)
+    return path
+
+
+_PYDANTIC_MESSAGES = {
+    "extra_forbidden": "is not a known field",
+    "missing": "is required",
+    "finite_number": "must be a finite number (NaN and Infinity are not allowed)",
+}
+
+
+def validation_problems(errors: list[dict], prefix: str = "") -> list[tuple[str | None, str]]:
+    """pydantic errors → ``(field, message)`` pairs naming the field and the problem."""
+    problems = []
+    for error in errors:
+        location = [part for part in error["loc"] if part != "body"]
+        field = prefix + field_path(location) if location else (prefix.rstrip(".") or None)
+        if error["type"] == "json_invalid":
+            problems.append((None, f"the body is not valid JSON: {error['msg'].removeprefix('Invalid JSON: ')}"))
+            continue
+        problem = _PYDANTIC_MESSAGES.get(error["type"]) or error["msg"].replace("Input should be", "must be")
+        if error["type"] not in _PYDANTIC_MESSAGES and isinstance(error.get("input"), (int, float, str, bool)):
+            shown = repr(error["input"])
+            problem += f", got {shown if len(shown) <= 60 else shown[:57] + '...'}"
+        problems.append((field, f"{field} {problem}" if field else f"the body {problem}"))
+    return problems
+
+
+def install_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ApiError)
+    async def _api_error(request: Request, error: ApiError) -> JSONResponse:
+        return error_response(error)
+
+    @app.exception_handler(RequestValidationError)
+    async def _request_validation(request: Request, error: RequestValidationError) -> JSONResponse:
+        return error_response(invalid(validation_problems(list(error.errors()))))
+
+    @app.exception_handler(ValidationError)
+    async def _validation(request: Request, error: ValidationError) -> JSONResponse:
+        return error_response(invalid(validation_problems(error.errors())))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, error: StarletteHTTPException) -> JSONResponse:
+        message = error.detail if isinstance(error.detail, str) else STATUS_CODES.get(error.status_code, "error")
+        if error.status_code == 404 and message == "Not Found":
+            message = f"no route {request.method} {request.url.path}"
+        return error_response(ApiError(error.status_code, message, headers=dict(error.headers or {})))

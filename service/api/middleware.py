@@ -1,0 +1,87 @@
+"""The one ASGI middleware around every request: request id, X-Model-Version, metrics, access log.
+
+It also turns an unhandled exception into the SPEC error body (500) itself, so even that
+answer carries ``X-Model-Version`` and ``X-Request-ID``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import time
+import uuid
+from typing import Callable
+
+from service.api.logs import request_id_var
+from service.metrics import Metrics
+
+log = logging.getLogger("service.access")
+
+_VALID_REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
+
+
+class ServiceMiddleware:
+    def __init__(self, app, *, metrics: Metrics, model_version: Callable[[], str | None]) -> None:
+        self.app = app
+        self.metrics = metrics
+        self.model_version = model_version
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        request_id = _incoming_request_id(scope) or uuid.uuid4().hex
+        token = request_id_var.set(request_id)
+        started = time.perf_counter()
+        status = {"code": 500, "sent": False}
+
+        async def send_with_headers(message) -> None:
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+                status["sent"] = True
+                headers = list(message.get("headers", []))
+                # A route that knows which model answered (/allocate) sets the header itself.
+                if not any(key.lower() == b"x-model-version" for key, _ in headers):
+                    headers.append((b"x-model-version", (self.model_version() or "none").encode()))
+                headers.append((b"x-request-id", request_id.encode()))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        self.metrics.in_flight.inc()
+        try:
+            await self.app(scope, receive, send_with_headers)
+        except Exception:
+            log.exception("unhandled error in %s %s", scope["method"], scope["path"])
+            if status["sent"]:
+                raise
+            await _send_internal_error(send_with_headers)
+        finally:
+            self.metrics.in_flight.dec()
+            self._record(scope, status["code"], time.perf_counter() - started)
+            request_id_var.reset(token)
+
+    def _record(self, scope, status: int, elapsed: float) -> None:
+        route = scope.get("route")
+        route_path = getattr(route, "path", None) or "unmatched"
+        solver = (scope.get("state") or {}).get("solver", "")
+        self.metrics.request_latency.labels(route_path, scope["method"], solver, str(status)).observe(elapsed)
+        log.info("%s %s %d", scope["method"], scope["path"], status,
+                 extra={"method": scope["method"], "path": scope["path"], "route": route_path, "status": status,
+                        "solver": solver or None, "duration_ms": round(elapsed * 1000, 3)})
+
+
+def _incoming_request_id(scope) -> str | None:
+    for key, value in scope.get("headers", ()):
+        if key == b"x-request-id":
+            text = value.decode("latin-1")
+            return text if _VALID_REQUEST_ID.match(text) else None
+    return None
+
+
+async def _send_internal_error(send) -> None:
+    body = json.dumps({"error": {"code": "internal_error", "message": "internal server error; see the "
+                                 "service log for this request id", "details": []}}).encode()
+    await send({"type": "http.response.start", "status": 500,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})

@@ -1,0 +1,255 @@
+"""The HTTP routes of SPEC section 3. Each one checks, delegates to :class:`service.app.Service`, answers.
+
+Request bodies are read by :func:`read_body` rather than by FastAPI, so the content type,
+the byte limit and strict JSON (no NaN or Infinity literals) are enforced before any
+parsing, and every failure gets the SPEC error body.
+"""
+
+from __future__ import annotations
+
+import hmac
+from typing import TypeVar
+
+import torch
+from fastapi import APIRouter, Depends, Request, Response
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ValidationError
+
+from model_store.store import CorruptVersion, UnknownVersion
+from service.api.errors import ApiError, invalid, validation_problems
+from service.api.scenarios import ParsedScenario, bad_request, check_solver, read_scenario
+from service.api.schemas import (AllocateRequest, AllocateResponse, ErrorResponse, FinetuneAccepted,
+                                 FinetuneRequest, HealthOut, JobOut, ModelOut, ModelsOut)
+from service.jobs import JobConflict, JobFinished, JobSpec, UnknownJob
+from service.settings import Settings, get_settings
+
+router = APIRouter()
+Body = TypeVar("Body", bound=BaseModel)
+
+ERRORS = {status: {"model": ErrorResponse} for status in (401, 403, 413, 415, 422, 429)}
+
+
+def get_service(request: Request):
+    return request.app.state.service
+
+
+def _bearer_guard(kind: str):
+    def check(request: Request, settings: Settings = Depends(get_settings)) -> None:
+        expected = settings.api_token if kind == "api" else settings.admin_token
+        if expected is None:
+            return
+        scheme, _, token = request.headers.get("authorization", "").partition(" ")
+        if scheme.lower() != "bearer" or not token.strip():
+            raise ApiError(401, f"this endpoint needs 'Authorization: Bearer <{kind} token>'",
+                           headers={"WWW-Authenticate": "Bearer"})
+        if not hmac.compare_digest(token.strip().encode(), expected.get_secret_value().encode()):
+            raise ApiError(403, f"the bearer token is not the {kind} token")
+    return check
+
+
+require_api_token = _bearer_guard("api")
+require_admin_token = _bearer_guard("admin")
+
+
+async def read_body(request: Request, model: type[Body], settings: Settings, allow_empty: bool = False) -> Body:
+    """Strictly parse a JSON body into ``model``: 415 for a non-JSON type, 413 over the byte limit.
+
+    With ``allow_empty``, a request without a body means ``{}`` (every field at its default).
+    """
+    limit = settings.max_body_bytes
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise bad_request(f"the body has {declared} bytes, the limit is {limit} bytes", status=413)
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise bad_request(f"the body exceeds the limit of {limit} bytes", status=413)
+        chunks.append(chunk)
+    if allow_empty and size == 0:
+        return model()
+    content_type = request.headers.get("content-type", "")
+    if content_type.split(";")[0].strip().lower() != "application/json":
+        raise bad_request(f"the body must be JSON with 'Content-Type: application/json', got "
+                          f"{content_type or 'no content type'!r}", status=415)
+    try:
+        return model.model_validate_json(b"".join(chunks))
+    except ValidationError as error:
+        raise invalid(validation_problems(error.errors())) from None
+
+
+# -- /allocate -----------------------------------------------------------------------------
+
+
+@router.post("/allocate", response_model=AllocateResponse, tags=["allocate"],
+             responses={**ERRORS, 200: {"description": "a feasible allocation and its predicted delay"}},
+             openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
+                 "schema": {"$ref": "#/components/schemas/AllocateRequest"}}}}},
+             dependencies=[Depends(require_api_token)])
+async def allocate(request: Request, service=Depends(get_service)) -> Response:
+    """Allocate offload, power and CPU for one cell with the chosen solver."""
+    settings = service.settings
+    if service.allocate_in_flight >= settings.max_concurrent_requests:
+        raise ApiError(429, f"{service.allocate_in_flight} /allocate requests are in flight, the limit is "
+                       f"{settings.max_concurrent_requests}; retry later",
+                       headers={"Retry-After": str(settings.retry_after_s)})
+    service.allocate_in_flight += 1
+    try:
+        body = await read_body(request, AllocateRequest, settings)
+        check_solver(body.solver, list(service.solvers))
+        parsed, answer = await service.run(_allocate, service, body)
+    finally:
+        service.allocate_in_flight -= 1
+    service.remember(parsed.scenario)
+    request.state.solver = answer["solver"]
+    return JSONResponse(answer, headers={"X-Model-Version": answer["model_version"] or "none"})
+
+
+def _allocate(service, body: AllocateRequest) -> tuple[ParsedScenario, dict]:
+    from service.app import response_body
+
+    parsed = read_scenario(body, service.settings)
+    return parsed, response_body(parsed, service.solve(parsed, body.solver))
+
+
+# -- /finetune -----------------------------------------------------------------------------
+
+
+@router.post("/finetune", status_code=202, response_model=FinetuneAccepted, tags=["finetune"],
+             responses={**ERRORS, 409: {"model": ErrorResponse, "description": "a job is already running"},
+                        503: {"model": ErrorResponse, "description": "no model is loaded"}},
+             openapi_extra={"requestBody": {"required": False, "content": {"application/json": {
+                 "schema": {"$ref": "#/components/schemas/FinetuneRequest"}}}}},
+             dependencies=[Depends(require_admin_token)])
+async def start_finetune(request: Request, service=Depends(get_service)) -> Response:
+    """Fine-tune a copy of the serving model in the background; publish it only if no worse."""
+    settings = service.settings
+    body = await read_body(request, FinetuneRequest, settings, allow_empty=True)
+    if body.steps > settings.finetune_max_steps:
+        raise invalid([("steps", f"steps {body.steps} exceeds the limit {settings.finetune_max_steps}")])
+    if len(body.scenarios) > settings.finetune_max_scenarios:
+        raise invalid([("scenarios", f"scenarios has {len(body.scenarios)} entries, the limit is "
+                        f"{settings.finetune_max_scenarios}")], status=413)
+    serving = service.serving
+    if serving is None or not service.ready:
+        raise ApiError(503, f"no model to fine-tune: {service.not_ready_reason}",
+                       headers={"Retry-After": str(settings.retry_after_s)})
+    if service.jobs.busy():
+        raise _conflict(service)
+    from_body = [read_scenario(s, settings, prefix=f"scenarios[{k}].").scenario for k, s in enumerate(body.scenarios)]
+    from_traffic = list(service.recent_traffic) if body.use_recent_traffic else []
+    scenarios = (from_body + from_traffic)[:settings.finetune_max_scenarios]
+    if len(scenarios) < 2:
+        raise invalid([("scenarios", f"fine-tuning needs at least 2 scenarios, got {len(scenarios)} "
+                        f"({len(from_body)} in the body, {len(from_traffic)} from recent traffic)")])
+    train, held_out = split_held_out(scenarios, settings.finetune_holdout_fraction, body.seed)
+    data = {"from_body": len(from_body), "from_recent_traffic": len(from_traffic), "train": len(train),
+            "held_out": len(held_out)}
+    spec = JobSpec(str(settings.model_store), serving.version, train, held_out, body.steps, body.learning_rate,
+                   body.seed, settings.finetune_threads, data)
+    try:
+        record = service.jobs.submit(spec)
+    except JobConflict:
+        raise _conflict(service) from None
+    url = f"/finetune/{record['job_id']}"
+    return JSONResponse({"job_id": record["job_id"], "status_url": url}, status_code=202, headers={"Location": url})
+
+
+def _conflict(service) -> ApiError:
+    return ApiError(409, "a fine-tune job is already queued or running; one job runs at a time, retry when it "
+                    "has finished", headers={"Retry-After": "5"})
+
+
+def split_held_out(scenarios: list, fraction: float, seed: int) -> tuple[list, list]:
+    """A seeded shuffle, then at least one scenario held out and at least one trained on."""
+    order = torch.randperm(len(scenarios), generator=torch.Generator().manual_seed(seed)).tolist()
+    held = min(max(1, round(fraction * len(scenarios))), len(scenarios) - 1)
+    return [scenarios[i] for i in order[held:]], [scenarios[i] for i in order[:held]]
+
+
+@router.get("/finetune/{job_id}", response_model=JobOut, tags=["finetune"],
+            responses={404: {"model": ErrorResponse}}, dependencies=[Depends(require_admin_token)])
+async def finetune_status(job_id: str, service=Depends(get_service)) -> dict:
+    """Status, progress, loss per step and held-out validation of one job."""
+    try:
+        return service.jobs.get(job_id)
+    except UnknownJob as error:
+        raise ApiError(404, str(error)) from None
+
+
+@router.delete("/finetune/{job_id}", response_model=JobOut, tags=["finetune"],
+               responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
+               dependencies=[Depends(require_admin_token)])
+async def cancel_finetune(job_id: str, service=Depends(get_service)) -> dict:
+    """Ask a queued or running job to stop; it ends ``cancelled`` and publishes nothing."""
+    try:
+        return service.jobs.cancel(job_id)
+    except UnknownJob as error:
+        raise ApiError(404, str(error)) from None
+    except JobFinished as error:
+        raise ApiError(409, str(error)) from None
+
+
+# -- /models -------------------------------------------------------------------------------
+
+
+def _model_out(entry: dict, serving: str | None) -> dict:
+    return {**entry, "serving": entry["version"] == serving}
+
+
+@router.get("/models", response_model=ModelsOut, tags=["models"])
+async def list_models(service=Depends(get_service)) -> dict:
+    """Every version in the store with its metrics, lineage and health."""
+    entries = await service.run(service.store.versions)
+    serving = service.model_version
+    return {"active": service.store.active_version(), "serving": serving,
+            "versions": [_model_out(entry, serving) for entry in entries]}
+
+
+@router.get("/models/active", response_model=ModelOut, tags=["models"],
+            responses={503: {"model": ErrorResponse}})
+async def active_model(service=Depends(get_service)) -> dict:
+    """The version answering /allocate (the store's pointer, or its fallback when that is corrupt)."""
+    serving = service.model_version
+    if serving is None:
+        raise ApiError(503, f"no model is being served: {service.not_ready_reason}")
+    entries = await service.run(service.store.versions)
+    return next(_model_out(entry, serving) for entry in entries if entry["version"] == serving)
+
+
+@router.post("/models/{version}/activate", response_model=ModelOut, tags=["models"],
+             responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
+             dependencies=[Depends(require_admin_token)])
+async def activate_model(version: str, service=Depends(get_service)) -> dict:
+    """Roll back or forward to a stored version (no upload: only versions already in the store)."""
+    try:
+        await service.run(service.activate, version)
+    except UnknownVersion as error:
+        raise ApiError(404, str(error)) from None
+    except CorruptVersion as error:
+        raise ApiError(409, f"version {version} cannot be activated: {error}", code="version_corrupt") from None
+    entries = await service.run(service.store.versions)
+    return next(_model_out(entry, version) for entry in entries if entry["version"] == version)
+
+
+# -- health and metrics ----------------------------------------------------------------------
+
+
+@router.get("/healthz", response_model=HealthOut, tags=["operations"])
+async def healthz() -> dict:
+    """Liveness: the process answers."""
+    return {"status": "ok"}
+
+
+@router.get("/readyz", response_model=HealthOut, tags=["operations"], responses={503: {"model": ErrorResponse}})
+async def readyz(service=Depends(get_service)) -> dict:
+    """Readiness: 503 until the model is loaded and warmed up."""
+    if not service.ready:
+        raise ApiError(503, service.not_ready_reason, headers={"Retry-After": str(service.settings.retry_after_s)})
+    return {"status": "ready", "model_version": service.model_version}
+
+
+@router.get("/metrics", tags=["operations"], response_class=Response)
+async def metrics(service=Depends(get_service)) -> Response:
+    """Prometheus text format."""
+    return Response(service.metrics.render(), media_type=service.metrics.content_type)

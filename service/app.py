@@ -1,0 +1,261 @@
+"""The FastAPI app factory, its lifespan, and the :class:`Service` every route talks to.
+
+The lifespan starts loading the active model version in the background and returns at
+once, so the server answers from its first second: ``/readyz`` says 503 until the model is
+loaded and warmed up, and ``/allocate`` answers with the fallback solver meanwhile.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextvars
+import logging
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from typing import Callable, TypeVar
+
+import torch
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from model_store.store import ModelStore, StoreError
+from service.api.errors import install_handlers
+from service.api.middleware import ServiceMiddleware
+from service.api.schemas import AllocateRequest, FinetuneRequest
+from service.api.scenarios import ParsedScenario
+from service.data import paper_scenario
+from service.jobs import JobRunner
+from service.metrics import Metrics
+from service.model import LOGNN
+from service.problem import Allocation, Scenario, evaluate, feasibility_violations
+from service.settings import Settings
+from service.solvers import SolverContext, SolverSpec, registry
+
+log = logging.getLogger(__name__)
+
+FALLBACK_SOLVERS = ("local-search", "equal-split")
+WARMUP_ROUNDS = 2
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Serving:
+    """The model answering /allocate; replaced as a whole on activation."""
+
+    version: str
+    model: LOGNN
+    manifest: dict
+
+
+@dataclass(frozen=True)
+class Solved:
+    solver: str
+    model_version: str | None
+    allocation: Allocation
+    inference_s: float
+
+
+def resolve_device(setting: str) -> torch.device:
+    if setting == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if setting == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("LOGNN_DEVICE=cuda but torch sees no CUDA device")
+    return torch.device(setting)
+
+
+class Service:
+    """State shared by the routes: settings, store, serving model, solver threads, jobs."""
+
+    def __init__(self, settings: Settings, metrics: Metrics) -> None:
+        self.settings = settings
+        self.store = ModelStore(settings.model_store)
+        self.metrics = metrics
+        self.device = resolve_device(settings.device)
+        self.solvers: dict[str, SolverSpec] = registry()
+        self.serving: Serving | None = None
+        self.ready = False
+        self.not_ready_reason = "the model is loading"
+        self.recent_traffic: deque[Scenario] = deque(maxlen=settings.recent_traffic)
+        self.allocate_in_flight = 0
+        self.executor = ThreadPoolExecutor(settings.solver_workers, thread_name_prefix="solver",
+                                           initializer=torch.set_num_threads, initargs=(settings.torch_threads,))
+        self.jobs = JobRunner(settings.jobs_dir, on_candidate=self._activate_candidate,
+                              on_finished=lambda status: self.metrics.finetune_jobs.labels(status).inc())
+
+    @property
+    def model_version(self) -> str | None:
+        serving = self.serving
+        return serving.version if serving else None
+
+    async def run(self, fn: Callable[..., T], *args) -> T:
+        """Run ``fn`` on a solver thread, keeping the request id for its log lines."""
+        context = contextvars.copy_context()
+        return await asyncio.get_running_loop().run_in_executor(self.executor, context.run, fn, *args)
+
+    # -- model lifecycle ----------------------------------------------------------------------
+
+    def load_and_warm_up(self) -> None:
+        """Load the active version (or the newest good one) and run it on several sizes."""
+        try:
+            loaded = self.store.active()
+        except StoreError as error:
+            self.not_ready_reason = f"no usable model: {error}"
+            log.error("no model to serve (%s); /allocate answers with %s", error, self.fallback_solver().name)
+            return
+        self._serve(loaded.version, loaded.model, loaded.manifest)
+        self.not_ready_reason = "the model is warming up"
+        started = time.perf_counter()
+        self._warm_up(loaded.model)
+        self.ready = True
+        self.metrics.ready.set(1)
+        log.info("model version %s loaded and warmed up in %.2f s", loaded.version,
+                 time.perf_counter() - started, extra={"model_version": loaded.version})
+
+    def _warm_up(self, model: LOGNN) -> None:
+        generator = torch.Generator().manual_seed(0)
+        lognn = self.solvers["lognn"]
+        for users, servers in self.settings.warmup_sizes:
+            scenario = paper_scenario(users, servers, generator)
+            for _ in range(WARMUP_ROUNDS):
+                lognn.solve(scenario, SolverContext(model=model))
+
+    def _serve(self, version: str, model: LOGNN, manifest: dict) -> None:
+        self.serving = Serving(version, model.to(self.device).eval(), manifest)
+        self.metrics.set_active(version, manifest)
+
+    def activate(self, version: str) -> Serving:
+        """Load ``version``, point the store at it and serve it (raises StoreError)."""
+        loaded = self.store.load(version)
+        self.store.activate(version)
+        self._serve(loaded.version, loaded.model, loaded.manifest)
+        if not self.ready:
+            self._warm_up(loaded.model)
+            self.ready = True
+            self.metrics.ready.set(1)
+        log.info("serving model version %s", version, extra={"model_version": version})
+        return self.serving
+
+    def _activate_candidate(self, version: str, base_version: str) -> str | None:
+        if self.model_version != base_version:
+            note = (f"published as version {version} but not activated: the serving version changed from "
+                    f"{base_version} to {self.model_version} while the job ran")
+            log.warning(note)
+            return note
+        self.activate(version)
+        return None
+
+    # -- solving -------------------------------------------------------------------------------
+
+    def fallback_solver(self) -> SolverSpec:
+        return next(self.solvers[name] for name in FALLBACK_SOLVERS if name in self.solvers)
+
+    def solve(self, parsed: ParsedScenario, solver_name: str) -> Solved:
+        """Run the requested solver (or the fallback while no model is ready); always feasible."""
+        spec = self.solvers[solver_name]
+        serving = self.serving if self.ready else None
+        if spec.needs_model and serving is None:
+            spec = self.fallback_solver()
+            self.metrics.fallbacks.labels("model_not_ready").inc()
+        solved = self._timed(spec, parsed.scenario, serving)
+        problems = feasibility_violations(parsed.scenario, solved.allocation)
+        if problems:
+            log.error("solver %s returned an infeasible allocation (%s); answering with %s", spec.name,
+                      "; ".join(problems[:3]), self.fallback_solver().name)
+            self.metrics.fallbacks.labels("infeasible").inc()
+            solved = self._timed(self.fallback_solver(), parsed.scenario, serving)
+        return solved
+
+    def _timed(self, spec: SolverSpec, scenario: Scenario, serving: Serving | None) -> Solved:
+        context = SolverContext(model=serving.model if serving else None)
+        started = time.perf_counter()
+        allocation = spec.solve(scenario, context)
+        elapsed = time.perf_counter() - started
+        self.metrics.inference_time.labels(spec.name).observe(elapsed)
+        exact = Allocation(*(t.detach().to("cpu", torch.float64) for t in
+                             (allocation.offload, allocation.power, allocation.cpu_share)))
+        return Solved(spec.name, serving.version if serving and spec.needs_model else self.model_version,
+                      exact, elapsed)
+
+    def remember(self, scenario: Scenario) -> None:
+        if self.recent_traffic.maxlen:
+            self.recent_traffic.append(scenario)
+
+    def shutdown(self) -> None:
+        self.jobs.shutdown()
+        self.executor.shutdown(wait=True, cancel_futures=True)
+
+
+def response_body(parsed: ParsedScenario, solved: Solved) -> dict:
+    """The /allocate answer. ``predicted_delay`` is evaluated on the very floats returned:
+    Python floats are the tensors' float64 values, and JSON round-trips them exactly."""
+    allocation = solved.allocation
+    report = evaluate(parsed.scenario, allocation)
+    offload, power, cpu = allocation.offload.tolist(), allocation.power.tolist(), allocation.cpu_share.tolist()
+    used = torch.nonzero((allocation.offload != 0) | (allocation.power != 0) | (allocation.cpu_share != 0)).tolist()
+    links = [{"user": parsed.user_ids[i], "server": parsed.server_ids[j], "offload": offload[i][j],
+              "power": power[i][j], "cpu": cpu[i][j]} for i, j in used]
+    transmission, computing = report.transmission.tolist(), report.computing.tolist()
+    users = [{"id": uid, "delay": t + c, "transmission_delay": t, "computing_delay": c}
+             for uid, t, c in zip(parsed.user_ids, transmission, computing)]
+    return {"model_version": solved.model_version, "solver": solved.solver, "allocations": links, "users": users,
+            "predicted_delay": {"mean": report.mean, "total": report.total, "max": report.max},
+            "inference_ms": solved.inference_s * 1000.0}
+
+
+BODY_MODELS = (AllocateRequest, FinetuneRequest)
+
+
+def _openapi(app: FastAPI) -> Callable[[], dict]:
+    """OpenAPI with the request bodies the routes parse themselves (strictly) registered."""
+    def build() -> dict:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description,
+                                 routes=app.routes)
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for model in BODY_MODELS:
+                body = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                components.update(body.pop("$defs", {}))
+                components[model.__name__] = body
+            app.openapi_schema = schema
+        return app.openapi_schema
+    return build
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app; the model is loaded by the lifespan, never at import."""
+    from service.api.routes import router
+
+    settings = settings or Settings()
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        torch.set_num_threads(settings.torch_threads)
+        service = Service(settings, metrics)
+        app.state.service = service
+        loading = asyncio.ensure_future(service.run(service.load_and_warm_up))
+        try:
+            yield
+        finally:
+            await asyncio.gather(loading, return_exceptions=True)
+            await asyncio.get_running_loop().run_in_executor(None, service.shutdown)
+
+    app = FastAPI(title="LOGNN allocation service", version="1.0.0", lifespan=lifespan,
+                  description="Mobile-edge-computing resource allocation with a link-output GNN. "
+                              "See docs/API.md.")
+    app.state.settings = settings
+    install_handlers(app)
+    app.include_router(router)
+    app.openapi = _openapi(app)
+    app.add_middleware(ServiceMiddleware, metrics=metrics,
+                       model_version=lambda: _serving_version(app))
+    return app
+
+
+def _serving_version(app: FastAPI) -> str | None:
+    service = getattr(app.state, "service", None)
+    return service.model_version if service else None
+

@@ -1,0 +1,387 @@
+"""``local-search``: the classical solver built on the structure of SPEC section 1.
+
+Some optimum sends every task whole to one server, and once the association is fixed the
+servers decouple: each needs only its own power control, and the CPU split has a closed
+form. So the search is over associations alone, in canonical units (problem.normalise),
+with the exact objective split per server,
+
+    cost_j = T_j(S_j) + c (sum_{i in S_j} sqrt(d_i))^2 / f_j,
+
+where T_j is the transmission delay of server j's users S_j under per-server power
+control (problem.server_power_control). A move touches only two servers, so every
+candidate is scored from cached per-server figures:
+
+- start: users in decreasing task size (a random order for seeds other than 0) each join
+  the server whose estimated cost rises least;
+- single-user moves: the cost of every server without each of its users and with each
+  other user added is cached, so all N x M moves are scored in one tensor expression and
+  the best one is taken; after a move only the two touched servers are re-evaluated;
+- pair swaps, when no move improves: every pair's change is estimated from the same
+  caches, the most promising pairs are evaluated exactly, and the best improving one is
+  taken;
+- it stops at a local optimum (no improving move, no improving screened swap), at
+  ``max_rounds`` moves and swaps, or when the time budget runs out; the powers are then
+  polished and the CPU split by KKT (problem.kkt_cpu_split).
+
+Every step is deterministic, so a seed fixes the answer whenever the search ends before
+its time budget does.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from dataclasses import dataclass
+
+import torch
+
+from service.problem import (Allocation, Batch, Scenario, denormalise, evaluate, kkt_cpu_split, normalise,
+                             one_hot_association, server_power_control)
+from service.solvers import SolverContext, solver
+
+DEFAULT_TIME_BUDGET_S = 0.3
+# Power-control iterations when scoring candidates, and when polishing the final answer.
+SEARCH_STEPS = 12
+POLISH_STEPS = 40
+# Pairs evaluated exactly per swap round, taken in order of their estimated change.
+SWAP_CANDIDATES = 32
+# Move candidates solved per power-control call, most promising first.
+MOVE_CANDIDATES = 256
+# A move must lower the canonical objective by this fraction of it: power control is
+# iterative, so smaller "gains" are noise and could make the search cycle.
+MIN_RELATIVE_GAIN = 1e-9
+
+
+@dataclass(frozen=True)
+class _Cell:
+    """One scenario in canonical units (bandwidth 1, cycles per bit 1, p_max 1)."""
+
+    task: torch.Tensor  # [N]
+    root: torch.Tensor  # [N] sqrt(task)
+    cpu: torch.Tensor  # [M]
+    snr: torch.Tensor  # [N, M] h p_max / sigma2 at full power, 0 where there is no link
+    present: torch.Tensor  # [N, M] bool
+
+    @classmethod
+    def from_canonical(cls, canonical: Batch) -> "_Cell":
+        present = canonical.link_mask[0]
+        snr = canonical.gain[0] * canonical.p_max[0] / canonical.noise_power[0] * present
+        task = canonical.task_size[0]
+        return cls(task, task.sqrt(), canonical.cpu[0], snr, present)
+
+    @property
+    def num_users(self) -> int:
+        return int(self.task.shape[0])
+
+    @property
+    def num_servers(self) -> int:
+        return int(self.cpu.shape[0])
+
+
+def _members(association: torch.Tensor, num_servers: int) -> torch.Tensor:
+    """[M, K] the users of every server, padded with -1 (K = largest server load)."""
+    order = torch.argsort(association, stable=True)
+    counts = torch.bincount(association, minlength=num_servers)
+    width = max(int(counts.max()), 1)
+    offsets = torch.cumsum(counts, 0) - counts
+    server = association[order]
+    rank = torch.arange(order.shape[0]) - offsets[server]
+    members = torch.full((num_servers, width), -1, dtype=torch.long)
+    members[server, rank] = order
+    return members
+
+
+def _solve_groups(cell: _Cell, members: torch.Tensor, server: torch.Tensor, without: torch.Tensor,
+                  added: torch.Tensor, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Power control of P variants of server groups: server ``server[p]``'s users, minus user
+    ``without[p]`` and plus user ``added[p]`` (-1 for none). Returns the slot users [P, K+1]
+    (-1 = empty), their power fractions [P, K+1] and each variant's transmission delay [P]."""
+    slots = torch.cat([members[server], added.unsqueeze(-1)], dim=-1)
+    real = (slots >= 0) & (slots != without.unsqueeze(-1))
+    users = slots.clamp(min=0)
+    task = cell.task[users] * real
+    snr = cell.snr[users, server.unsqueeze(-1)] * real
+    fraction, delay = server_power_control(task, snr, real, steps=steps)
+    return torch.where(real, slots, torch.full_like(slots, -1)), fraction, delay
+
+
+class _Search:
+    """Association local search state with lazily filled per-server caches (canonical units).
+
+    ``transmission`` [M] is each server's transmission delay under power control. For each
+    user, ``removal`` [N] is that delay of its server without it, and ``insertion`` [N, M]
+    that of each other server with it added. A cache entry is either exact (solved by
+    power control) or a lower bound: no user's rate beats its interference-free rate, and
+    the others' delays can only grow when a user joins. A move's gain computed from the
+    caches is therefore exact or a lower bound, and a move whose bound already loses to the
+    best exact move never needs power control.
+    """
+
+    def __init__(self, cell: _Cell, association: torch.Tensor) -> None:
+        self.cell = cell
+        self.association = association.clone()
+        num_users, num_servers = cell.num_users, cell.num_servers
+        alone = cell.task.unsqueeze(-1) / torch.log2(1 + cell.snr).clamp(min=1e-300)
+        self.alone = torch.where(cell.present, alone, torch.full_like(alone, math.inf))
+        servers = torch.arange(num_servers)
+        none = torch.full((num_servers,), -1, dtype=torch.long)
+        _, _, self.transmission = _solve_groups(cell, _members(self.association, num_servers), servers, none,
+                                                none, SEARCH_STEPS)
+        self.removal = torch.zeros(num_users, dtype=cell.task.dtype)
+        self.removal_exact = torch.zeros(num_users, dtype=torch.bool)
+        self.insertion = torch.full((num_users, num_servers), math.inf, dtype=cell.task.dtype)
+        self.insertion_exact = torch.ones(num_users, num_servers, dtype=torch.bool)
+        self._invalidate(servers, torch.arange(num_users))
+
+    def load(self) -> torch.Tensor:
+        """[M] sum of sqrt(d_i) over each server's users."""
+        return torch.zeros_like(self.cell.cpu).index_add_(0, self.association, self.cell.root)
+
+    def objective(self) -> float:
+        return float(self.transmission.sum() + (self.load().square() / self.cell.cpu).sum())
+
+    def _invalidate(self, servers: torch.Tensor, users: torch.Tensor) -> None:
+        """Replace every cache entry that depends on ``servers`` or on where ``users`` are by its bound."""
+        cell, home = self.cell, self.association
+        num_servers = cell.num_servers
+        touched = torch.zeros(num_servers, dtype=torch.bool)
+        touched[servers] = True
+        moved = torch.zeros(cell.num_users, dtype=torch.bool)
+        moved[users] = True
+        alone_home = self.alone.gather(1, home.unsqueeze(-1)).squeeze(-1)
+        alone_sum = torch.zeros_like(cell.cpu).index_add_(0, home, alone_home)
+        lone = torch.bincount(home, minlength=num_servers)[home] == 1
+        stale = touched[home] | moved
+        # A lone user's server is empty without it: removal cost exactly 0.
+        bound = torch.where(lone, torch.zeros_like(alone_home), (alone_sum[home] - alone_home).clamp(min=0.0))
+        self.removal = torch.where(stale, bound, self.removal)
+        self.removal_exact = torch.where(stale, lone, self.removal_exact)
+        region = touched.unsqueeze(0) | moved.unsqueeze(-1)
+        allowed = cell.present & (home.unsqueeze(-1) != torch.arange(num_servers))
+        bound = torch.where(allowed, self.transmission.unsqueeze(0) + self.alone, torch.full_like(self.alone, math.inf))
+        self.insertion = torch.where(region, bound, self.insertion)
+        self.insertion_exact = torch.where(region, ~allowed, self.insertion_exact)
+
+    def _solve(self, removals: torch.Tensor, users: torch.Tensor, servers: torch.Tensor) -> None:
+        """Make exact the removal costs of ``removals`` and the insertion costs of (users, servers)."""
+        none_r = torch.full_like(removals, -1)
+        none_i = torch.full_like(users, -1)
+        home = self.association
+        _, _, delay = _solve_groups(self.cell, _members(home, self.cell.num_servers),
+                                    server=torch.cat([home[removals], servers]),
+                                    without=torch.cat([removals, none_i]), added=torch.cat([none_r, users]),
+                                    steps=SEARCH_STEPS)
+        count = removals.shape[0]
+        self.removal[removals] = delay[:count]
+        self.removal_exact[removals] = True
+        self.insertion[users, servers] = delay[count:]
+        self.insertion_exact[users, servers] = True
+
+    def move_gains(self) -> torch.Tensor:
+        """[N, M] change of the objective if user i moved to server j, from the caches: exact
+        where both cache entries are, a lower bound otherwise (inf where not allowed)."""
+        cell, home = self.cell, self.association
+        load = self.load()
+        root = cell.root
+        leave = (self.removal - self.transmission[home]
+                 + ((load[home] - root).square() - load[home].square()) / cell.cpu[home])
+        join = (self.insertion - self.transmission.unsqueeze(0)
+                + ((load.unsqueeze(0) + root.unsqueeze(-1)).square() - load.square().unsqueeze(0))
+                / cell.cpu.unsqueeze(0))
+        return leave.unsqueeze(-1) + join
+
+    def best_moves(self, threshold: float) -> list[tuple[int, int]]:
+        """Improving moves on pairwise disjoint servers, the best first; their gains add up.
+
+        Candidates whose bound beats the best exact gain are solved, most promising first
+        and at most MOVE_CANDIDATES per power-control call, until none is left or, after
+        one call, an improving move is exact; so an empty answer means no move improves.
+        """
+        solved = False
+        while True:
+            gains = self.move_gains()
+            exact = self.removal_exact.unsqueeze(-1) & self.insertion_exact
+            exact_gains = gains.masked_fill(~exact, math.inf)
+            best = float(exact_gains.min())
+            pending = ~exact & (gains < min(threshold, best))
+            count = int(pending.sum())
+            if count == 0 or (solved and best < threshold):
+                break
+            flat = torch.topk(gains.masked_fill(~pending, math.inf).flatten(), min(count, MOVE_CANDIDATES),
+                              largest=False).indices
+            users, servers = flat // self.cell.num_servers, flat % self.cell.num_servers
+            removals = torch.unique(users[~self.removal_exact[users]])
+            insert = ~self.insertion_exact[users, servers]
+            self._solve(removals, users[insert], servers[insert])
+            solved = True
+        users, servers = torch.nonzero(exact_gains < threshold, as_tuple=True)
+        order = torch.argsort(exact_gains[users, servers], stable=True)
+        busy: set[int] = set()
+        moves = []
+        for user, server in zip(users[order].tolist(), servers[order].tolist()):
+            home = int(self.association[user])
+            if home not in busy and server not in busy:
+                busy.update((home, server))
+                moves.append((user, server))
+        return moves
+
+    def apply_moves(self, moves: list[tuple[int, int]]) -> None:
+        servers = []
+        for user, server in moves:
+            home = int(self.association[user])
+            self.transmission[home] = self.removal[user]
+            self.transmission[server] = self.insertion[user, server]
+            self.association[user] = server
+            servers += [home, server]
+        self._invalidate(torch.tensor(servers), torch.tensor([user for user, _ in moves]))
+
+    def best_swap(self, threshold: float) -> tuple[int, int, torch.Tensor] | None:
+        """The best improving swap among the most promising pairs: (user, user, the two
+        servers' new transmission delays), or None."""
+        cell, home = self.cell, self.association
+        load = self.load()
+        root = cell.root
+        other = home.unsqueeze(0).expand(cell.num_users, -1)  # [i, k] = server of user k
+        joinable = cell.present.gather(1, other)
+        allowed = torch.triu(joinable & joinable.T & (home.unsqueeze(-1) != home.unsqueeze(0)), diagonal=1)
+        if not allowed.any():
+            return None
+        # Estimate from the caches: i leaves and joins k's server, k leaves and joins i's.
+        leave = self.removal - self.transmission[home]
+        join = self.insertion.gather(1, other) - self.transmission[home].unsqueeze(0)  # [i, k]: i joins k's server
+        shift = root.unsqueeze(0) - root.unsqueeze(-1)  # [i, k] = r_k - r_i
+        load_home, cpu_home = load[home], cell.cpu[home]
+        computing = (((load_home.unsqueeze(-1) + shift).square() - load_home.square().unsqueeze(-1))
+                     / cpu_home.unsqueeze(-1)
+                     + ((load_home.unsqueeze(0) - shift).square() - load_home.square().unsqueeze(0))
+                     / cpu_home.unsqueeze(0))
+        estimate = leave.unsqueeze(-1) + leave.unsqueeze(0) + join + join.T + computing
+        estimate = estimate.masked_fill(~allowed, math.inf)
+        count = min(SWAP_CANDIDATES, int(allowed.sum()))
+        flat = torch.topk(estimate.flatten(), count, largest=False).indices
+        first, second = flat // cell.num_users, flat % cell.num_users
+        here, there = home[first], home[second]
+        _, _, delay = _solve_groups(cell, _members(home, cell.num_servers), server=torch.cat([here, there]),
+                                    without=torch.cat([first, second]), added=torch.cat([second, first]),
+                                    steps=SEARCH_STEPS)
+        delay = delay.reshape(2, count)
+        change = (delay[0] - self.transmission[here] + delay[1] - self.transmission[there]
+                  + computing[first, second])
+        best = int(torch.argmin(change))
+        if float(change[best]) >= threshold:
+            return None
+        return int(first[best]), int(second[best]), delay[:, best]
+
+    def apply_swap(self, first: int, second: int, delays: torch.Tensor) -> None:
+        here, there = int(self.association[first]), int(self.association[second])
+        self.transmission[here], self.transmission[there] = delays[0], delays[1]
+        self.association[first], self.association[second] = there, here
+        self._invalidate(torch.tensor([here, there]), torch.tensor([first, second]))
+
+
+def polished_power(cell: _Cell, association: torch.Tensor) -> torch.Tensor:
+    """[N] each user's power fraction: every server's power control run for POLISH_STEPS.
+
+    Its first SEARCH_STEPS iterates are those the search scored, and the best iterate is
+    kept, so it never ends worse than the search believed.
+    """
+    members = _members(association, cell.num_servers)
+    real = members >= 0
+    users = members.clamp(min=0)
+    servers = torch.arange(cell.num_servers).unsqueeze(-1)
+    fraction, _ = server_power_control(cell.task[users] * real, cell.snr[users, servers] * real, real,
+                                       steps=POLISH_STEPS)
+    power = torch.zeros_like(cell.task)
+    power[members[real]] = fraction[real]
+    return power
+
+
+def greedy_association(cell: _Cell, seed: int) -> torch.Tensor:
+    """[N] start: each user, largest task first (a seeded random order unless seed is 0),
+    joins the server whose estimated cost rises least.
+
+    The computing change is exact; the transmission change is estimated with every member
+    of a shared server received at equal power, i.e. each at SINR 1/(n-1) among n users,
+    and a lone user at its full-power SNR.
+    """
+    if seed == 0:
+        order = torch.argsort(cell.task, descending=True, stable=True)
+    else:
+        order = torch.randperm(cell.num_users, generator=torch.Generator().manual_seed(seed))
+    num_servers = cell.num_servers
+    association = torch.zeros(cell.num_users, dtype=torch.long)
+    count = torch.zeros(num_servers, dtype=cell.task.dtype)
+    bits = torch.zeros_like(count)
+    load = torch.zeros_like(count)
+    estimate = torch.zeros_like(count)
+    for user in order.tolist():
+        task, root, snr = cell.task[user], cell.root[user], cell.snr[user]
+        alone = task / torch.log2(1 + snr.clamp(min=1e-300))
+        shared = (bits + task) / torch.log2(1 + 1 / count.clamp(min=1))
+        joined = torch.where(count == 0, alone, shared)
+        rise = joined - estimate + ((load + root).square() - load.square()) / cell.cpu
+        server = int(torch.argmin(rise.masked_fill(~cell.present[user], math.inf)))
+        association[user] = server
+        count[server] += 1
+        bits[server] += task
+        load[server] += root
+        estimate[server] = joined[server]
+    return association
+
+
+def search_association(cell: _Cell, association: torch.Tensor, deadline: float | None,
+                       max_rounds: int | None) -> _Search:
+    """Best-improvement moves, then swaps when no move improves, until a local optimum."""
+    search = _Search(cell, association)
+    rounds = 0
+    while max_rounds is None or rounds < max_rounds:
+        if deadline is not None and time.perf_counter() >= deadline:
+            break
+        threshold = -MIN_RELATIVE_GAIN * abs(search.objective())
+        moves = search.best_moves(threshold)
+        if moves:
+            search.apply_moves(moves if max_rounds is None else moves[:max_rounds - rounds])
+            rounds += len(moves)
+            continue
+        swap = search.best_swap(threshold)
+        if swap is None:
+            break
+        search.apply_swap(*swap)
+        rounds += 1
+    return search
+
+
+def local_search(scenario: Scenario, *, time_budget_s: float | None = DEFAULT_TIME_BUDGET_S, seed: int = 0,
+                 initial_association: torch.Tensor | None = None, max_rounds: int | None = None) -> Allocation:
+    """Exactly feasible allocation of ``scenario`` (in its own units) by association local search.
+
+    ``initial_association`` [N] (server index per user, on present links) replaces the
+    greedy start. ``time_budget_s`` bounds the search (None: until a local optimum);
+    ``max_rounds`` bounds the number of moves and swaps.
+    """
+    started = time.perf_counter()
+    batch = scenario.as_batch()
+    canonical, scale = normalise(batch)
+    cell = _Cell.from_canonical(canonical)
+    if initial_association is None:
+        association = greedy_association(cell, seed)
+    else:
+        association = torch.as_tensor(initial_association, dtype=torch.long).reshape(-1)
+        if association.shape[0] != cell.num_users or not bool(
+                cell.present.gather(1, association.clamp(0, cell.num_servers - 1).unsqueeze(-1)).all()
+                & (association >= 0).all() & (association < cell.num_servers).all()):
+            raise ValueError("initial_association must give every user a server it has a link to")
+    deadline = None if time_budget_s is None else started + time_budget_s
+    if deadline is None or time.perf_counter() < deadline:
+        association = search_association(cell, association, deadline, max_rounds).association
+    offload = one_hot_association(canonical, association.unsqueeze(0))
+    power = offload * polished_power(cell, association).reshape(1, -1, 1)
+    allocation = Allocation(offload, power, kkt_cpu_split(canonical, offload))
+    return denormalise(allocation, scale).scenario(batch, 0)
+
+
+@solver("local-search", description="association local search with per-server power control and the KKT CPU split")
+def _local_search(scenario: Scenario, context: SolverContext) -> Allocation:
+    budget = DEFAULT_TIME_BUDGET_S if context.time_budget_s is None else context.time_budget_s
+    return local_search(scenario, time_budget_s=budget, seed=context.seed)

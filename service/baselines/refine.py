@@ -1,0 +1,51 @@
+"""``lognn-refine``: the LOGNN answer, improved by a time-bounded local search.
+
+The network's association (each user's largest-offload link under the default
+post-processing pipeline) is the start of :func:`service.baselines.local_search.local_search`,
+which runs for whatever is left of the time budget. Both answers are scored with the exact
+objective (problem.evaluate) and the better one is returned, so the result is never
+worse than the network alone.
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+
+from service.allocator import allocate
+from service.baselines.local_search import local_search
+from service.model import LOGNN
+from service.problem import Allocation, Scenario, evaluate
+from service.solvers import SolverContext, solver
+
+DEFAULT_TIME_BUDGET_S = 0.02
+
+
+def refine(model: LOGNN, scenario: Scenario, *, time_budget_s: float | None = DEFAULT_TIME_BUDGET_S,
+           seed: int = 0) -> Allocation:
+    """Exactly feasible allocation of ``scenario`` (its own units), at most as slow as the
+    budget allows the search to be, and never worse than ``allocate(model, ...)``.
+
+    ``time_budget_s`` covers the network pass and the search (None: search until a local
+    optimum); ``seed`` is handed to the search.
+    """
+    started = time.perf_counter()
+    batch = scenario.as_batch()
+    with torch.no_grad():
+        network = allocate(model, batch).scenario(batch, 0)
+    remaining = None if time_budget_s is None else max(0.0, time_budget_s - (time.perf_counter() - started))
+    refined = local_search(scenario, time_budget_s=remaining, seed=seed,
+                           initial_association=network.offload.argmax(-1))
+    if evaluate(scenario, refined).mean < evaluate(scenario, network).mean:
+        return refined
+    return network
+
+
+@solver("lognn-refine", needs_model=True,
+        description="LOGNN output as the start of a time-bounded association local search; never worse than lognn")
+def _lognn_refine(scenario: Scenario, context: SolverContext) -> Allocation:
+    if context.model is None:
+        raise RuntimeError("the lognn-refine solver needs a loaded model")
+    budget = DEFAULT_TIME_BUDGET_S if context.time_budget_s is None else context.time_budget_s
+    return refine(context.model, scenario, time_budget_s=budget, seed=context.seed)

@@ -1,0 +1,428 @@
+"""``lognn bench paper``: the paper's Tables III, IV and V and Fig. 2, with our implementations.
+
+For every M and both user ratios (N = 3M, as the paper's code; N = 2M, as its text), the
+same paper-distribution cells are solved by every row: LOGNN (the shipped checkpoint, our
+default pipeline and the paper's plain softmax heads), lognn-refine, local-search, the
+paper's GA, MLP(TR) (trained for that size; its training time counts as inference time
+in Table V), MLP(DI) (trained at the smallest size) and equal-split. Every delay is the
+exact objective of :mod:`service.problem` on an allocation checked by
+``feasibility_violations``. Table V adds each solver's wall time, in seconds, to its mean
+delay, as the paper does. Table III and the convergence plot come from
+:mod:`service.baselines.training_methods`. The paper's own rows are printed beside ours.
+
+``--quick`` is a reduced run for CI (a few minutes on 2 cores); its plots go to a
+temporary directory unless ``--out`` is given. docs/PAPER.md describes the method.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from service.allocator import allocate
+from service.baselines.ga import GAConfig, ga_allocation
+from service.baselines.mlp import AllocationMLP, MLPConfig, mlp_allocation, mlp_di_allocation
+from service.baselines.training_methods import (MethodConfig, TrainingRun, lognn_policy, mlp_policy,
+                                                train, train_mlp)
+from service.data import paper_instances
+from service.model import LOGNN, LOGNNConfig
+from service.problem import Allocation, Scenario, evaluate, feasibility_violations
+from service.solvers import SolverContext, get_solver
+
+PAPER_M = (2, 3, 4, 5, 6, 7, 15, 16, 17, 18, 19, 20, 25, 26, 27, 28, 29, 30)
+# The paper's Tables IV and V (mean delay per user, N = 2M per its text), for comparison.
+PAPER_TABLE_IV = {
+    "LOGNN": (6.48, 7.80, 6.08, 6.39, 7.13, 6.08, 5.15, 5.32, 5.50, 5.59, 5.27, 5.15, 5.01, 5.23, 5.29, 5.01,
+              5.11, 5.17),
+    "MLP(DI)": (21.52, 71.19, 164.15, 230.58, 432.30, 348.60, 230.64, 236.89, 101.10, 123.28, 263.58, 389.97,
+                340.43, 5162.02, 4108.91, 4912.52, 5396.26, 5444.65),
+    "MLP(TR)": (10.24, 12.34, 8.85, 10.76, 10.98, 8.52, 10.10, 7.59, 7.17, 7.21, 7.96, 6.17, 6.95, 6.95, 6.94,
+                5.57, 7.47, 6.19),
+    "GA": (5.68, 7.07, 11.51, 16.53, 20.72, 25.45, 96.13, 110.38, 116.72, 119.81, 135.23, 138.57, 196.73,
+           228.13, 248.36, 226.52, 277.60, 279.42),
+}
+PAPER_TABLE_V = {
+    "LOGNN": (6.48, 7.80, 6.09, 6.39, 7.14, 6.08, 5.16, 5.34, 5.51, 5.62, 5.28, 5.17, 5.03, 5.25, 5.30, 5.03,
+              5.12, 5.18),
+    "MLP(DI)": (21.52, 71.19, 164.15, 230.58, 432.30, 348.60, 230.64, 236.90, 101.10, 123.29, 263.58, 389.97,
+                340.43, 5163, 4109, 4913, 5397, 5445),
+    "MLP(TR)": (13.30, 15.38, 11.89, 13.57, 13.78, 11.29, 12.42, 9.88, 9.47, 9.59, 15.40, 8.24, 9.83, 10.31,
+                9.83, 13.73, 10.57, 9.48),
+    "GA": (31.97, 50.91, 38.54, 31.38, 31.47, 36.07, 106.01, 119.01, 125.34, 128.41, 145.08, 145.63, 219.68,
+           255.79, 272.93, 237.48, 283.04, 284.96),
+}
+# Table III: training seconds per epoch, A100, in the order of TABLE_III_COLUMNS.
+PAPER_TABLE_III = (0.9308, 0.7775, 218.7574, 218.6094, 1.1656, 0.8952)
+TABLE_III_COLUMNS = (("LOGNN", "unsupervised"), ("MLP", "unsupervised"), ("LOGNN", "supervised"),
+                     ("MLP", "supervised"), ("LOGNN", "actor-critic"), ("MLP", "actor-critic"))
+ROWS = ("LOGNN", "LOGNN (paper heads)", "lognn-refine", "local-search", "GA", "MLP(TR)", "MLP(DI)",
+        "equal-split")
+
+
+@dataclass(frozen=True)
+class PaperBenchConfig:
+    """Every size and budget of one run; the defaults are the full run of docs/BENCHMARKS.md."""
+
+    servers: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 15, 20, 25, 30)
+    ratios: tuple[int, ...] = (3, 2)
+    instances: int = 4
+    seed: int = 0
+    ga: GAConfig = GAConfig()
+    mlp_samples: int = 1024
+    mlp: MethodConfig = MethodConfig(epochs=30, learning_rate=1e-2)
+    mlp_di_samples: int = 2048
+    mlp_di: MethodConfig = MethodConfig(epochs=60, learning_rate=1e-2)
+    comparison_servers: int = 5
+    comparison_ratio: int = 3
+    comparison_train: int = 256
+    comparison_test: int = 64
+    comparison: MethodConfig = MethodConfig(epochs=30, label_ga=GAConfig(generations=100))
+    fallback_steps: int = 400
+    model_store: Path | None = None
+
+
+QUICK = PaperBenchConfig(
+    servers=(2, 5, 10), instances=3, ga=GAConfig(population=100, generations=100),
+    mlp_samples=256, mlp=MethodConfig(epochs=10, learning_rate=1e-2),
+    mlp_di_samples=512, mlp_di=MethodConfig(epochs=20, learning_rate=1e-2),
+    comparison_servers=3, comparison_train=128, comparison_test=32,
+    comparison=MethodConfig(epochs=10, label_ga=GAConfig(population=50, generations=30)), fallback_steps=100)
+
+
+@dataclass
+class Cell:
+    """One row at one size: per-instance delays and wall seconds, plus a fixed cost
+    (MLP(TR)'s training) that Table V adds to every instance."""
+
+    delays: list[float] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
+    fixed_seconds: float = 0.0
+    infeasible: int = 0
+
+    @property
+    def mean_delay(self) -> float:
+        return statistics.fmean(self.delays)
+
+    @property
+    def median_seconds(self) -> float:
+        return statistics.median(self.seconds) + self.fixed_seconds
+
+    @property
+    def mean_delay_plus_time(self) -> float:
+        return statistics.fmean(d + s + self.fixed_seconds for d, s in zip(self.delays, self.seconds))
+
+
+@dataclass
+class PaperResults:
+    config: PaperBenchConfig
+    lognn_source: str
+    cells: dict[int, dict[str, dict[int, Cell]]] = field(default_factory=dict)  # ratio -> row -> M -> Cell
+    training: list[TrainingRun] = field(default_factory=list)
+    wall_seconds: float = 0.0
+
+
+# -- the rows --------------------------------------------------------------------------------
+
+Solve = Callable[[Scenario, int], Allocation]
+
+
+def _registry_row(name: str, model: LOGNN) -> Solve:
+    spec = get_solver(name)
+    return lambda scenario, seed: spec.solve(scenario, SolverContext(model=model, seed=seed))
+
+
+def _paper_heads_row(model: LOGNN) -> Solve:
+    def solve(scenario: Scenario, seed: int) -> Allocation:
+        batch = scenario.as_batch()
+        return allocate(model, batch, "paper").scenario(batch, 0)
+    return solve
+
+
+def _mlp_row(model: AllocationMLP, distribution_free: bool) -> Solve:
+    def solve(scenario: Scenario, seed: int) -> Allocation:
+        batch = scenario.as_batch()
+        with torch.no_grad():
+            allocation = mlp_di_allocation(model, batch, seed) if distribution_free else mlp_allocation(model, batch)
+        return allocation.scenario(batch, 0)
+    return solve
+
+
+def _measure(solve: Solve, scenarios: list[Scenario], seed: int, warm_up: bool) -> Cell:
+    cell = Cell()
+    if warm_up:
+        solve(scenarios[0], seed)
+    for index, scenario in enumerate(scenarios):
+        started = time.perf_counter()
+        allocation = solve(scenario, seed + index)
+        cell.seconds.append(time.perf_counter() - started)
+        if feasibility_violations(scenario, allocation):
+            cell.infeasible += 1
+        cell.delays.append(evaluate(scenario, allocation).mean)
+    return cell
+
+
+def load_lognn(config: PaperBenchConfig, log: Callable[[str], None]) -> tuple[LOGNN, str]:
+    """The store's active model, or else a stand-in trained now (said so in the output)."""
+    from model_store import DEFAULT_ROOT, ModelStore, StoreError
+    root = config.model_store or DEFAULT_ROOT
+    try:
+        loaded = ModelStore(root).active()
+        return loaded.model, f"shipped checkpoint, version {loaded.version} from {root}"
+    except (StoreError, OSError) as error:
+        log(f"note: no usable checkpoint under {root} ({error}); training a stand-in LOGNN "
+            f"for {config.fallback_steps} steps")
+    from service.training import TrainConfig, fit
+    started = time.perf_counter()
+    train_config = TrainConfig(steps=config.fallback_steps, learning_rate=1e-3, eval_every=config.fallback_steps,
+                               min_servers=min(config.servers), max_servers=max(config.servers),
+                               real_units_fraction=0.0, sparse_fraction=0.0)
+    model = LOGNN(LOGNNConfig())
+    result = fit(model, train_config.distribution(), train_config)
+    model.load_state_dict(result.best_state)
+    model.eval()
+    return model, (f"STAND-IN trained by this run ({config.fallback_steps} steps, "
+                   f"{time.perf_counter() - started:.0f} s): no shipped checkpoint was found")
+
+
+def run_paper_bench(config: PaperBenchConfig, log: Callable[[str], None] = print) -> PaperResults:
+    started = time.perf_counter()
+    model, source = load_lognn(config, log)
+    results = PaperResults(config, source)
+    smallest = min(config.servers)
+    for ratio in config.ratios:
+        di_model, _ = train_mlp(ratio * smallest, smallest, paper_instances(ratio * smallest, smallest,
+                                config.mlp_di_samples, config.seed + 7_000 + ratio), config.mlp_di)
+        rows: dict[str, dict[int, Cell]] = {name: {} for name in ROWS}
+        for servers in config.servers:
+            users = ratio * servers
+            scenarios = paper_instances(users, servers, config.instances, config.seed + 1_000 * servers + ratio)
+            log(f"N={users} M={servers}: {config.instances} instances")
+            for name in ("lognn", "lognn-refine", "local-search", "equal-split"):
+                label = "LOGNN" if name == "lognn" else name
+                rows[label][servers] = _measure(_registry_row(name, model), scenarios, config.seed, warm_up=True)
+            rows["LOGNN (paper heads)"][servers] = _measure(_paper_heads_row(model), scenarios, config.seed, True)
+            rows["GA"][servers] = _measure(lambda s, seed: ga_allocation(s, config.ga, seed), scenarios,
+                                           config.seed, warm_up=False)
+            tr_model, tr_run = train_mlp(users, servers, paper_instances(users, servers, config.mlp_samples,
+                                         config.seed + 5_000 + 1_000 * servers + ratio), config.mlp)
+            tr_cell = _measure(_mlp_row(tr_model, False), scenarios, config.seed, True)
+            tr_cell.fixed_seconds = tr_run.training_seconds
+            rows["MLP(TR)"][servers] = tr_cell
+            rows["MLP(DI)"][servers] = _measure(_mlp_row(di_model, True), scenarios, config.seed, True)
+        results.cells[ratio] = rows
+    results.training = run_comparison(config, log)
+    results.wall_seconds = time.perf_counter() - started
+    return results
+
+
+def run_comparison(config: PaperBenchConfig, log: Callable[[str], None] = print) -> list[TrainingRun]:
+    """Table III / Fig. 2: LOGNN and the MLP, each trained by the three methods from scratch."""
+    servers = config.comparison_servers
+    users = config.comparison_ratio * servers
+    train_set = paper_instances(users, servers, config.comparison_train, config.seed + 90_001)
+    test_set = paper_instances(users, servers, config.comparison_test, config.seed + 90_002)
+    runs = []
+    for network, method in TABLE_III_COLUMNS:
+        log(f"training {network} ({method}) at N={users} M={servers}")
+        torch.manual_seed(config.comparison.seed)
+        policy = (lognn_policy(LOGNN(LOGNNConfig())) if network == "LOGNN"
+                  else mlp_policy(AllocationMLP(MLPConfig(users, servers))))
+        runs.append(train(policy, method, train_set, test_set, config.comparison))
+    return runs
+
+
+# -- tables ------------------------------------------------------------------------------------
+
+def _number(value: float) -> str:
+    if value != value:
+        return "-"
+    return f"{value:.3g}" if abs(value) < 10 else f"{value:.1f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _paper_row(table: dict[str, tuple[float, ...]], name: str, servers: tuple[int, ...]) -> list[str]:
+    values = dict(zip(PAPER_M, table[name]))
+    return [f"paper {name}"] + [_number(values[m]) if m in values else "-" for m in servers]
+
+
+def delay_tables(results: PaperResults) -> str:
+    servers = results.config.servers
+    parts = []
+    for ratio, rows in results.cells.items():
+        header = ["method"] + [f"M={m} (N={ratio * m})" for m in servers]
+        table_iv = [[name] + [_number(rows[name][m].mean_delay) for m in servers] for name in ROWS]
+        table_iv += [_paper_row(PAPER_TABLE_IV, name, servers) for name in PAPER_TABLE_IV]
+        table_v = [[name] + [_number(rows[name][m].mean_delay_plus_time) for m in servers] for name in ROWS]
+        table_v += [_paper_row(PAPER_TABLE_V, name, servers) for name in PAPER_TABLE_V]
+        seconds = [[name] + [f"{rows[name][m].median_seconds:.3g}" for m in servers] for name in ROWS]
+        reference = rows["local-search"]
+        ratios = [[name] + [_number(statistics.median(d / r for d, r in zip(rows[name][m].delays, reference[m].delays)))
+                            for m in servers] for name in ROWS]
+        infeasible = sum(cell.infeasible for row in rows.values() for cell in row.values())
+        parts += [f"### N = {ratio}M: mean delay per user (Table IV)\n", _table(header, table_iv),
+                  f"\n### N = {ratio}M: mean delay + inference seconds (Table V)\n", _table(header, table_v),
+                  f"\n### N = {ratio}M: median wall seconds per cell (MLP(TR) includes its training)\n",
+                  _table(header, seconds),
+                  f"\n### N = {ratio}M: median per-cell delay ratio to local-search\n", _table(header, ratios),
+                  f"\nInfeasible allocations: {infeasible} (every delay above is of a checked, feasible allocation).\n"]
+    return "\n".join(parts)
+
+
+def training_table(runs: list[TrainingRun]) -> str:
+    by_key = {(run.policy, run.method): run for run in runs}
+    header = ["", *(f"{p}" if m == "unsupervised" else f"{p}({'Sup' if m == 'supervised' else 'AC'})"
+                    for p, m in TABLE_III_COLUMNS)]
+    chosen = [by_key[key] for key in TABLE_III_COLUMNS if key in by_key]
+    rows = [
+        ["ours: s/epoch (updates)"] + [f"{run.seconds_per_epoch:.3g}" for run in chosen],
+        ["ours: GA label seconds"] + [f"{run.label_seconds:.3g}" for run in chosen],
+        ["ours: s/epoch incl. labels"] + [f"{run.seconds_per_epoch + run.label_seconds:.3g}" for run in chosen],
+        ["ours: final train delay"] + [_number(run.epochs[-1].train_delay) for run in chosen],
+        ["ours: final test delay"] + [_number(run.epochs[-1].test_delay) for run in chosen],
+        ["paper: s/epoch (A100)"] + [f"{value:g}" for value in PAPER_TABLE_III],
+    ]
+    return "### Training time per epoch (Table III) and where training ends\n\n" + _table(header, rows)
+
+
+def report(results: PaperResults) -> str:
+    config = results.config
+    return "\n".join([
+        f"LOGNN: {results.lognn_source}",
+        f"{config.instances} instances per size; GA population {config.ga.population}, "
+        f"{config.ga.generations} generations; MLP(TR) {config.mlp_samples} samples x {config.mlp.epochs} epochs; "
+        f"MLP(DI) trained at M={min(config.servers)}; wall {results.wall_seconds:.0f} s.\n",
+        delay_tables(results), training_table(results.training)])
+
+
+# -- plots ------------------------------------------------------------------------------------
+
+def write_plots(results: PaperResults, out: Path) -> list[Path]:
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib import pyplot
+
+    out.mkdir(parents=True, exist_ok=True)
+    servers = results.config.servers
+    written = []
+    for filename, value, title in (("paper_delay_vs_m.png", lambda c: c.mean_delay, "mean delay per user"),
+                                   ("paper_delay_inference_vs_m.png", lambda c: c.mean_delay_plus_time,
+                                    "mean delay + inference seconds")):
+        figure, axes = pyplot.subplots(1, len(results.cells), figsize=(6 * len(results.cells), 4.5), squeeze=False)
+        for axis, (ratio, rows) in zip(axes[0], results.cells.items()):
+            for name in ROWS:
+                axis.plot(servers, [value(rows[name][m]) for m in servers], marker="o", label=name)
+            axis.set(title=f"{title}, N = {ratio}M", xlabel="M (servers)", yscale="log")
+        _legend_below(figure, axes[0][0])
+        written.append(_save(figure, out / filename))
+    figure, axes = pyplot.subplots(1, 2, figsize=(12, 4.5))
+    for run in results.training:
+        epochs = [record.epoch for record in run.epochs]
+        label = f"{run.policy} ({run.method})"
+        axes[0].plot(epochs, [record.train_delay for record in run.epochs], label=label)
+        axes[1].plot(epochs, [record.test_delay for record in run.epochs], label=label)
+    for axis, split in zip(axes, ("training set", "test set")):
+        axis.set(title=f"convergence on the {split}", xlabel="epoch", ylabel="mean delay per user", yscale="log")
+    _legend_below(figure, axes[0])
+    written.append(_save(figure, out / "paper_convergence.png"))
+    return written
+
+
+def _legend_below(figure, axis) -> None:
+    handles, labels = axis.get_legend_handles_labels()
+    figure.legend(handles, labels, loc="lower center", ncol=4, fontsize=8)
+    figure.tight_layout(rect=(0, 0.14, 1, 1))
+
+
+def _save(figure, path: Path) -> Path:
+    from matplotlib import pyplot
+    figure.savefig(path, dpi=110)
+    pyplot.close(figure)
+    return path
+
+
+def results_json(results: PaperResults) -> dict:
+    return {
+        "config": json.loads(json.dumps(asdict(results.config), default=str)),
+        "lognn": results.lognn_source,
+        "wall_seconds": results.wall_seconds,
+        "cells": {str(ratio): {name: {str(m): asdict(cell) for m, cell in row.items()} for name, row in rows.items()}
+                  for ratio, rows in results.cells.items()},
+        "training": [{"policy": run.policy, "method": run.method, "label_seconds": run.label_seconds,
+                      "epochs": [asdict(record) for record in run.epochs]} for run in results.training],
+    }
+
+
+# -- command ----------------------------------------------------------------------------------
+
+def register(kinds) -> None:
+    parser = kinds.add_parser("paper", help="regenerate the paper's Tables III-V and plots (docs/PAPER.md)")
+    parser.add_argument("--quick", action="store_true", help="reduced run for CI; plots go to a temp dir")
+    parser.add_argument("--out", type=Path, help="directory for the PNG plots (default: docs/, or a temp dir with --quick)")
+    parser.add_argument("--json", type=Path, help="also write every number as JSON to this file")
+    parser.add_argument("--servers", type=int, nargs="+", help="the M values")
+    parser.add_argument("--ratios", type=int, nargs="+", help="N / M ratios (default 3 2)")
+    parser.add_argument("--instances", type=int, help="cells per size")
+    parser.add_argument("--ga-population", type=int)
+    parser.add_argument("--ga-generations", type=int)
+    parser.add_argument("--mlp-samples", type=int, help="MLP(TR) training cells per size")
+    parser.add_argument("--mlp-epochs", type=int, help="MLP(TR) epochs")
+    parser.add_argument("--mlp-di-samples", type=int)
+    parser.add_argument("--mlp-di-epochs", type=int)
+    parser.add_argument("--comparison-servers", type=int, help="M of the training-method comparison")
+    parser.add_argument("--comparison-train", type=int, help="training cells of the comparison")
+    parser.add_argument("--comparison-test", type=int)
+    parser.add_argument("--comparison-epochs", type=int)
+    parser.add_argument("--label-generations", type=int, help="GA generations per supervised label")
+    parser.add_argument("--fallback-steps", type=int, help="training steps of the stand-in LOGNN if no checkpoint")
+    parser.add_argument("--model-store", type=Path, help="model store root (default: the shipped store)")
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.set_defaults(handler=run_command)
+
+
+def config_from_args(args: argparse.Namespace) -> PaperBenchConfig:
+    config = QUICK if args.quick else PaperBenchConfig()
+    simple = {"servers": tuple(args.servers) if args.servers else None,
+              "ratios": tuple(args.ratios) if args.ratios else None,
+              "instances": args.instances, "mlp_samples": args.mlp_samples, "mlp_di_samples": args.mlp_di_samples,
+              "comparison_servers": args.comparison_servers, "comparison_train": args.comparison_train,
+              "comparison_test": args.comparison_test, "fallback_steps": args.fallback_steps,
+              "model_store": args.model_store, "seed": args.seed}
+    config = replace(config, **{k: v for k, v in simple.items() if v is not None})
+    ga = replace(config.ga, **{k: v for k, v in (("population", args.ga_population),
+                                                 ("generations", args.ga_generations)) if v is not None})
+    mlp = replace(config.mlp, epochs=args.mlp_epochs or config.mlp.epochs)
+    mlp_di = replace(config.mlp_di, epochs=args.mlp_di_epochs or config.mlp_di.epochs)
+    label_ga = replace(config.comparison.label_ga, **({"population": args.ga_population} if args.ga_population else {}),
+                       generations=args.label_generations or config.comparison.label_ga.generations)
+    comparison = replace(config.comparison, epochs=args.comparison_epochs or config.comparison.epochs,
+                         label_ga=label_ga)
+    return replace(config, ga=ga, mlp=mlp, mlp_di=mlp_di, comparison=comparison)
+
+
+def run_command(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    config = config_from_args(args)
+    out = args.out or (Path(tempfile.mkdtemp(prefix="lognn-paper-")) if args.quick else Path("docs"))
+    results = run_paper_bench(config)
+    print(report(results))
+    for path in write_plots(results, out):
+        print(f"wrote {path}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results_json(results), indent=1))
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,62 @@
+"""The service's one settings object, read from ``LOGNN_`` environment variables.
+
+The app factory takes a :class:`Settings` (tests build one directly); routes receive it
+through :func:`get_settings`, so nothing reads the environment at import time.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from fastapi import Request
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from model_store import DEFAULT_ROOT
+
+
+class Settings(BaseSettings):
+    """Every knob of the service; docs/OPERATIONS.md lists them with their variables."""
+
+    model_config = SettingsConfigDict(env_prefix="LOGNN_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    model_store: Path = DEFAULT_ROOT
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
+
+    torch_threads: int = Field(1, ge=1, description="torch intra-op threads per /allocate solver thread")
+    solver_workers: int = Field(2, ge=1, description="threads that run solvers off the event loop")
+    finetune_threads: int = Field(1, ge=1, description="torch threads of the fine-tune process")
+
+    max_users: int = Field(1000, ge=1)
+    max_servers: int = Field(200, ge=1)
+    max_links: int = Field(100_000, ge=1, description="dense N*M entries or sparse list length")
+    max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)
+    max_concurrent_requests: int = Field(8, ge=1, description="in-flight /allocate calls before 429")
+    retry_after_s: int = Field(1, ge=1)
+
+    api_token: SecretStr | None = None
+    admin_token: SecretStr | None = None
+
+    recent_traffic: int = Field(256, ge=0, description="scenarios kept from /allocate for fine-tuning")
+    finetune_max_steps: int = Field(5000, ge=1)
+    finetune_max_scenarios: int = Field(2048, ge=1)
+    finetune_holdout_fraction: float = Field(0.25, gt=0, lt=1)
+
+    warmup_sizes: list[tuple[int, int]] = [(6, 2), (30, 10), (90, 30)]
+    log_level: str = "info"
+
+    @field_validator("api_token", "admin_token", mode="before")
+    @classmethod
+    def _empty_token_means_none(cls, value):
+        return None if value == "" else value
+
+    @property
+    def jobs_dir(self) -> Path:
+        return self.model_store / "jobs"
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings

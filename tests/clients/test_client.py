@@ -1,0 +1,304 @@
+"""The typed client over httpx.MockTransport: bodies, tokens, every error status, retries."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import httpx
+import pytest
+
+from clients import (
+    AllocateRequest,
+    ApiError,
+    AsyncLognnClient,
+    Conflict,
+    FinetuneRequest,
+    Forbidden,
+    LognnClient,
+    LognnError,
+    NotFound,
+    Overloaded,
+    PayloadTooLarge,
+    ResponseFormatError,
+    ServerError,
+    TransportError,
+    Unauthorized,
+    ValidationError,
+    WaitTimeout,
+)
+from clients.client import retry_after_seconds
+
+REQUEST = AllocateRequest(users=[{"id": "u1", "task_size": 0.42}], servers=[{"id": "s1", "cpu": 0.8}],
+                          channel_gains=[[0.31]])
+ANSWER = {
+    "model_version": "3", "solver": "lognn",
+    "allocations": [{"user": "u1", "server": "s1", "offload": 1.0, "power": 1.0, "cpu": 0.8}],
+    "users": [{"id": "u1", "delay": 0.53, "transmission_delay": 0.01, "computing_delay": 0.52}],
+    "predicted_delay": {"mean": 0.53, "total": 0.53, "max": 0.53}, "inference_ms": 1.7,
+}
+
+
+def job_body(status: str, step: int = 0) -> dict:
+    return {"job_id": "j1", "status": status, "progress": {"step": step, "total": 4}, "loss": [1.0] * step,
+            "validation": {"active": 2.0, "candidate": 1.5}, "model_version": "4" if status == "succeeded" else None,
+            "base_version": "3", "data": {}, "created_at": "2026-12-13T01:00:00Z"}
+
+
+def error_body(code: str, message: str, details: list | None = None) -> dict:
+    return {"error": {"code": code, "message": message, "details": details or []}}
+
+
+def client_for(handler, **options) -> LognnClient:
+    http = httpx.Client(transport=httpx.MockTransport(handler), base_url="http://service")
+    client = LognnClient(http_client=http, **options)
+    client.sleeps = []
+    client._sleep = client.sleeps.append
+    return client
+
+
+def test_allocate_sends_the_spec_body_and_parses_the_answer():
+    seen = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        return httpx.Response(200, json=ANSWER, headers={"X-Model-Version": "3"})
+
+    answer = client_for(handler).allocate(REQUEST, solver="local-search")
+    body = json.loads(seen[0].content)
+    # Unset optional fields stay out, so the service applies its own defaults.
+    assert body == {"users": [{"id": "u1", "task_size": 0.42}], "servers": [{"id": "s1", "cpu": 0.8}],
+                    "channel_gains": [[0.31]], "solver": "local-search"}
+    assert seen[0].method == "POST" and seen[0].url == "http://service/allocate"
+    assert answer.predicted_delay.mean == 0.53 and answer.allocations[0].server == "s1"
+    assert answer.model_version == "3"
+
+
+def test_request_models_reject_unknown_fields():
+    with pytest.raises(Exception, match="extra"):
+        AllocateRequest(users=[], servers=[], channel_gain=[[1.0]])
+
+
+def test_tokens_api_on_allocate_admin_on_finetune():
+    seen = {}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen[request.url.path] = request.headers.get("Authorization")
+        if request.url.path == "/finetune":
+            return httpx.Response(202, json={"job_id": "j1", "status_url": "/finetune/j1"})
+        return httpx.Response(200, json=ANSWER)
+
+    client = client_for(handler, token="api", admin_token="admin")
+    client.allocate(REQUEST)
+    accepted = client.finetune(FinetuneRequest(steps=5))
+    assert seen == {"/allocate": "Bearer api", "/finetune": "Bearer admin"}
+    assert accepted.job_id == "j1"
+
+
+def test_no_token_sends_no_authorization_header():
+    seen = []
+    client = client_for(lambda request: seen.append(request) or httpx.Response(200, json=ANSWER))
+    client.allocate(REQUEST)
+    assert "Authorization" not in seen[0].headers
+
+
+@pytest.mark.parametrize("status, error_type", [
+    (401, Unauthorized), (403, Forbidden), (404, NotFound), (409, Conflict), (413, PayloadTooLarge),
+    (422, ValidationError), (429, Overloaded), (503, Overloaded), (500, ServerError), (502, ServerError),
+    (400, ApiError),
+])
+def test_every_error_status_maps_to_its_exception(status, error_type):
+    details = [{"field": "users[0].task_size", "message": "users[0].task_size must be > 0"}]
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(status, json=error_body("some_code", "went wrong", details))
+
+    with pytest.raises(error_type) as caught:
+        client_for(handler, retries=0).allocate(REQUEST)
+    error = caught.value
+    assert type(error) is error_type and isinstance(error, ApiError) and isinstance(error, LognnError)
+    assert (error.status, error.code, error.message, error.details) == (status, "some_code", "went wrong", details)
+
+
+def test_error_without_spec_body_still_maps():
+    client = client_for(lambda request: httpx.Response(502, text="Bad Gateway from proxy"), retries=0)
+    with pytest.raises(ServerError) as caught:
+        client.health()
+    assert caught.value.status == 502 and "Bad Gateway" in caught.value.message
+
+
+def test_overload_is_retried_honouring_retry_after():
+    answers = iter([httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "2"}),
+                    httpx.Response(503, json=error_body("not_ready", "loading"), headers={"Retry-After": "1"}),
+                    httpx.Response(200, json=ANSWER)])
+    client = client_for(lambda request: next(answers), retries=3)
+    assert client.allocate(REQUEST).solver == "lognn"
+    assert client.sleeps == [2.0, 1.0]
+
+
+def test_overload_without_retry_after_backs_off_exponentially_up_to_the_cap():
+    client = client_for(lambda request: httpx.Response(429, json=error_body("overloaded", "busy")),
+                        retries=4, backoff=0.5, max_backoff=1.5)
+    with pytest.raises(Overloaded) as caught:
+        client.allocate(REQUEST)
+    assert client.sleeps == [0.5, 1.0, 1.5, 1.5]
+    assert caught.value.retry_after is None
+
+
+def test_retries_are_bounded_and_the_last_error_carries_retry_after():
+    calls = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(request)
+        return httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "3"})
+
+    client = client_for(handler, retries=2, max_backoff=10)
+    with pytest.raises(Overloaded) as caught:
+        client.allocate(REQUEST)
+    assert len(calls) == 3 and client.sleeps == [3.0, 3.0]
+    assert caught.value.retry_after == 3.0
+
+
+def test_long_retry_after_is_capped_by_max_backoff():
+    answers = iter([httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "120"}),
+                    httpx.Response(200, json=ANSWER)])
+    client = client_for(lambda request: next(answers), max_backoff=4.0)
+    client.allocate(REQUEST)
+    assert client.sleeps == [4.0]
+
+
+@pytest.mark.parametrize("status", [409, 422, 500])
+def test_other_errors_are_not_retried(status):
+    calls = []
+    client = client_for(lambda request: calls.append(1) or httpx.Response(status, json=error_body("x", "y")))
+    with pytest.raises(ApiError):
+        client.allocate(REQUEST)
+    assert len(calls) == 1 and client.sleeps == []
+
+
+def test_retry_after_parses_seconds_and_http_dates():
+    assert retry_after_seconds("5") == 5.0
+    assert retry_after_seconds(None) is None and retry_after_seconds("soon") is None
+    assert retry_after_seconds("Wed, 21 Oct 2015 07:28:00 GMT") == 0.0
+
+
+def test_connection_failure_is_a_transport_error():
+    def handler(request: httpx.Request) -> httpx.Response:
+        raise httpx.ConnectError("connection refused", request=request)
+
+    with pytest.raises(TransportError):
+        client_for(handler).health()
+
+
+def test_malformed_success_body_is_a_response_format_error():
+    client = client_for(lambda request: httpx.Response(200, json={"solver": "lognn"}))
+    with pytest.raises(ResponseFormatError):
+        client.allocate(REQUEST)
+    with pytest.raises(ResponseFormatError):
+        client_for(lambda request: httpx.Response(200, text="<html>")).get_job("j1")
+
+
+def test_readiness_503_is_an_answer_not_an_error():
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.url.path == "/readyz":
+            return httpx.Response(503, json=error_body("not_ready", "the model is warming up"),
+                                  headers={"Retry-After": "1"})
+        return httpx.Response(200, json={"status": "ok"})
+
+    client = client_for(handler)
+    live, ready = client.health(), client.ready()
+    assert live.ok and live.status == "ok"
+    assert not ready.ok and ready.status_code == 503
+    assert (ready.status, ready.detail) == ("not_ready", "the model is warming up")
+    assert client.sleeps == []
+
+
+def test_models_activate_cancel_and_metrics_routes():
+    seen = []
+    version = {"version": "2", "active": True, "serving": True, "good": True, "parent": "1", "lineage": ["1", "2"],
+               "metrics": {"mean_delay": 1.2}}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append((request.method, request.url.path))
+        if request.url.path == "/models":
+            return httpx.Response(200, json={"active": "2", "serving": "2", "versions": [version]})
+        if request.url.path == "/metrics":
+            return httpx.Response(200, text="lognn_requests_total 3\n")
+        if request.url.path.startswith("/finetune"):
+            return httpx.Response(200, json=job_body("cancelled"))
+        return httpx.Response(200, json=version)
+
+    client = client_for(handler)
+    listing = client.models()
+    assert listing.active == "2" and listing.versions[0].lineage == ["1", "2"]
+    assert client.active_model().version == "2"
+    assert client.activate("2").parent == "1"
+    assert client.cancel_job("j1").status == "cancelled"
+    assert client.metrics().startswith("lognn_requests_total")
+    assert seen == [("GET", "/models"), ("GET", "/models/active"), ("POST", "/models/2/activate"),
+                    ("DELETE", "/finetune/j1"), ("GET", "/metrics")]
+
+
+def test_wait_for_job_reports_progress_until_finished():
+    states = iter([job_body("queued"), job_body("running", 2), job_body("succeeded", 4)])
+    client = client_for(lambda request: httpx.Response(200, json=next(states)))
+    seen = []
+    job = client.wait_for_job("j1", poll_interval=0.25, timeout=60, progress=seen.append)
+    assert [j.status for j in seen] == ["queued", "running", "succeeded"]
+    assert job.finished and job.model_version == "4" and job.validation.candidate == 1.5
+    assert client.sleeps == [0.25, 0.25]
+
+
+def test_wait_for_job_times_out_with_the_last_state():
+    client = client_for(lambda request: httpx.Response(200, json=job_body("running", 1)))
+    with pytest.raises(WaitTimeout) as caught:
+        client.wait_for_job("j1", poll_interval=0.01, timeout=0)
+    assert caught.value.job.status == "running"
+
+
+def test_base_url_without_injected_client_joins_paths():
+    seen = []
+    http = httpx.Client(transport=httpx.MockTransport(lambda r: seen.append(r) or httpx.Response(200, json={})))
+    LognnClient(base_url="http://edge:9000/", http_client=http).health()
+    assert str(seen[0].url) == "http://edge:9000/healthz"
+
+
+def test_async_client_retries_and_waits():
+    answers = iter([httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "1"}),
+                    httpx.Response(200, json=ANSWER),
+                    httpx.Response(200, json=job_body("running", 1)),
+                    httpx.Response(200, json=job_body("rejected", 4))])
+
+    async def scenario():
+        http = httpx.AsyncClient(transport=httpx.MockTransport(lambda request: next(answers)), base_url="http://s")
+        client = AsyncLognnClient(http_client=http, retries=1)
+        sleeps = []
+
+        async def fake_sleep(seconds):
+            sleeps.append(seconds)
+
+        client._sleep = fake_sleep
+        progress = []
+
+        async def on_progress(job):
+            progress.append(job.status)
+
+        answer = await client.allocate(REQUEST)
+        job = await client.wait_for_job("j1", poll_interval=0.1, progress=on_progress)
+        await http.aclose()
+        return answer, job, sleeps, progress
+
+    answer, job, sleeps, progress = asyncio.run(scenario())
+    assert answer.inference_ms == 1.7 and job.status == "rejected"
+    assert sleeps == [1.0, 0.1] and progress == ["running", "rejected"]
+
+
+def test_async_client_maps_errors():
+    async def scenario():
+        http = httpx.AsyncClient(transport=httpx.MockTransport(
+            lambda request: httpx.Response(404, json=error_body("not_found", "no job j9"))), base_url="http://s")
+        async with AsyncLognnClient(http_client=http) as client:
+            await client.get_job("j9")
+
+    with pytest.raises(NotFound, match="no job j9"):
+        asyncio.run(scenario())

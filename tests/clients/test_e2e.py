@@ -1,0 +1,57 @@
+"""End to end over loopback: ``lognn simulate`` and the README example against a live uvicorn server."""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from clients import AsyncLognnClient
+from clients.simulate import uniform_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_simulate_runs_slots_and_one_finetune_against_a_live_server(start_service, model_store_copy, tmp_path):
+    live_server = start_service(model_store_copy.root).url
+    command = [sys.executable, "-m", "service.cli", "simulate", "--url", live_server, "--steps", "4",
+               "--users", "9", "--servers", "3", "--seed", "1", "--compare-every", "2", "--finetune-every", "2",
+               "--max-finetunes", "1", "--finetune-steps", "3", "--final-wait", "90", "--out", str(tmp_path)]
+    finished = subprocess.run(command, capture_output=True, text=True, timeout=150, cwd=ROOT,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    rows = list(csv.DictReader((tmp_path / "simulation.csv").open()))
+    assert [int(row["slot"]) for row in rows] == [0, 1, 2, 3]
+    assert all(float(row["delay_mean"]) > 0 and float(row["inference_ms"]) > 0 for row in rows)
+    assert rows[0]["gap"] != "nan" and rows[1]["gap"] == "nan"  # compared on slots 0 and 2 only
+    assert "finetune" in rows[2]["event"] and "started (schedule)" in rows[2]["event"]
+    events = " ".join(row["event"] for row in rows)
+    assert re.search(r"finetune \S+ (succeeded|rejected)", events), finished.stdout
+    summary = json.loads(finished.stdout.split("# summary ", 1)[1].splitlines()[0])
+    assert summary["slots"] == 4 and re.fullmatch(r"\S+:(succeeded|rejected)", summary["finetunes"][0])
+    assert (tmp_path / "simulation.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_integration_example_and_the_async_client_work(start_service, model_store_copy):
+    live_server = start_service(model_store_copy.root).url
+    text = (ROOT / "docs" / "INTEGRATION.md").read_text()
+    example = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    finished = subprocess.run([sys.executable, "-c", example], capture_output=True, text=True, timeout=150,
+                              cwd=ROOT, env={**os.environ, "LOGNN_URL": live_server, "PYTHONPATH": str(ROOT)})
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    lines = finished.stdout.splitlines()
+    assert sum(line.startswith("slot ") for line in lines) == 5
+    assert re.match(r"(succeeded|rejected) held-out delay:", lines[-1]), finished.stdout
+
+    async def talk():
+        async with AsyncLognnClient(base_url=live_server) as client:
+            answer = await client.allocate(uniform_scenario(5, 2, seed=9))
+            return answer, await client.models(), await client.ready()
+
+    answer, listing, ready = asyncio.run(talk())
+    assert ready.ok and answer.model_version == listing.serving and len(answer.users) == 5

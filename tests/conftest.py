@@ -1,0 +1,116 @@
+"""Shared fixtures: a private copy of a model store, and real uvicorn servers on free loopback ports.
+
+``model_store_copy`` copies the repository's shipped versions into a temporary store, so a
+test may publish, activate or corrupt freely; a checkout without a shipped version gets a
+seeded, untrained LOGNN instead. ``start_service`` runs ``lognn serve`` in a subprocess
+(the product's own entry point) and stops every server it started at teardown.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+import torch
+
+from model_store import DEFAULT_ROOT, ModelStore
+from service.model import LOGNN, LOGNNConfig
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+# Small warm-up sizes keep server start-up short in tests.
+TEST_SETTINGS = {"LOGNN_WARMUP_SIZES": "[[6, 2]]", "LOGNN_TORCH_THREADS": "1", "LOGNN_FINETUNE_THREADS": "1"}
+
+
+def fill_store(root: Path) -> ModelStore:
+    """``root`` holds the shipped versions (or one seeded random model when none is shipped)."""
+    shipped = ModelStore(DEFAULT_ROOT)
+    store = ModelStore(root)
+    if shipped.version_ids():
+        shutil.copytree(shipped.versions_dir, store.versions_dir,
+                        ignore=shutil.ignore_patterns(".tmp-*"))
+        store.activate(shipped.active_version() or shipped.version_ids()[-1])
+    else:
+        torch.manual_seed(0)
+        store.publish(LOGNN(LOGNNConfig()), parent=None, training_data={"source": "seeded random init"},
+                      metrics={})
+    return store
+
+
+@pytest.fixture
+def model_store_copy(tmp_path) -> ModelStore:
+    return fill_store(tmp_path / "model_store")
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@dataclass
+class LiveService:
+    url: str
+    process: subprocess.Popen
+    log_path: Path
+
+    def client(self, **kwargs) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=30, **kwargs)
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def wait_ready(self, timeout: float = 60) -> None:
+        deadline = time.monotonic() + timeout
+        with httpx.Client(base_url=self.url, timeout=2) as client:
+            while time.monotonic() < deadline:
+                if self.process.poll() is not None:
+                    raise RuntimeError(f"server exited with {self.process.returncode}:\n{self.log()[-3000:]}")
+                try:
+                    if client.get("/readyz").status_code == 200:
+                        return
+                except httpx.TransportError:
+                    pass
+                time.sleep(0.1)
+        raise TimeoutError(f"server not ready after {timeout} s:\n{self.log()[-3000:]}")
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(20)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+
+@pytest.fixture
+def start_service(tmp_path):
+    """``start_service(store_root, **LOGNN_env) -> LiveService``, ready to answer."""
+    started: list[LiveService] = []
+
+    def start(store_root: Path, wait: bool = True, **env: str) -> LiveService:
+        port = free_port()
+        log_path = tmp_path / f"server-{len(started)}.log"
+        environment = {**os.environ, **TEST_SETTINGS, "LOGNN_MODEL_STORE": str(store_root),
+                       "LOGNN_HOST": "127.0.0.1", "LOGNN_PORT": str(port), **env,
+                       "PYTHONPATH": str(REPO_ROOT)}
+        with log_path.open("wb") as log_file:
+            process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=REPO_ROOT,
+                                       env=environment, stdout=log_file, stderr=subprocess.STDOUT)
+        service = LiveService(f"http://127.0.0.1:{port}", process, log_path)
+        started.append(service)
+        if wait:
+            service.wait_ready()
+        return service
+
+    yield start
+    for service in started:
+        service.stop()

@@ -1,0 +1,55 @@
+import pytest
+
+from tests.service.api.payloads import dense_body
+
+API, ADMIN = "api-secret", "admin-secret"
+
+
+@pytest.fixture
+def guarded(make_client):
+    return make_client(api_token=API, admin_token=ADMIN)
+
+
+def bearer(token: str) -> dict:
+    return {"Authorization": f"Bearer {token}"}
+
+
+@pytest.mark.parametrize("method, path, body", [
+    ("POST", "/allocate", dense_body(3, 2)),
+])
+def test_allocate_needs_the_api_token(guarded, method, path, body):
+    missing = guarded.request(method, path, json=body)
+    wrong = guarded.request(method, path, json=body, headers=bearer("guess"))
+    admin = guarded.request(method, path, json=body, headers=bearer(ADMIN))
+    basic = guarded.request(method, path, json=body, headers={"Authorization": f"Basic {API}"})
+    assert missing.status_code == basic.status_code == 401
+    assert missing.headers["WWW-Authenticate"] == "Bearer"
+    assert missing.json()["error"]["code"] == "unauthorized"
+    assert wrong.status_code == admin.status_code == 403
+    assert wrong.json()["error"]["code"] == "forbidden"
+    assert guarded.request(method, path, json=body, headers=bearer(API)).status_code == 200
+
+
+@pytest.mark.parametrize("method, path", [
+    ("POST", "/finetune"), ("GET", "/finetune/abc"), ("DELETE", "/finetune/abc"), ("POST", "/models/1/activate"),
+])
+def test_admin_routes_need_the_admin_token(guarded, method, path):
+    assert guarded.request(method, path).status_code == 401
+    assert guarded.request(method, path, headers=bearer(API)).status_code == 403
+    allowed = guarded.request(method, path, headers=bearer(ADMIN))
+    assert allowed.status_code not in (401, 403)
+
+
+def test_auth_is_checked_before_the_body(guarded):
+    response = guarded.post("/allocate", content=b"not json", headers={"Content-Type": "application/json"})
+    assert response.status_code == 401
+
+
+def test_open_routes_stay_open(guarded):
+    for path in ("/healthz", "/readyz", "/metrics", "/models", "/models/active", "/docs", "/openapi.json"):
+        assert guarded.get(path).status_code == 200, path
+
+
+def test_without_tokens_everything_is_open(client):
+    assert client.post("/allocate", json=dense_body(3, 2)).status_code == 200
+    assert client.post("/models/1/activate").status_code == 200

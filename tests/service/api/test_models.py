@@ -1,0 +1,62 @@
+import torch
+
+from model_store.store import WEIGHTS_FILE
+from service.model import LOGNN, LOGNNConfig
+from tests.service.api.payloads import dense_body
+
+
+def publish_second(store, activate: bool = False) -> str:
+    torch.manual_seed(7)
+    return store.publish(LOGNN(LOGNNConfig()), parent="1", training_data={"source": "test"},
+                         metrics={"held_out_mean_delay": 1.0}, activate=activate)
+
+
+def test_models_lists_versions_with_metrics_and_lineage(model_store_copy, make_client):
+    second = publish_second(model_store_copy)
+    client = make_client()
+    listing = client.get("/models").json()
+    assert listing["active"] == listing["serving"] == "1"
+    entries = {entry["version"]: entry for entry in listing["versions"]}
+    assert entries[second]["lineage"] == [second, "1"]
+    assert entries[second]["metrics"] == {"held_out_mean_delay": 1.0}
+    assert entries[second]["good"] and not entries[second]["serving"]
+    assert len(entries[second]["sha256"]) == 64
+
+
+def test_activation_rolls_forward_and_back(model_store_copy, make_client):
+    second = publish_second(model_store_copy)
+    client = make_client()
+    forward = client.post(f"/models/{second}/activate")
+    assert forward.status_code == 200 and forward.json()["serving"]
+    assert forward.headers["X-Model-Version"] == second
+    answer = client.post("/allocate", json=dense_body(4, 2))
+    assert answer.headers["X-Model-Version"] == answer.json()["model_version"] == second
+    assert client.get("/models/active").json()["version"] == second
+    assert model_store_copy.active_version() == second
+    back = client.post("/models/1/activate")
+    assert back.status_code == 200
+    assert client.post("/allocate", json=dense_body(4, 2)).headers["X-Model-Version"] == "1"
+
+
+def test_unknown_version_is_404_and_corrupt_version_is_409(model_store_copy, make_client):
+    second = publish_second(model_store_copy)
+    (model_store_copy.versions_dir / second / WEIGHTS_FILE).write_bytes(b"not a checkpoint")
+    client = make_client()
+    unknown = client.post("/models/99/activate")
+    assert unknown.status_code == 404 and unknown.json()["error"]["code"] == "not_found"
+    corrupt = client.post(f"/models/{second}/activate")
+    assert corrupt.status_code == 409 and corrupt.json()["error"]["code"] == "version_corrupt"
+    assert "sha256" in corrupt.json()["error"]["message"]
+    assert client.get("/models/active").json()["version"] == "1"
+    entries = {entry["version"]: entry for entry in client.get("/models").json()["versions"]}
+    assert not entries[second]["good"]
+
+
+def test_corrupt_active_version_falls_back_to_the_previous_good_one(model_store_copy, make_client, caplog):
+    second = publish_second(model_store_copy, activate=True)
+    weights = model_store_copy.versions_dir / second / WEIGHTS_FILE
+    weights.write_bytes(weights.read_bytes()[:100])
+    client = make_client()
+    assert client.get("/readyz").json()["model_version"] == "1"
+    assert client.post("/allocate", json=dense_body(4, 2)).headers["X-Model-Version"] == "1"
+    assert f"active model version {second} refused" in caplog.text

@@ -1,0 +1,76 @@
+import threading
+import time
+
+from tests.service.api.payloads import dense_body
+
+
+def test_health_and_readiness(client):
+    assert client.get("/healthz").json() == {"status": "ok", "model_version": None, "detail": None}
+    ready = client.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["model_version"] == "1"
+
+
+def test_without_a_model_readiness_fails_and_allocate_falls_back(tmp_path, make_client):
+    client = make_client(wait=False, model_store=tmp_path / "empty")
+    deadline = time.monotonic() + 10
+    service = client.app.state.service
+    while "no usable model" not in service.not_ready_reason and time.monotonic() < deadline:
+        time.sleep(0.02)
+    ready = client.get("/readyz")
+    assert ready.status_code == 503
+    assert ready.headers["Retry-After"] == "1"
+    assert "no usable model" in ready.json()["error"]["message"]
+    answer = client.post("/allocate", json=dense_body(4, 2))
+    assert answer.status_code == 200
+    assert answer.json()["solver"] == "local-search"
+    assert answer.json()["model_version"] is None
+    assert answer.headers["X-Model-Version"] == "none"
+    assert client.post("/finetune", json={}).status_code == 503
+
+
+def test_metrics_cover_latency_inference_in_flight_jobs_and_version(client):
+    client.post("/allocate", json=dense_body(4, 2))
+    client.post("/allocate", json=dense_body(4, 2, solver="equal-split"))
+    text = client.get("/metrics").text
+    assert 'lognn_http_request_duration_seconds_count{method="POST",route="/allocate",solver="lognn",status="200"} 1.0' in text
+    assert 'solver="equal-split",status="200"' in text
+    assert 'lognn_inference_seconds_count{solver="lognn"}' in text
+    assert "lognn_http_requests_in_flight 1.0" in text  # the /metrics request itself
+    assert 'lognn_active_model_info{created_at=' in text and 'version="1"' in text
+    assert "lognn_finetune_jobs_total" in text
+    assert "lognn_ready 1.0" in text
+
+
+def test_openapi_documents_the_request_bodies(client):
+    assert client.get("/docs").status_code == 200
+    schema = client.get("/openapi.json").json()
+    body = schema["paths"]["/allocate"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    assert body == {"$ref": "#/components/schemas/AllocateRequest"}
+    assert "channel_gains" in schema["components"]["schemas"]["AllocateRequest"]["properties"]
+    assert "UserIn" in schema["components"]["schemas"]
+
+
+def test_concurrency_limit_answers_429_with_retry_after(make_client):
+    client = make_client(max_concurrent_requests=1, retry_after_s=3)
+    service = client.app.state.service
+    release, entered = threading.Event(), threading.Event()
+    solve = service.solve
+
+    def slow_solve(parsed, solver):
+        entered.set()
+        release.wait(10)
+        return solve(parsed, solver)
+
+    service.solve = slow_solve
+    first: dict = {}
+    worker = threading.Thread(target=lambda: first.update(response=client.post("/allocate", json=dense_body(4, 2))))
+    worker.start()
+    assert entered.wait(10)
+    rejected = client.post("/allocate", json=dense_body(4, 2))
+    release.set()
+    worker.join(10)
+    assert rejected.status_code == 429
+    assert rejected.headers["Retry-After"] == "3"
+    assert rejected.json()["error"]["code"] == "overloaded"
+    assert first["response"].status_code == 200
+    assert client.post("/allocate", json=dense_body(4, 2)).status_code == 200
