@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Any, Awaitable, Callable, Generic, Mapping, TypeVar
+from urllib.parse import quote
 
 import httpx
 import pydantic
@@ -169,11 +170,11 @@ def _finetune(request: FinetuneRequest | Mapping[str, Any] | None) -> _Call[Fine
 
 
 def _get_job(job_id: str) -> _Call[Job]:
-    return _Call("GET", f"/finetune/{job_id}", _model(Job), admin=True)
+    return _Call("GET", f"/finetune/{quote(job_id, safe='')}", _model(Job), admin=True)
 
 
 def _cancel_job(job_id: str) -> _Call[Job]:
-    return _Call("DELETE", f"/finetune/{job_id}", _model(Job), admin=True)
+    return _Call("DELETE", f"/finetune/{quote(job_id, safe='')}", _model(Job), admin=True)
 
 
 def _models() -> _Call[ModelList]:
@@ -185,7 +186,7 @@ def _active_model() -> _Call[ModelVersion]:
 
 
 def _activate(version: str) -> _Call[ModelVersion]:
-    return _Call("POST", f"/models/{version}/activate", _model(ModelVersion), admin=True)
+    return _Call("POST", f"/models/{quote(version, safe='')}/activate", _model(ModelVersion), admin=True)
 
 
 def _health_call(path: str) -> _Call[Health]:

@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from clients.client import LognnClient
-from clients.errors import ApiError, Conflict, WaitTimeout
+from clients.errors import Conflict, Overloaded, ValidationError, WaitTimeout
 from clients.models import AllocateRequest, FinetuneRequest, Job, Link, Params, Server, User
 
 MAX_STEPS = 100_000
@@ -234,6 +234,7 @@ class SlotRecord:
     inference_ms: float
     round_trip_ms: float
     model_version: str
+    solver: str
     event: str = ""
 
 
@@ -286,6 +287,7 @@ class EdgeController:
         self._job: FinetuneEvent | None = None
         self._last_job_end = -math.inf
         self._compare = config.compare_every > 0
+        self._finetune = True
 
     def run(self) -> SimulationResult:
         for slot in range(self.config.steps):
@@ -317,7 +319,7 @@ class EdgeController:
                             links=len(request.links or []), delay_mean=answer.predicted_delay.mean,
                             delay_max=answer.predicted_delay.max, reference_delay=math.nan, gap=math.nan,
                             inference_ms=answer.inference_ms, round_trip_ms=round_trip_ms,
-                            model_version=answer.model_version)
+                            model_version=answer.model_version or "none", solver=answer.solver)
         if self._compare and slot % self.config.compare_every == 0:
             self._compare_with_reference(request, record)
         return record
@@ -325,9 +327,7 @@ class EdgeController:
     def _compare_with_reference(self, request: AllocateRequest, record: SlotRecord) -> None:
         try:
             reference = self.client.allocate(request, solver=self.config.reference_solver)
-        except ApiError as error:
-            if error.status != 422:
-                raise
+        except ValidationError as error:
             self._compare = False
             self._note(f"comparison off: the service refused solver {self.config.reference_solver!r} ({error.message})")
             return
@@ -337,7 +337,7 @@ class EdgeController:
 
     def _trigger_reason(self, slot: int) -> str | None:
         config = self.config
-        if self._job is not None or len(self.result.finetunes) >= config.max_finetunes:
+        if not self._finetune or self._job is not None or len(self.result.finetunes) >= config.max_finetunes:
             return None
         if slot - self._last_job_end <= config.cooldown:
             return None
@@ -355,9 +355,13 @@ class EdgeController:
             return
         try:
             accepted = self.client.finetune(FinetuneRequest(use_recent_traffic=True, steps=self.config.finetune_steps))
-        except Conflict as error:
+        except (Conflict, Overloaded) as error:
             self._last_job_end = slot
-            self._note(f"slot {slot}: fine-tune not started, the service has a job running ({error.message})")
+            self._note(f"slot {slot}: fine-tune not started, retrying after the cooldown ({error.message})")
+            return
+        except ValidationError as error:
+            self._finetune = False
+            self._note(f"slot {slot}: fine-tuning off, the service refused the request ({error.message})")
             return
         self._job = FinetuneEvent(job_id=accepted.job_id, reason=reason, start_slot=slot)
         self.result.finetunes.append(self._job)

@@ -18,12 +18,12 @@ import torch
 
 from service.model import LOGNN, LinkOutputs, masked_softmax
 from service.problem import (Allocation, Batch, denormalise, kkt_cpu_split, make_feasible, normalise,
-                             one_hot_association, optimise_power)
+                             one_hot_association, server_power_control)
 
 PIPELINES = ("paper", "kkt", "associate", "full-power", "power-control")
 DEFAULT_PIPELINE = "power-control"
-# Power-control iterations of the default pipeline, started from the network's own powers.
-POWER_CONTROL_STEPS = 8
+# Per-server power-control iterations of the power-control pipeline (started from the network's powers).
+POWER_CONTROL_STEPS = 10
 
 
 def link_scores(model: LOGNN, canonical: Batch) -> LinkOutputs:
@@ -73,13 +73,14 @@ def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_P
     if pipeline in ("paper", "kkt"):
         soft = paper_allocation(canonical, scores)
         return make_feasible(canonical, soft.offload, soft.power, soft.cpu_share if pipeline == "paper" else None)
-    offload = one_hot_association(canonical, network_association(canonical, scores))
+    association = network_association(canonical, scores)
+    offload = one_hot_association(canonical, association)
     if pipeline == "full-power":
         power = offload * canonical.p_max.reshape(-1, 1, 1)
     else:
         power = offload * link_power(canonical, scores)
     if pipeline == "power-control":
-        power = optimise_power(canonical, offload, steps=POWER_CONTROL_STEPS, initial=power)
+        power = server_grouped_power(canonical, association, power, POWER_CONTROL_STEPS)
     return Allocation(offload, power, kkt_cpu_split(canonical, offload))
 
 
@@ -89,3 +90,41 @@ def allocate(model: LOGNN, batch: Batch, pipeline: str = DEFAULT_PIPELINE) -> Al
     with torch.no_grad():
         scores = link_scores(model, canonical)
     return denormalise(postprocess(canonical, scores, pipeline), scale)
+
+
+def server_grouped_power(canonical: Batch, association: torch.Tensor, initial: torch.Tensor,
+                         steps: int) -> torch.Tensor:
+    """[B, N, M] powers from per-server power control of a one-hot association.
+
+    Every (scenario, server) pair is one group for :func:`service.problem.server_power_control`,
+    started from ``initial`` [B, N, M] (the network's powers) among its other starts, so the
+    result is never worse than the network's own powers.
+    """
+    size, users, servers = canonical.gain.shape
+    real = canonical.user_mask.reshape(-1)
+    group = (torch.arange(size).unsqueeze(-1) * servers + association).reshape(-1)[real]
+    user_index = torch.arange(size * users)[real]
+    order = torch.argsort(group, stable=True)
+    group, user_index = group[order], user_index[order]
+    counts = torch.bincount(group, minlength=size * servers)
+    slot = torch.arange(group.shape[0]) - (torch.cumsum(counts, 0) - counts)[group]
+    width = int(counts.max())
+    scenario_of = user_index // users
+    server_of = group % servers
+    flat_gain = canonical.gain.reshape(size * users, servers)[user_index, server_of]
+    snr = flat_gain * canonical.p_max[scenario_of] / canonical.noise_power[scenario_of]
+    fraction = (initial.reshape(size * users, servers)[user_index, server_of]
+                / canonical.p_max[scenario_of])
+    shape = (size * servers, width)
+    members = torch.zeros(shape, dtype=torch.bool)
+    members[group, slot] = True
+    task = torch.zeros(shape, dtype=canonical.gain.dtype)
+    task[group, slot] = canonical.task_size.reshape(-1)[user_index]
+    snr_table = torch.zeros_like(task)
+    snr_table[group, slot] = snr
+    start = torch.zeros_like(task)
+    start[group, slot] = fraction
+    tuned, _ = server_power_control(task, snr_table, members, steps=steps, initial=start)
+    power = torch.zeros(size * users, servers, dtype=canonical.gain.dtype)
+    power[user_index, server_of] = tuned[group, slot] * canonical.p_max[scenario_of]
+    return power.reshape(size, users, servers)

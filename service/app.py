@@ -199,7 +199,7 @@ def response_body(parsed: ParsedScenario, solved: Solved) -> dict:
               "power": power[i][j], "cpu": cpu[i][j]} for i, j in used]
     transmission, computing = report.transmission.tolist(), report.computing.tolist()
     users = [{"id": uid, "delay": t + c, "transmission_delay": t, "computing_delay": c}
-             for uid, t, c in zip(parsed.user_ids, transmission, computing)]
+             for uid, t, c in zip(parsed.user_ids, transmission, computing, strict=True)]
     return {"model_version": solved.model_version, "solver": solved.solver, "allocations": links, "users": users,
             "predicted_delay": {"mean": report.mean, "total": report.total, "max": report.max},
             "inference_ms": solved.inference_s * 1000.0}

@@ -19,6 +19,8 @@ from service.problem import Params, Scenario
 
 # Seed of the held-out set: fixed so every run, checkpoint and benchmark sees the same cells.
 HELD_OUT_SEED = 20240917
+# Links of the reference cell (N = 30, M = 10) that sizes equal-cost training groups.
+REFERENCE_LINKS = 300
 
 
 def paper_scenario(num_users: int, num_servers: int, generator: torch.Generator,
@@ -70,7 +72,7 @@ class PaperDistribution:
 
     M is uniform in [min_servers, max_servers], N = round(ratio * M) with the ratio uniform
     in [min_ratio, max_ratio]. One size per group keeps padding (wasted compute) at zero; the
-    sizes still mix across groups. A ``real_units_fraction`` of cells is re-expressed in
+    sizes still mix across groups (``equal_links`` scales the group to the cell size). A ``real_units_fraction`` of cells is re-expressed in
     real units and a ``sparse_fraction`` drops links at random, so normalisation and
     absent links are both exercised in training.
     """
@@ -83,6 +85,7 @@ class PaperDistribution:
     real_units_fraction: float = 0.1
     sparse_fraction: float = 0.1
     sparse_density: float = 0.5
+    equal_links: bool = False
 
     def __post_init__(self) -> None:
         if not 1 <= self.min_servers <= self.max_servers:
@@ -97,7 +100,15 @@ class PaperDistribution:
 
     def __call__(self, generator: torch.Generator) -> list[Scenario]:
         users, servers = self.size(generator)
-        return [self.scenario(users, servers, generator) for _ in range(self.group_size)]
+        return [self.scenario(users, servers, generator) for _ in range(self.group_count(users, servers))]
+
+    def group_count(self, users: int, servers: int) -> int:
+        """Cells in a group of this size: ``group_size``, or with ``equal_links`` as many as
+        hold ``group_size`` reference cells' worth of links, so every step costs the same."""
+        if not self.equal_links:
+            return self.group_size
+        count = round(self.group_size * REFERENCE_LINKS / (users * servers))
+        return max(2, min(4 * self.group_size, count))
 
     def scenario(self, users: int, servers: int, generator: torch.Generator) -> Scenario:
         sparse = float(torch.rand((), generator=generator)) < self.sparse_fraction

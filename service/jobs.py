@@ -35,6 +35,8 @@ FINAL_STATUSES = ("succeeded", "rejected", "failed", "cancelled")
 # Progress is persisted at most this often; status changes are persisted at once.
 PERSIST_INTERVAL_S = 1.0
 CANCEL_GRACE_S = 10.0
+# The training process yields the CPU to /allocate: it runs at the lowest scheduling priority.
+FINETUNE_NICENESS = 19
 
 
 class JobConflict(Exception):
@@ -296,6 +298,7 @@ def _fine_tune(spec: JobSpec, messages, cancelled, parent_pid: int) -> dict:
     from service.training import Callback, TrainConfig, fit, mean_delay
 
     torch.set_num_threads(spec.threads)
+    os.nice(FINETUNE_NICENESS)
 
     class Report(Callback):
         def on_step(self, step: int, total: int, loss: float) -> None:

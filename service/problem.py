@@ -391,9 +391,9 @@ def make_feasible(batch: Batch, offload: torch.Tensor, power: torch.Tensor,
     present = batch.link_mask
     offload = torch.nan_to_num(offload, nan=0.0, posinf=0.0).clamp(min=0.0) * present
     power = torch.nan_to_num(power, nan=0.0, posinf=0.0).clamp(min=0.0) * present
-    # A power so small that the rate underflows to 0 (e.g. 1e-320 * h) cannot carry data
-    # either; dropping such links only removes interference, so the other rates do not fall.
-    offload = offload * (transmission_rates(batch, power) > 0)
+    # A power so small that d / rate overflows (e.g. 1e-320 * h) cannot carry data either;
+    # dropping such links only removes interference, so the other rates do not fall.
+    offload = offload * _can_finish(batch.task_size.unsqueeze(-1), transmission_rates(batch, power))
     row = offload.sum(-1, keepdim=True)
     fallback = one_hot_association(batch, best_link(batch))
     stranded = (row <= 0) & batch.user_mask.unsqueeze(-1)
@@ -405,13 +405,18 @@ def make_feasible(batch: Batch, offload: torch.Tensor, power: torch.Tensor,
     return Allocation(offload, power, _feasible_cpu(batch, offload, cpu_share))
 
 
+def _can_finish(work: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+    """Where ``work / speed`` is a finite time (speed > 0 and no overflow)."""
+    return (speed > 0) & torch.isfinite(work / torch.where(speed > 0, speed, torch.ones_like(speed)))
+
+
 def _feasible_cpu(batch: Batch, offload: torch.Tensor, cpu_share: torch.Tensor | None) -> torch.Tensor:
     kkt = kkt_cpu_split(batch, offload)
     if cpu_share is None:
         return kkt
     carries = offload > 0
     cpu = torch.nan_to_num(cpu_share, nan=0.0, posinf=0.0).clamp(min=0.0) * carries
-    starved = carries & (cpu <= 0)
+    starved = carries & ~_can_finish(_column(batch.cycles_per_bit, offload) * batch.task_size.unsqueeze(-1), cpu)
     if starved.any():
         # Give starved links the KKT share and shrink the rest to make room.
         cpu = torch.where(starved, kkt, cpu)
@@ -509,7 +514,7 @@ def server_power_control(task_size: torch.Tensor, snr: torch.Tensor, members: to
     scaled_bits = (task_size * members).repeat(count, 1) * (LN2 / bandwidth)
     padding = (~mask).to(received.dtype)
     best_delay = torch.full((received.shape[0],), math.inf, dtype=received.dtype)
-    best_received = received
+    best_log = log_received
     moment = torch.zeros_like(received)
     second = torch.zeros_like(received)
     step_size = 0.5
@@ -517,7 +522,7 @@ def server_power_control(task_size: torch.Tensor, snr: torch.Tensor, members: to
         delay, gradient = _group_delay_and_gradient(scaled_bits, received, padding)
         improved = delay < best_delay
         best_delay = torch.where(improved, delay, best_delay)
-        best_received = torch.where(improved.unsqueeze(-1), received, best_received)
+        best_log = torch.where(improved.unsqueeze(-1), log_received, best_log)
         if step == steps:
             break
         moment.mul_(0.8).add_(gradient, alpha=0.2)
@@ -528,8 +533,10 @@ def server_power_control(task_size: torch.Tensor, snr: torch.Tensor, members: to
         received = log_received.exp() * mask
         step_size *= 0.93
     delay, choice = best_delay.reshape(count, -1).min(0)
-    received = best_received.reshape(count, *snr.shape).gather(0, choice.reshape(1, -1, 1).expand(1, *snr.shape))[0]
-    fraction = torch.where(members, received / snr.clamp(min=1e-300), torch.zeros_like(received)).clamp(max=1.0)
+    # Fractions from log differences, so a member held at its cap gets exactly p_max.
+    best_log = (best_log - log_cap).reshape(count, *snr.shape)
+    best_log = best_log.gather(0, choice.reshape(1, -1, 1).expand(1, *snr.shape))[0]
+    fraction = torch.where(members, best_log.exp(), torch.zeros_like(best_log)).clamp(max=1.0)
     return fraction, delay
 
 
@@ -615,8 +622,12 @@ def relaxed_user_delays(batch: Batch, offload: torch.Tensor, power: torch.Tensor
     sinr = received / (interference + _column(batch.noise_power, received))
     rate = _column(batch.bandwidth, received) * torch.log1p(sinr) / LN2 + rate_floor
     bits = batch.task_size.unsqueeze(-1) * offload
-    transmission = torch.where(mask, bits / rate, torch.zeros_like(bits))
+    carries = bits > 0
+    zero = torch.zeros_like(bits)
+    # Safe denominators on idle links keep torch.where's unselected branch free of 0/0.
+    rate = torch.where(carries, rate, torch.ones_like(rate))
+    transmission = torch.where(carries, bits / rate, zero)
     cpu = kkt_cpu_split(batch, offload, eps=sqrt_eps)
-    cpu = torch.where(mask, cpu, torch.ones_like(cpu))
-    computing = torch.where(mask, _column(batch.cycles_per_bit, bits) * bits / cpu, torch.zeros_like(bits))
+    cpu = torch.where(carries, cpu, torch.ones_like(cpu))
+    computing = torch.where(carries, _column(batch.cycles_per_bit, bits) * bits / cpu, zero)
     return UserDelays(transmission.sum(-1), computing.sum(-1), batch.user_mask)

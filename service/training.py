@@ -54,12 +54,13 @@ class TrainConfig:
     real_units_fraction: float = 0.1
     sparse_fraction: float = 0.1
     held_out: int = 48
+    equal_links: bool = True
     model: dict = field(default_factory=dict)
 
     def distribution(self) -> PaperDistribution:
         return PaperDistribution(self.min_servers, self.max_servers, self.min_ratio, self.max_ratio,
                                  group_size=self.batch_size, real_units_fraction=self.real_units_fraction,
-                                 sparse_fraction=self.sparse_fraction)
+                                 sparse_fraction=self.sparse_fraction, equal_links=self.equal_links)
 
     @classmethod
     def from_dict(cls, values: dict) -> "TrainConfig":
@@ -199,8 +200,8 @@ def fit(model: LOGNN, train: Sequence[Scenario] | Callable[[torch.Generator], li
         callbacks: Sequence[Callback] = (), resume: dict | None = None) -> FitResult:
     """Train ``model`` in place by minimising the delay objective; keep the best validation model.
 
-    ``train`` is a fixed list of scenarios (batches are sampled from it) or a sampler
-    called with the run's generator until it has supplied ``batch_size`` scenarios.
+    ``train`` is a fixed list of scenarios (batches of ``batch_size`` are sampled from it)
+    or a sampler called with the run's generator, each call returning one batch.
     Without validation scenarios the last model counts as the best. ``resume`` is a
     checkpoint written by :class:`Checkpointing`.
     """
@@ -243,10 +244,7 @@ def _cosine(config: TrainConfig) -> Callable[[int], float]:
 
 def _draw(train, count: int, generator: torch.Generator) -> list[Scenario]:
     if callable(train):
-        drawn: list[Scenario] = []
-        while len(drawn) < count:
-            drawn.extend(train(generator))
-        return drawn[:count]
+        return train(generator)
     if not train:
         raise ValueError("no training scenarios")
     picks = torch.randint(len(train), (min(count, len(train)),), generator=generator)
@@ -263,7 +261,7 @@ def _optimise(model: LOGNN, optimizer: torch.optim.Optimizer, batch: Batch, conf
     torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip, error_if_nonfinite=False)
     if all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters()):
         optimizer.step()
-    return float(loss)
+    return float(loss.detach())
 
 
 def _evaluate(state: TrainingState, validation: Sequence[Scenario], config: TrainConfig,

@@ -101,7 +101,7 @@ def start_service(tmp_path):
         log_path = tmp_path / f"server-{len(started)}.log"
         environment = {**os.environ, **TEST_SETTINGS, "LOGNN_MODEL_STORE": str(store_root),
                        "LOGNN_HOST": "127.0.0.1", "LOGNN_PORT": str(port), **env,
-                       "PYTHONPATH": str(REPO_ROOT)}
+                       "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")]))}
         with log_path.open("wb") as log_file:
             process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=REPO_ROOT,
                                        env=environment, stdout=log_file, stderr=subprocess.STDOUT)

@@ -1,8 +1,8 @@
 """The HTTP routes of SPEC section 3. Each one checks, delegates to :class:`service.app.Service`, answers.
 
-Request bodies are read by :func:`read_body` rather than by FastAPI, so the content type,
-the byte limit and strict JSON (no NaN or Infinity literals) are enforced before any
-parsing, and every failure gets the SPEC error body.
+Request bodies are read by :func:`read_raw_body` and :func:`parse_body` rather than by
+FastAPI, so the content type, the byte limit and strict JSON (no NaN or Infinity
+literals) are enforced before any parsing, and every failure gets the SPEC error body.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from service.api.errors import ApiError, invalid, validation_problems
 from service.api.scenarios import ParsedScenario, bad_request, check_solver, read_scenario
 from service.api.schemas import (AllocateRequest, AllocateResponse, ErrorResponse, FinetuneAccepted,
                                  FinetuneRequest, HealthOut, JobOut, ModelOut, ModelsOut)
+from service.app import response_body
 from service.jobs import JobConflict, JobFinished, JobSpec, UnknownJob
 from service.settings import Settings, get_settings
 
@@ -51,11 +52,8 @@ require_api_token = _bearer_guard("api")
 require_admin_token = _bearer_guard("admin")
 
 
-async def read_body(request: Request, model: type[Body], settings: Settings, allow_empty: bool = False) -> Body:
-    """Strictly parse a JSON body into ``model``: 415 for a non-JSON type, 413 over the byte limit.
-
-    With ``allow_empty``, a request without a body means ``{}`` (every field at its default).
-    """
+async def read_raw_body(request: Request, settings: Settings) -> bytes:
+    """The body's bytes: 413 over the byte limit (declared or streamed), 415 for a non-JSON type."""
     limit = settings.max_body_bytes
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
@@ -66,14 +64,20 @@ async def read_body(request: Request, model: type[Body], settings: Settings, all
         if size > limit:
             raise bad_request(f"the body exceeds the limit of {limit} bytes", status=413)
         chunks.append(chunk)
-    if allow_empty and size == 0:
-        return model()
     content_type = request.headers.get("content-type", "")
-    if content_type.split(";")[0].strip().lower() != "application/json":
+    media_type = content_type.split(";")[0].strip().lower()
+    if (size or content_type) and media_type != "application/json":
         raise bad_request(f"the body must be JSON with 'Content-Type: application/json', got "
                           f"{content_type or 'no content type'!r}", status=415)
+    return b"".join(chunks)
+
+
+def parse_body(raw: bytes, model: type[Body], allow_empty: bool = False) -> Body:
+    """Strict JSON (no NaN or Infinity literals) into ``model``; an empty body is ``{}`` if allowed."""
+    if allow_empty and not raw:
+        return model()
     try:
-        return model.model_validate_json(b"".join(chunks))
+        return model.model_validate_json(raw)
     except ValidationError as error:
         raise invalid(validation_problems(error.errors())) from None
 
@@ -95,9 +99,8 @@ async def allocate(request: Request, service=Depends(get_service)) -> Response:
                        headers={"Retry-After": str(settings.retry_after_s)})
     service.allocate_in_flight += 1
     try:
-        body = await read_body(request, AllocateRequest, settings)
-        check_solver(body.solver, list(service.solvers))
-        parsed, answer = await service.run(_allocate, service, body)
+        raw = await read_raw_body(request, settings)
+        parsed, answer = await service.run(_allocate, service, raw)
     finally:
         service.allocate_in_flight -= 1
     service.remember(parsed.scenario)
@@ -105,9 +108,10 @@ async def allocate(request: Request, service=Depends(get_service)) -> Response:
     return JSONResponse(answer, headers={"X-Model-Version": answer["model_version"] or "none"})
 
 
-def _allocate(service, body: AllocateRequest) -> tuple[ParsedScenario, dict]:
-    from service.app import response_body
-
+def _allocate(service, raw: bytes) -> tuple[ParsedScenario, dict]:
+    """Parse, check, solve and evaluate, all on a solver thread (large bodies stay off the loop)."""
+    body = parse_body(raw, AllocateRequest)
+    check_solver(body.solver, list(service.solvers))
     parsed = read_scenario(body, service.settings)
     return parsed, response_body(parsed, service.solve(parsed, body.solver))
 
@@ -124,7 +128,7 @@ def _allocate(service, body: AllocateRequest) -> tuple[ParsedScenario, dict]:
 async def start_finetune(request: Request, service=Depends(get_service)) -> Response:
     """Fine-tune a copy of the serving model in the background; publish it only if no worse."""
     settings = service.settings
-    body = await read_body(request, FinetuneRequest, settings, allow_empty=True)
+    body = parse_body(await read_raw_body(request, settings), FinetuneRequest, allow_empty=True)
     if body.steps > settings.finetune_max_steps:
         raise invalid([("steps", f"steps {body.steps} exceeds the limit {settings.finetune_max_steps}")])
     if len(body.scenarios) > settings.finetune_max_scenarios:

@@ -25,7 +25,7 @@ fitness monotone, so the GA never returns worse than its initial population.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import torch
 
@@ -79,10 +79,8 @@ def fitness(repeated: Batch, genes: torch.Tensor) -> torch.Tensor:
 
 def _repeat(batch: Batch, copies: int) -> Batch:
     """Each scenario repeated ``copies`` times in a row: [B] → [B * copies]."""
-    fields = {name: getattr(batch, name).repeat_interleave(copies, dim=0)
-              for name in ("task_size", "cpu", "gain", "user_mask", "server_mask", "bandwidth",
-                           "noise_power", "cycles_per_bit", "p_max")}
-    return replace(batch, **fields)
+    return replace(batch, **{f.name: getattr(batch, f.name).repeat_interleave(copies, dim=0)
+                             for f in fields(Batch)})
 
 
 def _non_uniform_step(genes: torch.Tensor, progress: float, shape: float,

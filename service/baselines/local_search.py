@@ -11,20 +11,22 @@ where T_j is the transmission delay of server j's users S_j under per-server pow
 control (problem.server_power_control). A move touches only two servers, so every
 candidate is scored from cached per-server figures:
 
-- start: users in decreasing task size (a random order for seeds other than 0) each join
-  the server whose estimated cost rises least;
-- single-user moves: the cost of every server without each of its users and with each
-  other user added is cached, so all N x M moves are scored in one tensor expression and
-  the best one is taken; after a move only the two touched servers are re-evaluated;
-- pair swaps, when no move improves: every pair's change is estimated from the same
-  caches, the most promising pairs are evaluated exactly, and the best improving one is
-  taken;
-- it stops at a local optimum (no improving move, no improving screened swap), at
-  ``max_rounds`` moves and swaps, or when the time budget runs out; the powers are then
-  polished and the CPU split by KKT (problem.kkt_cpu_split).
+- start: users in decreasing task size (a seeded random order for seeds other than 0)
+  each join the server whose estimated cost rises least;
+- single-user moves: the transmission delay of every server without each of its users,
+  and with each other user added, is cached -- exactly, or as the interference-free lower
+  bound until a candidate needs it -- so all N x M moves are scored in one tensor
+  expression; the best moves on pairwise disjoint servers are applied together, and only
+  the cache entries of the touched servers are reset;
+- pair swaps, when no move improves, and whole-group exchanges between two servers, when
+  no swap improves: every pair's change is estimated from the caches, the most promising
+  ones are evaluated exactly, and the best improving one is applied;
+- it stops at a local optimum, after ``max_rounds`` moves, or before a round that would
+  overrun the time budget; the powers are then polished and the CPU split by KKT
+  (problem.kkt_cpu_split).
 
 Every step is deterministic, so a seed fixes the answer whenever the search ends before
-its time budget does.
+its time budget does. docs/SOLVERS.md has the details and measured figures.
 """
 
 from __future__ import annotations
@@ -33,9 +35,11 @@ import math
 import statistics
 import time
 from dataclasses import dataclass
+from typing import Sequence
 
 import torch
 
+from service.data import paper_scenario
 from service.problem import (Allocation, Batch, Scenario, denormalise, evaluate, kkt_cpu_split, normalise,
                              one_hot_association, server_power_control)
 from service.solvers import SolverContext, solver
@@ -92,18 +96,22 @@ def _members(association: torch.Tensor, num_servers: int) -> torch.Tensor:
     return members
 
 
-def _solve_groups(cell: _Cell, members: torch.Tensor, server: torch.Tensor, without: torch.Tensor,
-                  added: torch.Tensor, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Power control of P variants of server groups: server ``server[p]``'s users, minus user
-    ``without[p]`` and plus user ``added[p]`` (-1 for none). Returns the slot users [P, K+1]
-    (-1 = empty), their power fractions [P, K+1] and each variant's transmission delay [P]."""
-    slots = torch.cat([members[server], added.unsqueeze(-1)], dim=-1)
-    real = (slots >= 0) & (slots != without.unsqueeze(-1))
-    users = slots.clamp(min=0)
-    task = cell.task[users] * real
-    snr = cell.snr[users, server.unsqueeze(-1)] * real
-    fraction, delay = server_power_control(task, snr, real, steps=steps)
-    return torch.where(real, slots, torch.full_like(slots, -1)), fraction, delay
+def _variants(members: torch.Tensor, group_of: torch.Tensor, without: torch.Tensor,
+              added: torch.Tensor) -> torch.Tensor:
+    """[P, K+1] the users of server ``group_of[p]``, minus user ``without[p]`` and plus user
+    ``added[p]`` (-1: none); -1 pads."""
+    slots = torch.cat([members[group_of], added.unsqueeze(-1)], dim=-1)
+    return torch.where(slots == without.unsqueeze(-1), torch.full_like(slots, -1), slots)
+
+
+def _group_delays(cell: _Cell, groups: torch.Tensor, server: torch.Tensor) -> torch.Tensor:
+    """[P] transmission delay of user group ``groups[p]`` ([P, K], -1 pads) on server
+    ``server[p]`` under power control."""
+    real = groups >= 0
+    users = groups.clamp(min=0)
+    _, delay = server_power_control(cell.task[users] * real, cell.snr[users, server.unsqueeze(-1)] * real, real,
+                                    steps=SEARCH_STEPS)
+    return delay
 
 
 class _Search:
@@ -112,10 +120,10 @@ class _Search:
     ``transmission`` [M] is each server's transmission delay under power control. For each
     user, ``removal`` [N] is that delay of its server without it, and ``insertion`` [N, M]
     that of each other server with it added. A cache entry is either exact (solved by
-    power control) or a lower bound: no user's rate beats its interference-free rate, and
-    the others' delays can only grow when a user joins. A move's gain computed from the
-    caches is therefore exact or a lower bound, and a move whose bound already loses to the
-    best exact move never needs power control.
+    power control) or a lower bound (up to power control's own accuracy): no user's rate
+    beats its interference-free rate, and the others' delays can only grow when a user
+    joins. A move's gain computed from the caches is therefore exact or a lower bound, and
+    a move whose bound already loses to the best exact move never needs power control.
     """
 
     def __init__(self, cell: _Cell, association: torch.Tensor) -> None:
@@ -125,9 +133,7 @@ class _Search:
         alone = cell.task.unsqueeze(-1) / torch.log2(1 + cell.snr).clamp(min=1e-300)
         self.alone = torch.where(cell.present, alone, torch.full_like(alone, math.inf))
         servers = torch.arange(num_servers)
-        none = torch.full((num_servers,), -1, dtype=torch.long)
-        _, _, self.transmission = _solve_groups(cell, _members(self.association, num_servers), servers, none,
-                                                none, SEARCH_STEPS)
+        self.transmission = _group_delays(cell, _members(self.association, num_servers), servers)
         self.removal = torch.zeros(num_users, dtype=cell.task.dtype)
         self.removal_exact = torch.zeros(num_users, dtype=torch.bool)
         self.insertion = torch.full((num_users, num_servers), math.inf, dtype=cell.task.dtype)
@@ -168,10 +174,10 @@ class _Search:
         none_r = torch.full_like(removals, -1)
         none_i = torch.full_like(users, -1)
         home = self.association
-        _, _, delay = _solve_groups(self.cell, _members(home, self.cell.num_servers),
-                                    server=torch.cat([home[removals], servers]),
-                                    without=torch.cat([removals, none_i]), added=torch.cat([none_r, users]),
-                                    steps=SEARCH_STEPS)
+        server = torch.cat([home[removals], servers])
+        groups = _variants(_members(home, self.cell.num_servers), server, without=torch.cat([removals, none_i]),
+                           added=torch.cat([none_r, users]))
+        delay = _group_delays(self.cell, groups, server)
         count = removals.shape[0]
         self.removal[removals] = delay[:count]
         self.removal_exact[removals] = True
@@ -262,10 +268,10 @@ class _Search:
         flat = torch.topk(estimate.flatten(), count, largest=False).indices
         first, second = flat // cell.num_users, flat % cell.num_users
         here, there = home[first], home[second]
-        _, _, delay = _solve_groups(cell, _members(home, cell.num_servers), server=torch.cat([here, there]),
-                                    without=torch.cat([first, second]), added=torch.cat([second, first]),
-                                    steps=SEARCH_STEPS)
-        delay = delay.reshape(2, count)
+        server = torch.cat([here, there])
+        groups = _variants(_members(home, cell.num_servers), server, without=torch.cat([first, second]),
+                           added=torch.cat([second, first]))
+        delay = _group_delays(cell, groups, server).reshape(2, count)
         change = (delay[0] - self.transmission[here] + delay[1] - self.transmission[there]
                   + computing[first, second])
         best = int(torch.argmin(change))
@@ -278,6 +284,46 @@ class _Search:
         self.transmission[here], self.transmission[there] = delays[0], delays[1]
         self.association[first], self.association[second] = there, here
         self._invalidate(torch.tensor([here, there]), torch.tensor([first, second]))
+
+    def best_exchange(self, threshold: float) -> tuple[int, int, torch.Tensor] | None:
+        """The best improving exchange of two servers' whole user groups (one may be empty)
+        among the most promising pairs: (server, server, their new transmission delays), or None."""
+        cell, home = self.cell, self.association
+        num_servers = cell.num_servers
+        load = self.load()
+        missing = torch.zeros(num_servers, num_servers, dtype=cell.task.dtype).index_add_(
+            0, home, (~cell.present).to(cell.task.dtype))  # [j, k]: users of j without a link to k
+        occupied = torch.bincount(home, minlength=num_servers) > 0
+        allowed = torch.triu((missing == 0) & (missing.T == 0)
+                             & (occupied.unsqueeze(-1) | occupied.unsqueeze(0)), diagonal=1)
+        if not allowed.any():
+            return None
+        alone = torch.where(cell.present, self.alone, torch.zeros_like(self.alone))
+        bound = torch.zeros_like(missing).index_add_(0, home, alone)  # [j, k]: group of j alone on k
+        square = load.square()
+        computing = (square.unsqueeze(-1) / cell.cpu.unsqueeze(0) + square.unsqueeze(0) / cell.cpu.unsqueeze(-1)
+                     - (square / cell.cpu).unsqueeze(-1) - (square / cell.cpu).unsqueeze(0))
+        estimate = bound + bound.T - self.transmission.unsqueeze(-1) - self.transmission.unsqueeze(0) + computing
+        estimate = estimate.masked_fill(~allowed, math.inf)
+        count = min(SWAP_CANDIDATES, int(allowed.sum()))
+        flat = torch.topk(estimate.flatten(), count, largest=False).indices
+        first, second = flat // num_servers, flat % num_servers
+        members = _members(home, num_servers)
+        delay = _group_delays(cell, torch.cat([members[second], members[first]]),
+                              torch.cat([first, second])).reshape(2, count)  # [0]: on first, [1]: on second
+        change = (delay[0] + delay[1] - self.transmission[first] - self.transmission[second]
+                  + computing[first, second])
+        best = int(torch.argmin(change))
+        if float(change[best]) >= threshold:
+            return None
+        return int(first[best]), int(second[best]), delay[:, best]
+
+    def apply_exchange(self, first: int, second: int, delays: torch.Tensor) -> None:
+        home = self.association
+        on_first, on_second = home == first, home == second
+        home[on_first], home[on_second] = second, first
+        self.transmission[first], self.transmission[second] = delays[0], delays[1]
+        self._invalidate(torch.tensor([first, second]), torch.nonzero(on_first | on_second).flatten())
 
 
 def polished_power(cell: _Cell, association: torch.Tensor) -> torch.Tensor:
@@ -331,25 +377,39 @@ def greedy_association(cell: _Cell, seed: int) -> torch.Tensor:
 
 
 def search_association(cell: _Cell, association: torch.Tensor, deadline: float | None,
-                       max_rounds: int | None) -> _Search:
-    """Best-improvement moves, then swaps when no move improves, until a local optimum."""
+                       max_rounds: int | None) -> torch.Tensor:
+    """[N] the association after moves, then swaps when no move improves, then group
+    exchanges when no swap improves, until none improves (a local optimum).
+
+    With a ``deadline`` it starts no round that would, judging by the last round, end after
+    the deadline minus the time the final power polish will take (about the time the first
+    evaluation of all servers took, scaled by POLISH_STEPS / SEARCH_STEPS).
+    """
+    started = time.perf_counter()
     search = _Search(cell, association)
+    reserve = (time.perf_counter() - started) * POLISH_STEPS / SEARCH_STEPS
+    last_round = 0.0
     rounds = 0
     while max_rounds is None or rounds < max_rounds:
-        if deadline is not None and time.perf_counter() >= deadline:
+        round_started = time.perf_counter()
+        if deadline is not None and round_started + last_round + reserve > deadline:
             break
         threshold = -MIN_RELATIVE_GAIN * abs(search.objective())
         moves = search.best_moves(threshold)
         if moves:
-            search.apply_moves(moves if max_rounds is None else moves[:max_rounds - rounds])
+            moves = moves if max_rounds is None else moves[:max_rounds - rounds]
+            search.apply_moves(moves)
             rounds += len(moves)
-            continue
-        swap = search.best_swap(threshold)
-        if swap is None:
+        elif (swap := search.best_swap(threshold)) is not None:
+            search.apply_swap(*swap)
+            rounds += 1
+        elif (exchange := search.best_exchange(threshold)) is not None:
+            search.apply_exchange(*exchange)
+            rounds += 1
+        else:
             break
-        search.apply_swap(*swap)
-        rounds += 1
-    return search
+        last_round = time.perf_counter() - round_started
+    return search.association
 
 
 def local_search(scenario: Scenario, *, time_budget_s: float | None = DEFAULT_TIME_BUDGET_S, seed: int = 0,
@@ -367,21 +427,94 @@ def local_search(scenario: Scenario, *, time_budget_s: float | None = DEFAULT_TI
     if initial_association is None:
         association = greedy_association(cell, seed)
     else:
-        association = torch.as_tensor(initial_association, dtype=torch.long).reshape(-1)
-        if association.shape[0] != cell.num_users or not bool(
-                cell.present.gather(1, association.clamp(0, cell.num_servers - 1).unsqueeze(-1)).all()
-                & (association >= 0).all() & (association < cell.num_servers).all()):
-            raise ValueError("initial_association must give every user a server it has a link to")
+        association = _checked_association(cell, initial_association)
     deadline = None if time_budget_s is None else started + time_budget_s
     if deadline is None or time.perf_counter() < deadline:
-        association = search_association(cell, association, deadline, max_rounds).association
+        association = search_association(cell, association, deadline, max_rounds)
     offload = one_hot_association(canonical, association.unsqueeze(0))
     power = offload * polished_power(cell, association).reshape(1, -1, 1)
     allocation = Allocation(offload, power, kkt_cpu_split(canonical, offload))
     return denormalise(allocation, scale).scenario(batch, 0)
 
 
+def _checked_association(cell: _Cell, association: torch.Tensor) -> torch.Tensor:
+    association = torch.as_tensor(association, dtype=torch.long).reshape(-1)
+    valid = association.shape[0] == cell.num_users and bool(
+        ((association >= 0) & (association < cell.num_servers)).all())
+    if not valid or not bool(cell.present[torch.arange(cell.num_users), association].all()):
+        raise ValueError("initial_association must give every user a server it has a link to")
+    return association
+
+
 @solver("local-search", description="association local search with per-server power control and the KKT CPU split")
 def _local_search(scenario: Scenario, context: SolverContext) -> Allocation:
     budget = DEFAULT_TIME_BUDGET_S if context.time_budget_s is None else context.time_budget_s
     return local_search(scenario, time_budget_s=budget, seed=context.seed)
+
+
+def multi_start(scenario: Scenario, *, restarts: int = 8, time_budget_s: float | None = 10 * DEFAULT_TIME_BUDGET_S,
+                seed: int = 0) -> Allocation:
+    """The long reference run of the local search: the default run, then ``restarts - 1``
+    runs each started from the best answer so far with a seeded random tenth of the users
+    (at least two) moved to random servers they link to; the budget is shared equally and
+    the best answer by exact mean delay wins."""
+    generator = torch.Generator().manual_seed(seed)
+    share = None if time_budget_s is None else time_budget_s / restarts
+    best = local_search(scenario, time_budget_s=share, seed=seed)
+    best_delay = evaluate(scenario, best).mean
+    present = scenario.gain > 0
+    kicked = max(2, scenario.num_users // 10)
+    for _ in range(restarts - 1):
+        association = best.offload.argmax(-1)
+        users = torch.randperm(scenario.num_users, generator=generator)[:kicked]
+        choice = (torch.rand(present.shape, generator=generator, dtype=torch.float64) * present).argmax(-1)
+        association[users] = choice[users]
+        candidate = local_search(scenario, time_budget_s=share, initial_association=association)
+        delay = evaluate(scenario, candidate).mean
+        if delay < best_delay:
+            best, best_delay = candidate, delay
+    return best
+
+
+def benchmark_instances(ms: Sequence[int], ratios: Sequence[int], instances: int,
+                        seed: int) -> list[tuple[int, int, list[Scenario]]]:
+    """Paper-distribution cells for the benchmarks: (M, N = ratio * M, cells) per ratio and M,
+    each group drawn from its own generator so adding sizes does not change the others."""
+    groups = []
+    for ratio in ratios:
+        for servers in ms:
+            generator = torch.Generator().manual_seed(seed * 1_000_003 + ratio * 1_000 + servers)
+            cells = [paper_scenario(ratio * servers, servers, generator) for _ in range(instances)]
+            groups.append((servers, ratio * servers, cells))
+    return groups
+
+
+def benchmark_local_search(ms: Sequence[int] = (5, 15, 30), ratios: Sequence[int] = (3, 2), instances: int = 4,
+                           seed: int = 0, time_budget_s: float = DEFAULT_TIME_BUDGET_S,
+                           restarts: int = 8) -> list[dict]:
+    """Per (N, M): mean delay of ``local-search`` and of :func:`multi_start` (``restarts``
+    runs, 10x the budget), their ratio (mean and worst over cells) and median times."""
+    rows = []
+    for servers, users, cells in benchmark_instances(ms, ratios, instances, seed):
+        single, reference, ratio, single_time, reference_time = [], [], [], [], []
+        for cell in cells:
+            started = time.perf_counter()
+            delay = evaluate(cell, local_search(cell, time_budget_s=time_budget_s, seed=seed)).mean
+            single_time.append(time.perf_counter() - started)
+            started = time.perf_counter()
+            best = evaluate(cell, multi_start(cell, restarts=restarts, time_budget_s=10 * time_budget_s,
+                                              seed=seed)).mean
+            reference_time.append(time.perf_counter() - started)
+            single.append(delay)
+            reference.append(best)
+            ratio.append(delay / best)
+        rows.append({
+            "servers": servers, "users": users, "instances": len(cells),
+            "local_search_mean_delay": statistics.mean(single),
+            "multi_start_mean_delay": statistics.mean(reference),
+            "ratio": statistics.mean(single) / statistics.mean(reference),
+            "worst_ratio": max(ratio),
+            "local_search_median_s": statistics.median(single_time),
+            "multi_start_median_s": statistics.median(reference_time),
+        })
+    return rows

@@ -22,7 +22,8 @@ which gives the convergence curves.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field, fields, replace
 from typing import Callable, Sequence
 
 import torch
@@ -147,15 +148,16 @@ class Critic(nn.Module):
         return self.body(features.float()).squeeze(-1)
 
 
-class _Method:
+class _Method(ABC):
     """One update rule; ``step`` takes a canonical minibatch and its indices in the training set."""
 
     def __init__(self, policy: Policy, config: MethodConfig) -> None:
         self.policy = policy
         self.optimizer = torch.optim.Adam(policy.module.parameters(), lr=config.learning_rate)
 
+    @abstractmethod
     def step(self, canonical: Batch, index: torch.Tensor) -> float:
-        raise NotImplementedError
+        """One update; returns the minibatch loss."""
 
     def _descend(self, loss: torch.Tensor) -> float:
         self.optimizer.zero_grad(set_to_none=True)
@@ -209,9 +211,7 @@ class _ActorCritic(_Method):
 
 
 def _subset(batch: Batch, index: torch.Tensor) -> Batch:
-    return replace(batch, **{name: getattr(batch, name)[index] for name in
-                             ("task_size", "cpu", "gain", "user_mask", "server_mask", "bandwidth",
-                              "noise_power", "cycles_per_bit", "p_max")})
+    return replace(batch, **{f.name: getattr(batch, f.name)[index] for f in fields(Batch)})
 
 
 def train(policy: Policy, method: str, train_set: Sequence[Scenario], test_set: Sequence[Scenario],

@@ -27,6 +27,7 @@ from typing import Callable
 
 import torch
 
+from model_store import DEFAULT_ROOT, ModelStore, StoreError
 from service.allocator import allocate
 from service.baselines.ga import GAConfig, ga_allocation
 from service.baselines.mlp import AllocationMLP, MLPConfig, mlp_allocation, mlp_di_allocation
@@ -36,6 +37,7 @@ from service.data import paper_instances
 from service.model import LOGNN, LOGNNConfig
 from service.problem import Allocation, Scenario, evaluate, feasibility_violations
 from service.solvers import SolverContext, get_solver
+from service.training import TrainConfig, fit
 
 PAPER_M = (2, 3, 4, 5, 6, 7, 15, 16, 17, 18, 19, 20, 25, 26, 27, 28, 29, 30)
 # The paper's Tables IV and V (mean delay per user, N = 2M per its text), for comparison.
@@ -65,6 +67,9 @@ TABLE_III_COLUMNS = (("LOGNN", "unsupervised"), ("MLP", "unsupervised"), ("LOGNN
                      ("MLP", "supervised"), ("LOGNN", "actor-critic"), ("MLP", "actor-critic"))
 ROWS = ("LOGNN", "LOGNN (paper heads)", "lognn-refine", "local-search", "GA", "MLP(TR)", "MLP(DI)",
         "equal-split")
+REGISTRY_ROWS = {"LOGNN": "lognn", "lognn-refine": "lognn-refine", "local-search": "local-search",
+                 "equal-split": "equal-split"}
+MODEL_ROWS = {"LOGNN", "LOGNN (paper heads)", "lognn-refine"}
 
 
 @dataclass(frozen=True)
@@ -73,7 +78,7 @@ class PaperBenchConfig:
 
     servers: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 15, 20, 25, 30)
     ratios: tuple[int, ...] = (3, 2)
-    instances: int = 4
+    instances: int = 5
     seed: int = 0
     ga: GAConfig = GAConfig()
     mlp_samples: int = 1024
@@ -87,6 +92,8 @@ class PaperBenchConfig:
     comparison: MethodConfig = MethodConfig(epochs=30, label_ga=GAConfig(generations=100))
     fallback_steps: int = 400
     model_store: Path | None = None
+    rows: tuple[str, ...] = ROWS
+    comparison_runs: bool = True
 
 
 QUICK = PaperBenchConfig(
@@ -171,7 +178,6 @@ def _measure(solve: Solve, scenarios: list[Scenario], seed: int, warm_up: bool) 
 
 def load_lognn(config: PaperBenchConfig, log: Callable[[str], None]) -> tuple[LOGNN, str]:
     """The store's active model, or else a stand-in trained now (said so in the output)."""
-    from model_store import DEFAULT_ROOT, ModelStore, StoreError
     root = config.model_store or DEFAULT_ROOT
     try:
         loaded = ModelStore(root).active()
@@ -179,7 +185,6 @@ def load_lognn(config: PaperBenchConfig, log: Callable[[str], None]) -> tuple[LO
     except (StoreError, OSError) as error:
         log(f"note: no usable checkpoint under {root} ({error}); training a stand-in LOGNN "
             f"for {config.fallback_steps} steps")
-    from service.training import TrainConfig, fit
     started = time.perf_counter()
     train_config = TrainConfig(steps=config.fallback_steps, learning_rate=1e-3, eval_every=config.fallback_steps,
                                min_servers=min(config.servers), max_servers=max(config.servers),
@@ -194,33 +199,45 @@ def load_lognn(config: PaperBenchConfig, log: Callable[[str], None]) -> tuple[LO
 
 def run_paper_bench(config: PaperBenchConfig, log: Callable[[str], None] = print) -> PaperResults:
     started = time.perf_counter()
-    model, source = load_lognn(config, log)
+    model, source = (load_lognn(config, log) if set(config.rows) & MODEL_ROWS else (None, "not run"))
     results = PaperResults(config, source)
     smallest = min(config.servers)
     for ratio in config.ratios:
-        di_model, _ = train_mlp(ratio * smallest, smallest, paper_instances(ratio * smallest, smallest,
-                                config.mlp_di_samples, config.seed + 7_000 + ratio), config.mlp_di)
-        rows: dict[str, dict[int, Cell]] = {name: {} for name in ROWS}
+        di_model = None
+        if "MLP(DI)" in config.rows:
+            di_model, _ = train_mlp(ratio * smallest, smallest, paper_instances(
+                ratio * smallest, smallest, config.mlp_di_samples, config.seed + 7_000 + ratio), config.mlp_di)
+        rows: dict[str, dict[int, Cell]] = {name: {} for name in config.rows}
         for servers in config.servers:
             users = ratio * servers
             scenarios = paper_instances(users, servers, config.instances, config.seed + 1_000 * servers + ratio)
             log(f"N={users} M={servers}: {config.instances} instances")
-            for name in ("lognn", "lognn-refine", "local-search", "equal-split"):
-                label = "LOGNN" if name == "lognn" else name
-                rows[label][servers] = _measure(_registry_row(name, model), scenarios, config.seed, warm_up=True)
-            rows["LOGNN (paper heads)"][servers] = _measure(_paper_heads_row(model), scenarios, config.seed, True)
-            rows["GA"][servers] = _measure(lambda s, seed: ga_allocation(s, config.ga, seed), scenarios,
-                                           config.seed, warm_up=False)
-            tr_model, tr_run = train_mlp(users, servers, paper_instances(users, servers, config.mlp_samples,
-                                         config.seed + 5_000 + 1_000 * servers + ratio), config.mlp)
-            tr_cell = _measure(_mlp_row(tr_model, False), scenarios, config.seed, True)
-            tr_cell.fixed_seconds = tr_run.training_seconds
-            rows["MLP(TR)"][servers] = tr_cell
-            rows["MLP(DI)"][servers] = _measure(_mlp_row(di_model, True), scenarios, config.seed, True)
+            for name in config.rows:
+                rows[name][servers] = _row_cell(name, scenarios, config, model, di_model)
         results.cells[ratio] = rows
-    results.training = run_comparison(config, log)
+    if config.comparison_runs:
+        results.training = run_comparison(config, log)
     results.wall_seconds = time.perf_counter() - started
     return results
+
+
+def _row_cell(name: str, scenarios: list[Scenario], config: PaperBenchConfig, model: LOGNN | None,
+              di_model: AllocationMLP | None) -> Cell:
+    """Solve every scenario with the row ``name`` (MLP(TR) is trained here, for this size)."""
+    if name in REGISTRY_ROWS:
+        return _measure(_registry_row(REGISTRY_ROWS[name], model), scenarios, config.seed, warm_up=True)
+    if name == "LOGNN (paper heads)":
+        return _measure(_paper_heads_row(model), scenarios, config.seed, warm_up=True)
+    if name == "GA":
+        return _measure(lambda s, seed: ga_allocation(s, config.ga, seed), scenarios, config.seed, warm_up=False)
+    if name == "MLP(DI)":
+        return _measure(_mlp_row(di_model, True), scenarios, config.seed, warm_up=True)
+    users, servers = scenarios[0].num_users, scenarios[0].num_servers
+    tr_model, tr_run = train_mlp(users, servers, paper_instances(
+        users, servers, config.mlp_samples, config.seed + 5_000 + 1_000 * servers + users), config.mlp)
+    cell = _measure(_mlp_row(tr_model, False), scenarios, config.seed, warm_up=True)
+    cell.fixed_seconds = tr_run.training_seconds
+    return cell
 
 
 def run_comparison(config: PaperBenchConfig, log: Callable[[str], None] = print) -> list[TrainingRun]:
@@ -263,22 +280,28 @@ def delay_tables(results: PaperResults) -> str:
     parts = []
     for ratio, rows in results.cells.items():
         header = ["method"] + [f"M={m} (N={ratio * m})" for m in servers]
-        table_iv = [[name] + [_number(rows[name][m].mean_delay) for m in servers] for name in ROWS]
+        names = list(rows)
+        table_iv = [[name] + [_number(rows[name][m].mean_delay) for m in servers] for name in names]
         table_iv += [_paper_row(PAPER_TABLE_IV, name, servers) for name in PAPER_TABLE_IV]
-        table_v = [[name] + [_number(rows[name][m].mean_delay_plus_time) for m in servers] for name in ROWS]
+        table_v = [[name] + [_number(rows[name][m].mean_delay_plus_time) for m in servers] for name in names]
         table_v += [_paper_row(PAPER_TABLE_V, name, servers) for name in PAPER_TABLE_V]
-        seconds = [[name] + [f"{rows[name][m].median_seconds:.3g}" for m in servers] for name in ROWS]
-        reference = rows["local-search"]
-        ratios = [[name] + [_number(statistics.median(d / r for d, r in zip(rows[name][m].delays, reference[m].delays)))
-                            for m in servers] for name in ROWS]
-        infeasible = sum(cell.infeasible for row in rows.values() for cell in row.values())
+        seconds = [[name] + [f"{rows[name][m].median_seconds:.3g}" for m in servers] for name in names]
         parts += [f"### N = {ratio}M: mean delay per user (Table IV)\n", _table(header, table_iv),
                   f"\n### N = {ratio}M: mean delay + inference seconds (Table V)\n", _table(header, table_v),
                   f"\n### N = {ratio}M: median wall seconds per cell (MLP(TR) includes its training)\n",
-                  _table(header, seconds),
-                  f"\n### N = {ratio}M: median per-cell delay ratio to local-search\n", _table(header, ratios),
-                  f"\nInfeasible allocations: {infeasible} (every delay above is of a checked, feasible allocation).\n"]
+                  _table(header, seconds)]
+        if "local-search" in rows:
+            parts += [f"\n### N = {ratio}M: median per-cell delay ratio to local-search\n",
+                      _table(header, _ratio_rows(rows, rows["local-search"], servers))]
+        infeasible = sum(cell.infeasible for row in rows.values() for cell in row.values())
+        parts.append(f"\nInfeasible allocations: {infeasible} (every delay above is of a checked allocation).\n")
     return "\n".join(parts)
+
+
+def _ratio_rows(rows: dict[str, dict[int, Cell]], reference: dict[int, Cell], servers: tuple[int, ...]
+                ) -> list[list[str]]:
+    return [[name] + [_number(statistics.median(d / r for d, r in zip(row[m].delays, reference[m].delays)))
+                      for m in servers] for name, row in rows.items()]
 
 
 def training_table(runs: list[TrainingRun]) -> str:
@@ -304,7 +327,7 @@ def report(results: PaperResults) -> str:
         f"{config.instances} instances per size; GA population {config.ga.population}, "
         f"{config.ga.generations} generations; MLP(TR) {config.mlp_samples} samples x {config.mlp.epochs} epochs; "
         f"MLP(DI) trained at M={min(config.servers)}; wall {results.wall_seconds:.0f} s.\n",
-        delay_tables(results), training_table(results.training)])
+        delay_tables(results), training_table(results.training) if results.training else ""])
 
 
 # -- plots ------------------------------------------------------------------------------------
@@ -317,18 +340,31 @@ def write_plots(results: PaperResults, out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     servers = results.config.servers
     written = []
-    for filename, value, title in (("paper_delay_vs_m.png", lambda c: c.mean_delay, "mean delay per user"),
-                                   ("paper_delay_inference_vs_m.png", lambda c: c.mean_delay_plus_time,
-                                    "mean delay + inference seconds")):
-        figure, axes = pyplot.subplots(1, len(results.cells), figsize=(6 * len(results.cells), 4.5), squeeze=False)
+    for filename, value, paper, title in (
+            ("paper_delay_vs_m.png", lambda c: c.mean_delay, PAPER_TABLE_IV, "mean delay per user"),
+            ("paper_delay_inference_vs_m.png", lambda c: c.mean_delay_plus_time, PAPER_TABLE_V,
+             "mean delay + inference seconds")):
+        figure, axes = pyplot.subplots(1, len(results.cells), figsize=(6 * len(results.cells), 5), squeeze=False)
         for axis, (ratio, rows) in zip(axes[0], results.cells.items()):
-            for name in ROWS:
-                axis.plot(servers, [value(rows[name][m]) for m in servers], marker="o", label=name)
+            for name, row in rows.items():
+                axis.plot(servers, [value(row[m]) for m in servers], marker="o", label=name)
+            for name, figures in paper.items():
+                published = dict(zip(PAPER_M, figures))
+                shown = [m for m in servers if m in published]
+                axis.plot(shown, [published[m] for m in shown], linestyle="--", marker="x",
+                          label=f"paper {name} (N=2M)")
             axis.set(title=f"{title}, N = {ratio}M", xlabel="M (servers)", yscale="log")
         _legend_below(figure, axes[0][0])
         written.append(_save(figure, out / filename))
-    figure, axes = pyplot.subplots(1, 2, figsize=(12, 4.5))
-    for run in results.training:
+    if results.training:
+        written.append(_convergence_plot(results.training, out / "paper_convergence.png"))
+    return written
+
+
+def _convergence_plot(runs: list[TrainingRun], path: Path) -> Path:
+    from matplotlib import pyplot
+    figure, axes = pyplot.subplots(1, 2, figsize=(12, 5))
+    for run in runs:
         epochs = [record.epoch for record in run.epochs]
         label = f"{run.policy} ({run.method})"
         axes[0].plot(epochs, [record.train_delay for record in run.epochs], label=label)
@@ -336,14 +372,13 @@ def write_plots(results: PaperResults, out: Path) -> list[Path]:
     for axis, split in zip(axes, ("training set", "test set")):
         axis.set(title=f"convergence on the {split}", xlabel="epoch", ylabel="mean delay per user", yscale="log")
     _legend_below(figure, axes[0])
-    written.append(_save(figure, out / "paper_convergence.png"))
-    return written
+    return _save(figure, path)
 
 
 def _legend_below(figure, axis) -> None:
     handles, labels = axis.get_legend_handles_labels()
     figure.legend(handles, labels, loc="lower center", ncol=4, fontsize=8)
-    figure.tight_layout(rect=(0, 0.14, 1, 1))
+    figure.tight_layout(rect=(0, 0.18, 1, 1))
 
 
 def _save(figure, path: Path) -> Path:
@@ -388,6 +423,9 @@ def register(kinds) -> None:
     parser.add_argument("--label-generations", type=int, help="GA generations per supervised label")
     parser.add_argument("--fallback-steps", type=int, help="training steps of the stand-in LOGNN if no checkpoint")
     parser.add_argument("--model-store", type=Path, help="model store root (default: the shipped store)")
+    parser.add_argument("--rows", nargs="+", choices=ROWS, metavar="ROW",
+                        help=f"only these rows (default all: {', '.join(ROWS)})")
+    parser.add_argument("--no-comparison", action="store_true", help="skip the training-method comparison")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.set_defaults(handler=run_command)
@@ -400,7 +438,9 @@ def config_from_args(args: argparse.Namespace) -> PaperBenchConfig:
               "instances": args.instances, "mlp_samples": args.mlp_samples, "mlp_di_samples": args.mlp_di_samples,
               "comparison_servers": args.comparison_servers, "comparison_train": args.comparison_train,
               "comparison_test": args.comparison_test, "fallback_steps": args.fallback_steps,
-              "model_store": args.model_store, "seed": args.seed}
+              "model_store": args.model_store, "seed": args.seed,
+              "rows": tuple(args.rows) if args.rows else None,
+              "comparison_runs": False if args.no_comparison else None}
     config = replace(config, **{k: v for k, v in simple.items() if v is not None})
     ga = replace(config.ga, **{k: v for k, v in (("population", args.ga_population),
                                                  ("generations", args.ga_generations)) if v is not None})

@@ -302,3 +302,20 @@ def test_async_client_maps_errors():
 
     with pytest.raises(NotFound, match="no job j9"):
         asyncio.run(scenario())
+
+
+def test_path_segments_are_escaped():
+    seen = []
+    client = client_for(lambda request: seen.append(request) or httpx.Response(200, json=job_body("running")))
+    client.get_job("../models/1/activate")
+    assert seen[0].url.raw_path == b"/finetune/..%2Fmodels%2F1%2Factivate"
+
+
+def test_the_client_package_never_imports_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, clients, clients.cli, clients.simulate, argparse; "
+            "clients.cli.register(argparse.ArgumentParser().add_subparsers()); "
+            "sys.exit('torch' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0

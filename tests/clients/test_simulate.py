@@ -200,3 +200,23 @@ def test_csv_and_plot_are_written(tmp_path):
     assert [int(r["slot"]) for r in rows] == list(range(6))
     assert float(rows[0]["delay_mean"]) == pytest.approx(result.records[0].delay_mean)
     assert (tmp_path / "run.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("status, finetune_calls, note", [
+    (409, 2, "retrying after the cooldown"), (422, 1, "fine-tuning off"),
+])
+def test_controller_survives_a_refused_fine_tune(status, finetune_calls, note):
+    service, refusals = FakeService(), []
+
+    def refuse_finetune(request: httpx.Request) -> httpx.Response:
+        if request.url.path == "/finetune":
+            refusals.append(request)
+            return httpx.Response(status, json={"error": {"code": "x", "message": "refused", "details": []}})
+        return service(request)
+
+    client = LognnClient(http_client=httpx.Client(transport=httpx.MockTransport(refuse_finetune),
+                                                  base_url="http://fake"))
+    config = ControllerConfig(steps=8, compare_every=0, finetune_every=2, cooldown=2)
+    result = EdgeController(client, MecCell(5, 2, seed=0), config).run()
+    assert len(refusals) == finetune_calls and not result.finetunes and note in result.notes[0]
+    assert len(result.records) == 8

@@ -39,7 +39,7 @@ def test_answer_is_feasible_and_its_delay_is_the_objective_of_the_returned_numbe
     assert feasibility_violations(scenario, allocation) == []
     report = evaluate(scenario, allocation)
     assert answer["predicted_delay"] == {"mean": report.mean, "total": report.total, "max": report.max}
-    for user, delay in zip(answer["users"], report.per_user.tolist()):
+    for user, delay in zip(answer["users"], report.per_user.tolist(), strict=True):
         assert user["delay"] == delay
         assert user["transmission_delay"] + user["computing_delay"] == pytest.approx(delay, rel=1e-12)
     assert answer["inference_ms"] > 0

@@ -32,7 +32,8 @@ def test_metrics_cover_latency_inference_in_flight_jobs_and_version(client):
     client.post("/allocate", json=dense_body(4, 2))
     client.post("/allocate", json=dense_body(4, 2, solver="equal-split"))
     text = client.get("/metrics").text
-    assert 'lognn_http_request_duration_seconds_count{method="POST",route="/allocate",solver="lognn",status="200"} 1.0' in text
+    assert ('lognn_http_request_duration_seconds_count{method="POST",route="/allocate",solver="lognn",'
+            'status="200"} 1.0') in text
     assert 'solver="equal-split",status="200"' in text
     assert 'lognn_inference_seconds_count{solver="lognn"}' in text
     assert "lognn_http_requests_in_flight 1.0" in text  # the /metrics request itself

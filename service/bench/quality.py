@@ -1,0 +1,204 @@
+"""``lognn bench quality``: the learned allocator's delay and speed on fresh paper instances.
+
+For every size it reports the mean delay per user (averaged over the instances) of each
+post-processing pipeline on one forward pass, beside the paper's Table IV LOGNN row (SPEC
+section 2), the equal-split allocation and, as the reference, the ``local-search``
+solver. A second table gives the median wall time of one scenario's forward pass plus
+feasible output at N = 90, M = 30, single-threaded and with the default threads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from service.allocator import DEFAULT_PIPELINE, PIPELINES, allocate
+from service.data import paper_instances
+from service.model import LOGNN
+from service.problem import Scenario, collate, evaluate
+from service.solvers import equal_split_allocation
+
+# Paper Table IV, LOGNN row: mean delay per user by M (SPEC section 2).
+PAPER_LOGNN = {2: 6.48, 3: 7.80, 4: 6.08, 5: 6.39, 6: 7.13, 7: 6.08, 15: 5.15, 20: 5.15, 25: 5.01, 30: 5.17}
+FULL_SERVERS = tuple(range(2, 8)) + tuple(range(15, 21)) + tuple(range(25, 31))
+QUICK_SERVERS = (2, 5, 15, 30)
+GENERALISATION = (180, 60)
+TIMING_SIZE = (90, 30)
+BENCH_SEED = 777
+
+
+def pipeline_delays(model: LOGNN, scenarios: Sequence[Scenario]) -> dict[str, float]:
+    """Mean over ``scenarios`` (all one size) of the exact mean delay, per pipeline."""
+    batch = collate(scenarios)
+    delays = {}
+    for pipeline in PIPELINES:
+        allocation = allocate(model, batch, pipeline)
+        values = [evaluate(s, allocation.scenario(batch, i)).mean for i, s in enumerate(scenarios)]
+        delays[pipeline] = statistics.mean(values)
+    return delays
+
+
+def reference_delays(scenarios: Sequence[Scenario], local_search_budget_s: float | None) -> dict[str, float]:
+    rows = {"equal-split": statistics.mean(evaluate(s, equal_split_allocation(s)).mean for s in scenarios)}
+    if local_search_budget_s is not None:
+        from service.baselines.local_search import local_search
+        rows["local-search"] = statistics.mean(
+            evaluate(s, local_search(s, time_budget_s=local_search_budget_s, seed=0)).mean for s in scenarios)
+    return rows
+
+
+def size_row(model: LOGNN, users: int, servers: int, count: int, seed: int,
+             local_search_budget_s: float | None) -> dict:
+    scenarios = paper_instances(users, servers, count, seed * 1_000_003 + users * 1_000 + servers)
+    row = {"users": users, "servers": servers, "instances": count, "paper_lognn": PAPER_LOGNN.get(servers)}
+    row.update(pipeline_delays(model, scenarios))
+    row.update(reference_delays(scenarios, local_search_budget_s))
+    return row
+
+
+def median_ms(model: LOGNN, scenario: Scenario, pipeline: str, threads: int, repeats: int) -> float:
+    """Median wall time of normalise + forward + post-processing for one scenario."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        batch = scenario.as_batch()
+        for _ in range(3):
+            allocate(model, batch, pipeline)
+        times = []
+        for _ in range(repeats):
+            started = time.perf_counter()
+            allocate(model, batch, pipeline)
+            times.append(time.perf_counter() - started)
+    finally:
+        torch.set_num_threads(previous)
+    return 1e3 * statistics.median(times)
+
+
+def timing_rows(model: LOGNN, repeats: int, default_threads: int) -> list[dict]:
+    users, servers = TIMING_SIZE
+    scenario = paper_instances(users, servers, 1, BENCH_SEED)[0]
+    return [{"pipeline": pipeline, "ms_1_thread": median_ms(model, scenario, pipeline, 1, repeats),
+             f"ms_{default_threads}_threads": median_ms(model, scenario, pipeline, default_threads, repeats)}
+            for pipeline in PIPELINES]
+
+
+def run(model: LOGNN, quick: bool, local_search_budget_s: float | None, seed: int = BENCH_SEED,
+        progress: bool = True) -> dict:
+    servers_list = QUICK_SERVERS if quick else FULL_SERVERS
+    count = 5 if quick else 30
+    model.eval()
+    tables = {}
+    for ratio in (3, 2):
+        rows = []
+        for servers in servers_list:
+            rows.append(size_row(model, ratio * servers, servers, count, seed, local_search_budget_s))
+            if progress:
+                print(f"  N={ratio * servers} M={servers} done", flush=True)
+        tables[f"N={ratio}M"] = rows
+    users, servers = GENERALISATION
+    tables["generalisation"] = [size_row(model, users, servers, 3 if quick else 10, seed, local_search_budget_s)]
+    default_threads = torch.get_num_threads()
+    return {"tables": tables, "timing": timing_rows(model, 10 if quick else 50, default_threads),
+            "default_threads": default_threads, "quick": quick, "local_search_budget_s": local_search_budget_s}
+
+
+def quality_summary(model: LOGNN, quick: bool = True, local_search_budget_s: float | None = 0.3) -> dict:
+    """The figures a model store manifest records about a model (see docs/BENCHMARKS.md)."""
+    result = run(model, quick, local_search_budget_s, progress=False)
+    summary = {"quick": quick, "pipeline": DEFAULT_PIPELINE, "n3m": {}, "n2m": {}}
+    for key, name in (("N=3M", "n3m"), ("N=2M", "n2m")):
+        for row in result["tables"][key]:
+            entry = {"mean_delay": round(row[DEFAULT_PIPELINE], 4)}
+            if "local-search" in row:
+                entry["local_search"] = round(row["local-search"], 4)
+                entry["ratio_to_local_search"] = round(row[DEFAULT_PIPELINE] / row["local-search"], 4)
+            summary[name][f"M={row['servers']}"] = entry
+    timing = next(row for row in result["timing"] if row["pipeline"] == DEFAULT_PIPELINE)
+    summary["ms_90x30_1_thread"] = round(timing["ms_1_thread"], 3)
+    return summary
+
+
+def _format(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    return str(value)
+
+
+def markdown(result: dict) -> str:
+    has_reference = any("local-search" in row for rows in result["tables"].values() for row in rows)
+    columns = ["servers", "users", "paper_lognn", "equal-split", *PIPELINES]
+    if has_reference:
+        columns.append("local-search")
+    lines = []
+    for title, rows in result["tables"].items():
+        lines += [f"### Mean delay per user, {title}", ""]
+        header = ["M", "N", "paper LOGNN", "equal-split", *PIPELINES]
+        if has_reference:
+            header += ["local-search", f"{DEFAULT_PIPELINE} / local-search"]
+        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for row in rows:
+            cells = [_format(row.get(name)) for name in columns]
+            if has_reference:
+                cells.append(f"{row[DEFAULT_PIPELINE] / row['local-search']:.3f}")
+            lines.append("| " + " | ".join(cells) + " |")
+        if has_reference:
+            ratios = [row[DEFAULT_PIPELINE] / row["local-search"] for row in rows]
+            lines += ["", f"{DEFAULT_PIPELINE} / local-search: mean {statistics.mean(ratios):.3f}, "
+                      f"worst {max(ratios):.3f}"]
+        lines.append("")
+    users, servers = TIMING_SIZE
+    threads = result["default_threads"]
+    lines += [f"### Median time of one scenario (normalise + forward + feasible output), N={users}, M={servers}", "",
+              f"| pipeline | ms, 1 thread | ms, {threads} threads |", "|---|---|---|"]
+    for row in result["timing"]:
+        lines.append(f"| {row['pipeline']} | {row['ms_1_thread']:.2f} | {row[f'ms_{threads}_threads']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def register(kinds) -> None:
+    parser = kinds.add_parser("quality", help="delay of the learned allocator per size, beside the paper and local search")
+    parser.add_argument("--quick", action="store_true", help="5 instances at M in {2, 5, 15, 30} instead of 30 at 18 sizes")
+    parser.add_argument("--model-store", type=Path, help="model store directory (default: the shipped one)")
+    parser.add_argument("--version", help="model version (default: the active one)")
+    parser.add_argument("--checkpoint", type=Path, help="a training run's best.pt instead of a store version")
+    parser.add_argument("--local-search-budget", type=float, default=0.3,
+                        help="time budget per instance of the local-search reference, in seconds")
+    parser.add_argument("--no-local-search", action="store_true", help="skip the local-search reference")
+    parser.add_argument("--seed", type=int, default=BENCH_SEED)
+    parser.add_argument("--out", type=Path, help="also write the markdown tables to this file")
+    parser.set_defaults(handler=run_quality)
+
+
+def load_model(args: argparse.Namespace) -> tuple[LOGNN, str]:
+    if args.checkpoint is not None:
+        from service.training import load_checkpoint
+        from service.model import LOGNNConfig
+        checkpoint = load_checkpoint(args.checkpoint)
+        model = LOGNN(LOGNNConfig.from_dict(checkpoint["config"]))
+        model.load_state_dict(checkpoint["state_dict"])
+        return model.eval(), f"checkpoint {args.checkpoint}"
+    from model_store import DEFAULT_ROOT, ModelStore
+    store = ModelStore(args.model_store or DEFAULT_ROOT)
+    loaded = store.load(args.version) if args.version else store.active()
+    return loaded.model.eval(), f"model version {loaded.version}"
+
+
+def run_quality(args: argparse.Namespace) -> int:
+    model, source = load_model(args)
+    budget = None if args.no_local_search else args.local_search_budget
+    started = time.perf_counter()
+    result = run(model, args.quick, budget, args.seed)
+    text = (f"## lognn bench quality{' --quick' if args.quick else ''} ({source}, "
+            f"default pipeline {DEFAULT_PIPELINE}, local-search budget {budget} s)\n\n" + markdown(result)
+            + f"\nwall time {time.perf_counter() - started:.0f} s\n")
+    print(text)
+    if args.out is not None:
+        args.out.write_text(text)
+    return 0
