@@ -88,7 +88,8 @@ def _register_allocate(subparsers: argparse._SubParsersAction, parent: argparse.
     source = command.add_mutually_exclusive_group(required=True)
     source.add_argument("--input", type=Path, help="JSON request body ('-' for stdin)")
     source.add_argument("--users", type=_positive_int(100_000), help="generate a scenario with N users")
-    command.add_argument("--servers", type=_positive_int(100_000), default=None, help="servers in a generated scenario")
+    command.add_argument("--servers", type=_positive_int(100_000), default=None,
+                         help="servers in a generated scenario (default: users // 3, at least 1)")
     command.add_argument("--seed", type=int, default=0, help="seed of the generated scenario")
     command.add_argument("--cell", action="store_true",
                          help="generate from the simulated MEC cell (path loss, real units) instead of U(0,1)")

@@ -60,8 +60,9 @@ def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_serv
         assert [v for v in listing["versions"] if v["version"] == "2"][0]["lineage"] == ["2", "1"]
 
         # A candidate trained with a learning rate so large that it diverges is rejected.
-        diverging = client.post("/finetune", json={"scenarios": scenarios, "steps": 3, "learning_rate": 10.0},
-                                headers=ADMIN).json()
+        # (Body scenarios only: recent traffic now depends on how often the loop above polled.)
+        diverging = client.post("/finetune", json={"scenarios": scenarios, "use_recent_traffic": False, "steps": 3,
+                                                   "learning_rate": 10.0}, headers=ADMIN).json()
         rejected, answers = follow_job(client, diverging["status_url"])
         assert rejected["status"] == "rejected", rejected
         assert rejected["validation"]["candidate"] > rejected["validation"]["active"]
