@@ -18,19 +18,25 @@ import torch
 
 from service.model import LOGNN, LinkOutputs, masked_softmax
 from service.problem import (Allocation, Batch, denormalise, kkt_cpu_split, make_feasible, normalise,
-                             one_hot_association, server_power_control)
+                             one_hot_association, server_power_control, single_move_deltas)
 
-PIPELINES = ("paper", "kkt", "associate", "full-power", "power-control")
-DEFAULT_PIPELINE = "power-control"
+PIPELINES = ("paper", "kkt", "associate", "full-power", "improve", "power-control")
+DEFAULT_PIPELINE = "improve"
+# Rounds of simultaneous single-user moves: the default pipeline's few fit the 5 ms budget
+# at N = 90, M = 30 (docs/BENCHMARKS.md); power-control spends more for quality.
+IMPROVE_ROUNDS = 3
+POLISH_ROUNDS = 8
 # Per-server power-control iterations of the power-control pipeline (started from the network's powers).
 POWER_CONTROL_STEPS = 10
 
 
 def link_scores(model: LOGNN, canonical: Batch) -> LinkOutputs:
-    """Run ``model`` on a canonical-unit batch (cast to the model's dtype)."""
-    dtype = next(model.parameters()).dtype
-    view = canonical.to(dtype)
-    return model(view.task_size, view.cpu, view.gain, view.noise_power, view.link_mask)
+    """Run ``model`` on a canonical-unit batch (cast to the model's dtype and device); the
+    scores come back on the batch's device, where the post-processing runs."""
+    parameter = next(model.parameters())
+    view = canonical.to(parameter.dtype, device=parameter.device)
+    scores = model(view.task_size, view.cpu, view.gain, view.noise_power, view.link_mask)
+    return LinkOutputs(*(score.to(canonical.gain.device) for score in scores))
 
 
 def soft_offload(canonical: Batch, scores: LinkOutputs) -> torch.Tensor:
@@ -66,7 +72,9 @@ def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_P
     - ``associate``: each user's largest-offload link carries the whole task at the
       network's power for that link, every other link is exactly 0, CPU by KKT;
     - ``full-power``: as associate, but at p_max (the SPEC's reference post-processing);
-    - ``power-control``: as associate, then a few steps of per-server power control.
+    - ``improve`` (default): as associate, then ``IMPROVE_ROUNDS`` rounds of exact improving
+      single-user moves at the network's powers;
+    - ``power-control``: ``POLISH_ROUNDS`` rounds of moves, then per-server power control.
     """
     if pipeline not in PIPELINES:
         raise ValueError(f"unknown pipeline {pipeline!r}; expected one of {PIPELINES}")
@@ -76,9 +84,13 @@ def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_P
     association = network_association(canonical, scores)
     offload = one_hot_association(canonical, association)
     if pipeline == "full-power":
-        power = offload * canonical.p_max.reshape(-1, 1, 1)
-    else:
-        power = offload * link_power(canonical, scores)
+        return Allocation(offload, offload * canonical.p_max.reshape(-1, 1, 1), kkt_cpu_split(canonical, offload))
+    power = link_power(canonical, scores)
+    if pipeline in ("improve", "power-control"):
+        rounds = IMPROVE_ROUNDS if pipeline == "improve" else POLISH_ROUNDS
+        association = improve_association(canonical, association, power, rounds)
+        offload = one_hot_association(canonical, association)
+    power = offload * power
     if pipeline == "power-control":
         power = server_grouped_power(canonical, association, power, POWER_CONTROL_STEPS)
     return Allocation(offload, power, kkt_cpu_split(canonical, offload))
@@ -128,3 +140,43 @@ def server_grouped_power(canonical: Batch, association: torch.Tensor, initial: t
     power = torch.zeros(size * users, servers, dtype=canonical.gain.dtype)
     power[user_index, server_of] = tuned[group, slot] * canonical.p_max[scenario_of]
     return power.reshape(size, users, servers)
+
+
+def improve_association(canonical: Batch, association: torch.Tensor, power: torch.Tensor,
+                        rounds: int) -> torch.Tensor:
+    """[B, N] association after ``rounds`` of simultaneous improving single-user moves.
+
+    Each round scores every (user, server) move exactly (:func:`service.problem.single_move_deltas`,
+    at the network's link powers) and applies the best improving moves whose servers are
+    pairwise disjoint, largest gain first, so their gains add up: the total delay falls
+    strictly with every applied move and never rises.
+    """
+    association = association.clone()
+    for _ in range(rounds):
+        delta = single_move_deltas(canonical, association, power)
+        gain, target = delta.min(-1)
+        moved = False
+        for scenario in range(association.shape[0]):
+            moved |= _apply_disjoint_moves(association[scenario], gain[scenario], target[scenario])
+        if not moved:
+            break
+    return association
+
+
+def _apply_disjoint_moves(association: torch.Tensor, gain: torch.Tensor, target: torch.Tensor) -> bool:
+    order = torch.argsort(gain)
+    gains = gain[order].tolist()
+    users = order.tolist()
+    targets = target[order].tolist()
+    homes = association[order].tolist()
+    touched: set[int] = set()
+    moved = False
+    for value, user, home, server in zip(gains, users, homes, targets):
+        if not value < 0:
+            break
+        if home in touched or server in touched:
+            continue
+        touched.update((home, server))
+        association[user] = server
+        moved = True
+    return moved

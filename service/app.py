@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextvars
 import logging
+import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -80,6 +81,7 @@ class Service:
         self.not_ready_reason = "the model is loading"
         self.recent_traffic: deque[Scenario] = deque(maxlen=settings.recent_traffic)
         self.allocate_in_flight = 0
+        self._activation = threading.Lock()
         self.executor = ThreadPoolExecutor(settings.solver_workers, thread_name_prefix="solver",
                                            initializer=torch.set_num_threads, initargs=(settings.torch_threads,))
         self.jobs = JobRunner(settings.jobs_dir, on_candidate=self._activate_candidate,
@@ -128,13 +130,15 @@ class Service:
 
     def activate(self, version: str) -> Serving:
         """Load ``version``, point the store at it and serve it (raises StoreError)."""
-        loaded = self.store.load(version)
-        self.store.activate(version)
-        self._serve(loaded.version, loaded.model, loaded.manifest)
-        if not self.ready:
-            self._warm_up(loaded.model)
-            self.ready = True
-            self.metrics.ready.set(1)
+        # One activation at a time, so the store's pointer and the served model agree.
+        with self._activation:
+            loaded = self.store.load(version)
+            self.store.activate(version)
+            self._serve(loaded.version, loaded.model, loaded.manifest)
+            if not self.ready:
+                self._warm_up(loaded.model)
+                self.ready = True
+                self.metrics.ready.set(1)
         log.info("serving model version %s", version, extra={"model_version": version})
         return self.serving
 
@@ -193,10 +197,12 @@ def response_body(parsed: ParsedScenario, solved: Solved) -> dict:
     Python floats are the tensors' float64 values, and JSON round-trips them exactly."""
     allocation = solved.allocation
     report = evaluate(parsed.scenario, allocation)
-    offload, power, cpu = allocation.offload.tolist(), allocation.power.tolist(), allocation.cpu_share.tolist()
-    used = torch.nonzero((allocation.offload != 0) | (allocation.power != 0) | (allocation.cpu_share != 0)).tolist()
-    links = [{"user": parsed.user_ids[i], "server": parsed.server_ids[j], "offload": offload[i][j],
-              "power": power[i][j], "cpu": cpu[i][j]} for i, j in used]
+    carries = (allocation.offload != 0) | (allocation.power != 0) | (allocation.cpu_share != 0)
+    rows, columns = torch.nonzero(carries, as_tuple=True)
+    offload, power, cpu = (t[rows, columns].tolist() for t in
+                           (allocation.offload, allocation.power, allocation.cpu_share))
+    links = [{"user": parsed.user_ids[i], "server": parsed.server_ids[j], "offload": x, "power": p, "cpu": f}
+             for i, j, x, p, f in zip(rows.tolist(), columns.tolist(), offload, power, cpu, strict=True)]
     transmission, computing = report.transmission.tolist(), report.computing.tolist()
     users = [{"id": uid, "delay": t + c, "transmission_delay": t, "computing_delay": c}
              for uid, t, c in zip(parsed.user_ids, transmission, computing, strict=True)]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import multiprocessing
 import os
 import queue
@@ -64,6 +65,11 @@ class JobSpec:
     seed: int
     threads: int
     data: dict
+
+
+def _finite_or_none(value: float) -> float | None:
+    """JSON has no NaN: a step whose loss was not finite (and was skipped) is recorded as null."""
+    return value if math.isfinite(value) else None
 
 
 def _now() -> str:
@@ -256,7 +262,7 @@ class _RunningJob:
                 last_persist = now if persist else last_persist
                 self.runner.update(self.record, persist=persist,
                                    progress={"step": message["step"], "total": message["total"]},
-                                   loss=self.record["loss"] + [message["loss"]])
+                                   loss=self.record["loss"] + [_finite_or_none(message["loss"])])
             elif kind == "validation":
                 self.runner.update(self.record, validation=message["validation"])
 
@@ -322,6 +328,11 @@ def _fine_tune(spec: JobSpec, messages, cancelled, parent_pid: int) -> dict:
     candidate.eval()
     validation = {"active": mean_delay(base.model, spec.held_out, DEFAULT_PIPELINE),
                   "candidate": mean_delay(candidate, spec.held_out, DEFAULT_PIPELINE)}
+    if not math.isfinite(validation["candidate"]):
+        # JSON has no NaN or Infinity: a diverged candidate is reported as null with the reason.
+        messages.put({"kind": "validation", "validation": {**validation, "candidate": None}})
+        return {"kind": "done", "status": "rejected",
+                "error": f"the candidate's held-out mean delay is {validation['candidate']} (training diverged)"}
     messages.put({"kind": "validation", "validation": validation})
     if not validation["candidate"] <= validation["active"]:
         return {"kind": "done", "status": "rejected"}

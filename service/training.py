@@ -99,6 +99,7 @@ class TrainingState:
     scheduler: torch.optim.lr_scheduler.LRScheduler
     generator: torch.Generator
     step: int = 0
+    elapsed_s: float = 0.0
     best_metrics: dict = field(default_factory=dict)
     best_state: dict = field(default_factory=dict)
     history: list = field(default_factory=list)
@@ -107,7 +108,7 @@ class TrainingState:
         return {"config": self.model.config.to_dict(), "train_config": asdict(config),
                 "state_dict": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "generator": self.generator.get_state(),
-                "step": self.step, "best_metrics": self.best_metrics, "best_state": self.best_state,
+                "step": self.step, "elapsed_s": self.elapsed_s, "best_metrics": self.best_metrics, "best_state": self.best_state,
                 "history": self.history}
 
     def restore(self, checkpoint: dict) -> None:
@@ -116,6 +117,7 @@ class TrainingState:
         self.scheduler.load_state_dict(checkpoint["scheduler"])
         self.generator.set_state(checkpoint["generator"])
         self.step = int(checkpoint["step"])
+        self.elapsed_s = float(checkpoint.get("elapsed_s", 0.0))
         self.best_metrics = dict(checkpoint["best_metrics"])
         self.best_state = dict(checkpoint["best_state"])
         self.history = list(checkpoint["history"])
@@ -216,6 +218,7 @@ def fit(model: LOGNN, train: Sequence[Scenario] | Callable[[torch.Generator], li
         callback.on_start(state)
     model.train()
     stopped = False
+    resumed_at, started = state.elapsed_s, time.monotonic()
     while state.step < config.steps and not stopped:
         batch = collate(_draw(train, config.batch_size, generator))
         loss = _optimise(model, optimizer, batch, config)
@@ -224,6 +227,7 @@ def fit(model: LOGNN, train: Sequence[Scenario] | Callable[[torch.Generator], li
         for callback in callbacks:
             callback.on_step(state.step, config.steps, loss)
         stopped = any(callback.should_stop() for callback in callbacks)
+        state.elapsed_s = resumed_at + time.monotonic() - started
         if state.step % config.eval_every == 0 or state.step == config.steps or stopped:
             _evaluate(state, validation, config, callbacks, train_loss=loss)
     if not state.best_state:
@@ -266,7 +270,7 @@ def _optimise(model: LOGNN, optimizer: torch.optim.Optimizer, batch: Batch, conf
 
 def _evaluate(state: TrainingState, validation: Sequence[Scenario], config: TrainConfig,
               callbacks: Sequence[Callback], train_loss: float) -> None:
-    metrics = {"step": state.step, "train_loss": train_loss}
+    metrics = {"step": state.step, "train_loss": train_loss, "elapsed_s": round(state.elapsed_s, 1)}
     if validation:
         metrics.update(validation_metrics(state.model, validation, config))
         if not state.best_metrics or metrics["mean_delay"] < state.best_metrics["mean_delay"]:
@@ -373,8 +377,9 @@ def register(subparsers) -> None:
     parser.set_defaults(handler=run_train)
 
 
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    values: dict = {}
+def config_from_args(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
+    """The run's config: ``base`` (a resumed run's own), then --config, --quick, then flags."""
+    values: dict = dict(base or {})
     if args.config is not None:
         values.update(json.loads(args.config.read_text()))
     if args.quick:
@@ -389,14 +394,12 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    config = config_from_args(args)
+    resume = load_checkpoint(args.out / "checkpoint.pt") if args.resume else None
+    config = config_from_args(args, resume["train_config"] if resume else None)
     torch.set_num_threads(config.threads)
     model = LOGNN(LOGNNConfig.from_dict(config.model))
     if args.init is not None:
         model.load_state_dict(load_checkpoint(args.init)["state_dict"])
-    resume = None
-    if args.resume:
-        resume = load_checkpoint(args.out / "checkpoint.pt")
     validation = held_out_set(config.held_out, distribution=config.distribution())
     callbacks: list[Callback] = [ProgressBar(), Checkpointing(args.out, config)]
     if args.time_limit is not None:
@@ -407,26 +410,28 @@ def run_train(args: argparse.Namespace) -> int:
     print(json.dumps({"best": result.best_metrics, "wall_s": round(wall, 1), "out": str(args.out)}))
     if args.publish is not None:
         model.load_state_dict(result.best_state)
-        version = publish(model, args.publish, config, result, wall, args.bench_quick)
+        version = publish(model, args.publish, config, result, validation, args.bench_quick)
         print(f"published version {version} into {args.publish}")
     return 0
 
 
-def publish(model: LOGNN, store_dir: Path, config: TrainConfig, result: FitResult, wall_s: float,
-            bench_quick: bool) -> str:
+def publish(model: LOGNN, store_dir: Path, config: TrainConfig, result: FitResult,
+            validation: Sequence[Scenario], bench_quick: bool) -> str:
+    """Publish ``model`` (the best one of ``result``) as a new active version of the store."""
     from model_store.store import ModelStore
 
-    metrics = {"held_out_mean_delay": result.best_metrics.get("mean_delay"),
-               "held_out_loss": result.best_metrics.get("loss"),
-               "held_out_pipeline": config.eval_pipeline, "best_step": result.best_metrics.get("step")}
+    last = result.history[-1] if result.history else {}
+    metrics = {"held_out_mean_delay": mean_delay(model, validation, DEFAULT_PIPELINE),
+               "held_out_pipeline": DEFAULT_PIPELINE, "held_out_scenarios": len(validation),
+               "held_out_loss": result.best_metrics.get("loss"), "best_step": result.best_metrics.get("step"),
+               "selection_pipeline": config.eval_pipeline}
     if bench_quick:
         from service.bench.quality import quality_summary
         metrics["bench_quality_quick"] = quality_summary(model, quick=True)
     training_data = {"distribution": "paper U(0,1)", "servers": [config.min_servers, config.max_servers],
                      "users_per_server": [config.min_ratio, config.max_ratio],
                      "real_units_fraction": config.real_units_fraction,
-                     "sparse_fraction": config.sparse_fraction, "samples": config.steps * config.batch_size,
-                     "steps_run": result.history[-1]["step"] if result.history else 0,
-                     "seed": config.seed, "train_config": asdict(config), "wall_s": round(wall_s, 1)}
+                     "sparse_fraction": config.sparse_fraction, "steps_run": last.get("step", 0),
+                     "wall_s": last.get("elapsed_s"), "seed": config.seed, "train_config": asdict(config)}
     return ModelStore(store_dir).publish(model, parent=None, training_data=training_data, metrics=metrics,
                                          activate=True)

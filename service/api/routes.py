@@ -127,8 +127,22 @@ def _allocate(service, raw: bytes) -> tuple[ParsedScenario, dict]:
              dependencies=[Depends(require_admin_token)])
 async def start_finetune(request: Request, service=Depends(get_service)) -> Response:
     """Fine-tune a copy of the serving model in the background; publish it only if no worse."""
+    raw = await read_raw_body(request, service.settings)
+    if service.jobs.busy():
+        raise _conflict()
+    spec = await service.run(_job_spec, service, raw)
+    try:
+        record = service.jobs.submit(spec)
+    except JobConflict:
+        raise _conflict() from None
+    url = f"/finetune/{record['job_id']}"
+    return JSONResponse({"job_id": record["job_id"], "status_url": url}, status_code=202, headers={"Location": url})
+
+
+def _job_spec(service, raw: bytes) -> JobSpec:
+    """Validate a /finetune body and gather its scenarios (on a solver thread: there may be many)."""
     settings = service.settings
-    body = parse_body(await read_raw_body(request, settings), FinetuneRequest, allow_empty=True)
+    body = parse_body(raw, FinetuneRequest, allow_empty=True)
     if body.steps > settings.finetune_max_steps:
         raise invalid([("steps", f"steps {body.steps} exceeds the limit {settings.finetune_max_steps}")])
     if len(body.scenarios) > settings.finetune_max_scenarios:
@@ -138,8 +152,6 @@ async def start_finetune(request: Request, service=Depends(get_service)) -> Resp
     if serving is None or not service.ready:
         raise ApiError(503, f"no model to fine-tune: {service.not_ready_reason}",
                        headers={"Retry-After": str(settings.retry_after_s)})
-    if service.jobs.busy():
-        raise _conflict(service)
     from_body = [read_scenario(s, settings, prefix=f"scenarios[{k}].").scenario for k, s in enumerate(body.scenarios)]
     from_traffic = list(service.recent_traffic) if body.use_recent_traffic else []
     scenarios = (from_body + from_traffic)[:settings.finetune_max_scenarios]
@@ -149,17 +161,11 @@ async def start_finetune(request: Request, service=Depends(get_service)) -> Resp
     train, held_out = split_held_out(scenarios, settings.finetune_holdout_fraction, body.seed)
     data = {"from_body": len(from_body), "from_recent_traffic": len(from_traffic), "train": len(train),
             "held_out": len(held_out)}
-    spec = JobSpec(str(settings.model_store), serving.version, train, held_out, body.steps, body.learning_rate,
+    return JobSpec(str(settings.model_store), serving.version, train, held_out, body.steps, body.learning_rate,
                    body.seed, settings.finetune_threads, data)
-    try:
-        record = service.jobs.submit(spec)
-    except JobConflict:
-        raise _conflict(service) from None
-    url = f"/finetune/{record['job_id']}"
-    return JSONResponse({"job_id": record["job_id"], "status_url": url}, status_code=202, headers={"Location": url})
 
 
-def _conflict(service) -> ApiError:
+def _conflict() -> ApiError:
     return ApiError(409, "a fine-tune job is already queued or running; one job runs at a time, retry when it "
                     "has finished", headers={"Retry-After": "5"})
 

@@ -121,7 +121,8 @@ class JobOut(BaseModel):
     job_id: str
     status: JobStatus
     progress: Progress
-    loss: list[float]
+    loss: list[float | None] = Field(description="training loss per step; null where the loss was not finite "
+                                                  "and the step was skipped")
     validation: Validation
     model_version: str | None = Field(description="the published candidate, when the job succeeded")
     base_version: str

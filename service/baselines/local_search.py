@@ -20,7 +20,7 @@ candidate is scored from cached per-server figures:
   the cache entries of the touched servers are reset;
 - pair swaps, when no move improves, and whole-group exchanges between two servers, when
   no swap improves: every pair's change is estimated from the caches, the most promising
-  ones are evaluated exactly, and the best improving one is applied;
+  ones are evaluated exactly, and the improving ones on disjoint servers are applied;
 - it stops at a local optimum, after ``max_rounds`` moves, or before a round that would
   overrun the time budget; the powers are then polished and the CPU split by KKT
   (problem.kkt_cpu_split).
@@ -46,12 +46,12 @@ from service.solvers import SolverContext, solver
 
 DEFAULT_TIME_BUDGET_S = 0.3
 # Power-control iterations when scoring candidates, and when polishing the final answer.
-SEARCH_STEPS = 12
+SEARCH_STEPS = 8
 POLISH_STEPS = 40
 # Pairs evaluated exactly per swap round, taken in order of their estimated change.
 SWAP_CANDIDATES = 32
 # Move candidates solved per power-control call, most promising first.
-MOVE_CANDIDATES = 256
+MOVE_CANDIDATES = 512
 # A move must lower the canonical objective by this fraction of it: power control is
 # iterative, so smaller "gains" are noise and could make the search cycle.
 MIN_RELATIVE_GAIN = 1e-9
@@ -124,6 +124,9 @@ class _Search:
     beats its interference-free rate, and the others' delays can only grow when a user
     joins. A move's gain computed from the caches is therefore exact or a lower bound, and
     a move whose bound already loses to the best exact move never needs power control.
+    ``removal_guess`` and ``insertion_guess`` are rough estimates (equal received power,
+    calibrated by each server's own power control) that only decide which candidates are
+    solved first.
     """
 
     def __init__(self, cell: _Cell, association: torch.Tensor) -> None:
@@ -148,26 +151,36 @@ class _Search:
         return float(self.transmission.sum() + (self.load().square() / self.cell.cpu).sum())
 
     def _invalidate(self, servers: torch.Tensor, users: torch.Tensor) -> None:
-        """Replace every cache entry that depends on ``servers`` or on where ``users`` are by its bound."""
+        """Replace every cache entry that depends on ``servers`` or on where ``users`` are by
+        its bound, and refresh the guesses that order the candidates."""
         cell, home = self.cell, self.association
         num_servers = cell.num_servers
         touched = torch.zeros(num_servers, dtype=torch.bool)
         touched[servers] = True
         moved = torch.zeros(cell.num_users, dtype=torch.bool)
         moved[users] = True
+        size = torch.bincount(home, minlength=num_servers).to(cell.task.dtype)
+        bits = torch.zeros_like(cell.cpu).index_add_(0, home, cell.task)
+        shared = _equal_power_delay(bits, size)
         alone_home = self.alone.gather(1, home.unsqueeze(-1)).squeeze(-1)
         alone_sum = torch.zeros_like(cell.cpu).index_add_(0, home, alone_home)
-        lone = torch.bincount(home, minlength=num_servers)[home] == 1
         stale = touched[home] | moved
-        # A lone user's server is empty without it: removal cost exactly 0.
-        bound = torch.where(lone, torch.zeros_like(alone_home), (alone_sum[home] - alone_home).clamp(min=0.0))
-        self.removal = torch.where(stale, bound, self.removal)
-        self.removal_exact = torch.where(stale, lone, self.removal_exact)
+        # Without one of its users, a server of two keeps a lone user at full power and a
+        # server of one is empty: for both the bound is the exact cost.
+        self.removal = torch.where(stale, (alone_sum[home] - alone_home).clamp(min=0.0), self.removal)
+        self.removal_exact = torch.where(stale, size[home] <= 2, self.removal_exact)
+        remaining = _equal_power_delay(bits[home] - cell.task, size[home] - 1)
+        self.removal_guess = self.transmission[home] * remaining / shared[home].clamp(min=1e-300)
         region = touched.unsqueeze(0) | moved.unsqueeze(-1)
         allowed = cell.present & (home.unsqueeze(-1) != torch.arange(num_servers))
         bound = torch.where(allowed, self.transmission.unsqueeze(0) + self.alone, torch.full_like(self.alone, math.inf))
         self.insertion = torch.where(region, bound, self.insertion)
-        self.insertion_exact = torch.where(region, ~allowed, self.insertion_exact)
+        # A user joining an empty server sends alone at full power: the bound is exact.
+        self.insertion_exact = torch.where(region, ~allowed | (size == 0).unsqueeze(0), self.insertion_exact)
+        grown = _equal_power_delay(bits.unsqueeze(0) + cell.task.unsqueeze(-1), (size + 1).unsqueeze(0))
+        # Scaled by how much better than equal power the server's own power control does.
+        calibration = torch.where(size >= 2, self.transmission / shared.clamp(min=1e-300), torch.ones_like(size))
+        self.insertion_guess = torch.maximum(bound, grown * calibration.unsqueeze(0))
 
     def _solve(self, removals: torch.Tensor, users: torch.Tensor, servers: torch.Tensor) -> None:
         """Make exact the removal costs of ``removals`` and the insertion costs of (users, servers)."""
@@ -184,15 +197,18 @@ class _Search:
         self.insertion[users, servers] = delay[count:]
         self.insertion_exact[users, servers] = True
 
-    def move_gains(self) -> torch.Tensor:
-        """[N, M] change of the objective if user i moved to server j, from the caches: exact
-        where both cache entries are, a lower bound otherwise (inf where not allowed)."""
+    def move_gains(self, removal: torch.Tensor | None = None, insertion: torch.Tensor | None = None) -> torch.Tensor:
+        """[N, M] change of the objective if user i moved to server j, from the caches (or the
+        given ``removal`` [N] and ``insertion`` [N, M] figures): exact where both cache
+        entries are, a lower bound otherwise (inf where not allowed)."""
         cell, home = self.cell, self.association
+        removal = self.removal if removal is None else removal
+        insertion = self.insertion if insertion is None else insertion
         load = self.load()
         root = cell.root
-        leave = (self.removal - self.transmission[home]
+        leave = (removal - self.transmission[home]
                  + ((load[home] - root).square() - load[home].square()) / cell.cpu[home])
-        join = (self.insertion - self.transmission.unsqueeze(0)
+        join = (insertion - self.transmission.unsqueeze(0)
                 + ((load.unsqueeze(0) + root.unsqueeze(-1)).square() - load.square().unsqueeze(0))
                 / cell.cpu.unsqueeze(0))
         return leave.unsqueeze(-1) + join
@@ -201,8 +217,9 @@ class _Search:
         """Improving moves on pairwise disjoint servers, the best first; their gains add up.
 
         Candidates whose bound beats the best exact gain are solved, most promising first
-        and at most MOVE_CANDIDATES per power-control call, until none is left or, after
-        one call, an improving move is exact; so an empty answer means no move improves.
+        (by a guessed gain) and at most MOVE_CANDIDATES per power-control call, until none
+        is left or, after one call, an improving move is exact; so an empty answer means no
+        move improves.
         """
         solved = False
         while True:
@@ -214,7 +231,9 @@ class _Search:
             count = int(pending.sum())
             if count == 0 or (solved and best < threshold):
                 break
-            flat = torch.topk(gains.masked_fill(~pending, math.inf).flatten(), min(count, MOVE_CANDIDATES),
+            guesses = self.move_gains(torch.where(self.removal_exact, self.removal, self.removal_guess),
+                                      torch.where(self.insertion_exact, self.insertion, self.insertion_guess))
+            flat = torch.topk(guesses.masked_fill(~pending, math.inf).flatten(), min(count, MOVE_CANDIDATES),
                               largest=False).indices
             users, servers = flat // self.cell.num_servers, flat % self.cell.num_servers
             removals = torch.unique(users[~self.removal_exact[users]])
@@ -222,15 +241,8 @@ class _Search:
             self._solve(removals, users[insert], servers[insert])
             solved = True
         users, servers = torch.nonzero(exact_gains < threshold, as_tuple=True)
-        order = torch.argsort(exact_gains[users, servers], stable=True)
-        busy: set[int] = set()
-        moves = []
-        for user, server in zip(users[order].tolist(), servers[order].tolist()):
-            home = int(self.association[user])
-            if home not in busy and server not in busy:
-                busy.update((home, server))
-                moves.append((user, server))
-        return moves
+        picked = _disjoint(exact_gains[users, servers], self.association[users], servers, threshold)
+        return [(int(users[k]), int(servers[k])) for k in picked]
 
     def apply_moves(self, moves: list[tuple[int, int]]) -> None:
         servers = []
@@ -242,9 +254,9 @@ class _Search:
             servers += [home, server]
         self._invalidate(torch.tensor(servers), torch.tensor([user for user, _ in moves]))
 
-    def best_swap(self, threshold: float) -> tuple[int, int, torch.Tensor] | None:
-        """The best improving swap among the most promising pairs: (user, user, the two
-        servers' new transmission delays), or None."""
+    def best_swaps(self, threshold: float) -> list[tuple[int, int, torch.Tensor]]:
+        """Improving swaps on pairwise disjoint servers among the most promising pairs, the
+        best first: (user, user, the two servers' new transmission delays) each."""
         cell, home = self.cell, self.association
         load = self.load()
         root = cell.root
@@ -252,7 +264,7 @@ class _Search:
         joinable = cell.present.gather(1, other)
         allowed = torch.triu(joinable & joinable.T & (home.unsqueeze(-1) != home.unsqueeze(0)), diagonal=1)
         if not allowed.any():
-            return None
+            return []
         # Estimate from the caches: i leaves and joins k's server, k leaves and joins i's.
         leave = self.removal - self.transmission[home]
         join = self.insertion.gather(1, other) - self.transmission[home].unsqueeze(0)  # [i, k]: i joins k's server
@@ -274,20 +286,23 @@ class _Search:
         delay = _group_delays(cell, groups, server).reshape(2, count)
         change = (delay[0] - self.transmission[here] + delay[1] - self.transmission[there]
                   + computing[first, second])
-        best = int(torch.argmin(change))
-        if float(change[best]) >= threshold:
-            return None
-        return int(first[best]), int(second[best]), delay[:, best]
+        picked = _disjoint(change, here, there, threshold)
+        return [(int(first[k]), int(second[k]), delay[:, k]) for k in picked]
 
-    def apply_swap(self, first: int, second: int, delays: torch.Tensor) -> None:
-        here, there = int(self.association[first]), int(self.association[second])
-        self.transmission[here], self.transmission[there] = delays[0], delays[1]
-        self.association[first], self.association[second] = there, here
-        self._invalidate(torch.tensor([here, there]), torch.tensor([first, second]))
+    def apply_swaps(self, swaps: list[tuple[int, int, torch.Tensor]]) -> None:
+        servers, users = [], []
+        for first, second, delays in swaps:
+            here, there = int(self.association[first]), int(self.association[second])
+            self.transmission[here], self.transmission[there] = delays[0], delays[1]
+            self.association[first], self.association[second] = there, here
+            servers += [here, there]
+            users += [first, second]
+        self._invalidate(torch.tensor(servers), torch.tensor(users))
 
-    def best_exchange(self, threshold: float) -> tuple[int, int, torch.Tensor] | None:
-        """The best improving exchange of two servers' whole user groups (one may be empty)
-        among the most promising pairs: (server, server, their new transmission delays), or None."""
+    def best_exchanges(self, threshold: float) -> list[tuple[int, int, torch.Tensor]]:
+        """Improving exchanges of two servers' whole user groups (one may be empty) on
+        pairwise disjoint servers, among the most promising pairs, the best first:
+        (server, server, their new transmission delays) each."""
         cell, home = self.cell, self.association
         num_servers = cell.num_servers
         load = self.load()
@@ -297,7 +312,7 @@ class _Search:
         allowed = torch.triu((missing == 0) & (missing.T == 0)
                              & (occupied.unsqueeze(-1) | occupied.unsqueeze(0)), diagonal=1)
         if not allowed.any():
-            return None
+            return []
         alone = torch.where(cell.present, self.alone, torch.zeros_like(self.alone))
         bound = torch.zeros_like(missing).index_add_(0, home, alone)  # [j, k]: group of j alone on k
         square = load.square()
@@ -313,17 +328,43 @@ class _Search:
                               torch.cat([first, second])).reshape(2, count)  # [0]: on first, [1]: on second
         change = (delay[0] + delay[1] - self.transmission[first] - self.transmission[second]
                   + computing[first, second])
-        best = int(torch.argmin(change))
-        if float(change[best]) >= threshold:
-            return None
-        return int(first[best]), int(second[best]), delay[:, best]
+        picked = _disjoint(change, first, second, threshold)
+        return [(int(first[k]), int(second[k]), delay[:, k]) for k in picked]
 
-    def apply_exchange(self, first: int, second: int, delays: torch.Tensor) -> None:
+    def apply_exchanges(self, exchanges: list[tuple[int, int, torch.Tensor]]) -> None:
         home = self.association
-        on_first, on_second = home == first, home == second
-        home[on_first], home[on_second] = second, first
-        self.transmission[first], self.transmission[second] = delays[0], delays[1]
-        self._invalidate(torch.tensor([first, second]), torch.nonzero(on_first | on_second).flatten())
+        servers, moved = [], torch.zeros_like(home, dtype=torch.bool)
+        for first, second, delays in exchanges:
+            on_first, on_second = home == first, home == second
+            home[on_first], home[on_second] = second, first
+            self.transmission[first], self.transmission[second] = delays[0], delays[1]
+            servers += [first, second]
+            moved |= on_first | on_second
+        self._invalidate(torch.tensor(servers), torch.nonzero(moved).flatten())
+
+
+def _equal_power_delay(bits: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+    """Transmission delay of ``size`` users with ``bits`` in all, sharing a band at equal
+    received power (each at SINR 1/(n-1), rate log2(n/(n-1))); a guess, used only to
+    order candidates. A lone user counts as one bit per second, the rate of two."""
+    rate = torch.where(size >= 2, torch.log2(size / (size - 1).clamp(min=1)), torch.ones_like(size))
+    return torch.where(size > 0, bits / rate, torch.zeros_like(bits))
+
+
+def _disjoint(change: torch.Tensor, first_server: torch.Tensor, second_server: torch.Tensor,
+              threshold: float) -> list[int]:
+    """Indices of the candidates with ``change`` below ``threshold``, best first, skipping
+    any that shares a server with one already taken (so their changes add up)."""
+    busy: set[int] = set()
+    picked = []
+    for k in torch.argsort(change, stable=True).tolist():
+        if float(change[k]) >= threshold:
+            break
+        pair = (int(first_server[k]), int(second_server[k]))
+        if not busy.intersection(pair):
+            busy.update(pair)
+            picked.append(k)
+    return picked
 
 
 def polished_power(cell: _Cell, association: torch.Tensor) -> torch.Tensor:
@@ -400,12 +441,12 @@ def search_association(cell: _Cell, association: torch.Tensor, deadline: float |
             moves = moves if max_rounds is None else moves[:max_rounds - rounds]
             search.apply_moves(moves)
             rounds += len(moves)
-        elif (swap := search.best_swap(threshold)) is not None:
-            search.apply_swap(*swap)
-            rounds += 1
-        elif (exchange := search.best_exchange(threshold)) is not None:
-            search.apply_exchange(*exchange)
-            rounds += 1
+        elif swaps := search.best_swaps(threshold):
+            search.apply_swaps(swaps)
+            rounds += len(swaps)
+        elif exchanges := search.best_exchanges(threshold):
+            search.apply_exchanges(exchanges)
+            rounds += len(exchanges)
         else:
             break
         last_round = time.perf_counter() - round_started
@@ -417,8 +458,10 @@ def local_search(scenario: Scenario, *, time_budget_s: float | None = DEFAULT_TI
     """Exactly feasible allocation of ``scenario`` (in its own units) by association local search.
 
     ``initial_association`` [N] (server index per user, on present links) replaces the
-    greedy start. ``time_budget_s`` bounds the search (None: until a local optimum);
-    ``max_rounds`` bounds the number of moves and swaps.
+    greedy start; ``seed`` picks the greedy start's order (0: largest task first).
+    ``time_budget_s`` bounds the search rounds (None: until a local optimum); the start and
+    the final power polish always run. ``max_rounds`` bounds the number of moves, swaps
+    and exchanges.
     """
     started = time.perf_counter()
     batch = scenario.as_batch()

@@ -27,11 +27,13 @@ DEFAULT_TIME_BUDGET_S = 0.02
 
 def refine(model: LOGNN, scenario: Scenario, *, time_budget_s: float | None = DEFAULT_TIME_BUDGET_S,
            seed: int = 0) -> Allocation:
-    """Exactly feasible allocation of ``scenario`` (its own units), at most as slow as the
-    budget allows the search to be, and never worse than ``allocate(model, ...)``.
+    """Exactly feasible allocation of ``scenario`` (its own units), never worse than
+    ``allocate(model, ...)`` alone.
 
     ``time_budget_s`` covers the network pass and the search (None: search until a local
-    optimum); ``seed`` is handed to the search.
+    optimum). ``seed`` is handed to the search, which draws nothing from it when it starts
+    from the network's association: the answer depends only on the input (and, when the
+    budget runs out, on the machine's speed).
     """
     started = time.perf_counter()
     batch = scenario.as_batch()

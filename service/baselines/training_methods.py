@@ -68,6 +68,7 @@ class MethodConfig:
     learning_rate: float = 1e-3
     critic_learning_rate: float = 1e-3
     exploration: float = 0.5
+    critic_samples: int = 4
     label_ga: GAConfig = GAConfig()
     seed: int = 0
 
@@ -193,16 +194,25 @@ class _ActorCritic(_Method):
         self.critic = Critic(users, servers)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_learning_rate)
         self.exploration = config.exploration
+        self.critic_samples = config.critic_samples
         self.generator = torch.Generator().manual_seed(config.seed)
 
     def step(self, canonical: Batch, index: torch.Tensor) -> float:
+        # The critic sees the actor's own allocation and noisy neighbours of it, so its
+        # estimate (and gradient) is fitted where the actor is about to move.
+        copies = self.critic_samples
+        repeated = replace(canonical, **{f.name: getattr(canonical, f.name).repeat(copies, *(
+            [1] * (getattr(canonical, f.name).dim() - 1))) for f in fields(Batch)})
         with torch.no_grad():
             scores = self.policy.scores(canonical)
-            noisy = LinkOutputs(*(s + self.exploration * torch.randn(s.shape, generator=self.generator)
-                                  for s in scores))
-            explored = softmax_heads(canonical, noisy)
-            reward = relaxed_loss(canonical, explored)
-        critic_loss = (self.critic(canonical, explored) - reward.float()).square().mean()
+            scale = torch.full((copies, canonical.size, 1, 1), self.exploration)
+            scale[0] = 0.0
+            noisy = LinkOutputs(*(
+                (s.repeat(copies, 1, 1).reshape(copies, *s.shape) + scale * torch.randn(
+                    (copies, *s.shape), generator=self.generator)).reshape(-1, *s.shape[1:]) for s in scores))
+            explored = softmax_heads(repeated, noisy)
+            reward = relaxed_loss(repeated, explored)
+        critic_loss = (self.critic(repeated, explored) - reward.float()).square().mean()
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()

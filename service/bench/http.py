@@ -42,6 +42,10 @@ class _Payload(BaseModel):
     solver: str = "lognn"
 
 
+# Seconds the fine-tune trains alone, to compare its speed with and without /allocate traffic.
+IDLE_TRAINING_S = 3.0
+
+
 def baseline_app():
     """The minimal endpoint: parse the /allocate body into pydantic models, answer its size."""
     from fastapi import FastAPI
@@ -156,12 +160,18 @@ def _during_finetune(client, body: bytes, count: int, scenarios: list[dict]) -> 
         if time.monotonic() > deadline:
             raise TimeoutError("the fine-tune job did not start training")
         time.sleep(0.1)
+    alone = client.get(url).json()["progress"]["step"]
+    time.sleep(IDLE_TRAINING_S)
+    alone = (client.get(url).json()["progress"]["step"] - alone) / IDLE_TRAINING_S
+    first_step, started = client.get(url).json()["progress"]["step"], time.perf_counter()
     times = _timed_posts(client, body, count)
-    record = client.get(url).json()
+    record, elapsed = client.get(url).json(), time.perf_counter() - started
     client.delete(url)
     if record["status"] != "running":
         raise RuntimeError(f"the fine-tune job stopped during the measurement: {record['status']}")
-    return times, {"steps_during_measurement": record["progress"]["step"]}
+    steps = record["progress"]["step"] - first_step
+    return times, {"training_steps_during": steps, "seconds": elapsed, "steps_per_s": steps / elapsed,
+                   "steps_per_s_without_traffic": alone}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -204,6 +214,7 @@ def run(args: argparse.Namespace) -> int:
     results = {
         "payload": {"users": args.users, "servers": args.servers, "bytes": len(body)},
         "baseline": _summary(base_times), "allocate": _summary(ours_times),
+
         "allocate_inference_ms_p50": statistics.median(inference),
         "allocate_during_finetune": {**_summary(tuning_times), **tuning},
         "allocate_idle_after_finetune": _summary(idle_after),
@@ -222,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
 def _print(results: dict) -> None:
     rows = [("minimal FastAPI endpoint (parse only)", results["baseline"]),
             ("POST /allocate, idle", results["allocate"]),
+
             ("POST /allocate, during a fine-tune", results["allocate_during_finetune"]),
             ("POST /allocate, idle again", results["allocate_idle_after_finetune"])]
     payload = results["payload"]
@@ -232,4 +244,7 @@ def _print(results: dict) -> None:
         print(f"{name:<40} {row['n']:>5} {row['p50_ms']:>8.2f} {row['p99_ms']:>8.2f} {row['mean_ms']:>8.2f}")
     print(f"/allocate solver time (inference_ms) p50: {results['allocate_inference_ms_p50']:.2f} ms")
     print(f"p50 ratio /allocate : baseline = {results['ratio_p50_vs_baseline']:.2f} (target <= 1.5)")
+    tuning = results["allocate_during_finetune"]
+    print(f"the fine-tune ran {tuning['training_steps_during']} steps ({tuning['steps_per_s']:.2f}/s) during "
+          f"that measurement, {tuning['steps_per_s_without_traffic']:.2f}/s without traffic")
     print(f"p50 ratio during fine-tune : idle = {results['ratio_p50_finetune_vs_idle']:.2f} (target <= 1.2)")

@@ -261,6 +261,8 @@ def run_comparison(config: PaperBenchConfig, log: Callable[[str], None] = print)
 def _number(value: float) -> str:
     if value != value:
         return "-"
+    if abs(value) >= 1e5:
+        return f"{value:.2e}"
     return f"{value:.3g}" if abs(value) < 10 else f"{value:.1f}"
 
 
@@ -272,7 +274,7 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 
 def _paper_row(table: dict[str, tuple[float, ...]], name: str, servers: tuple[int, ...]) -> list[str]:
     values = dict(zip(PAPER_M, table[name]))
-    return [f"paper {name}"] + [_number(values[m]) if m in values else "-" for m in servers]
+    return [f"paper {name} (N=2M)"] + [_number(values[m]) if m in values else "-" for m in servers]
 
 
 def delay_tables(results: PaperResults) -> str:
@@ -347,18 +349,23 @@ def write_plots(results: PaperResults, out: Path) -> list[Path]:
         figure, axes = pyplot.subplots(1, len(results.cells), figsize=(6 * len(results.cells), 5), squeeze=False)
         for axis, (ratio, rows) in zip(axes[0], results.cells.items()):
             for name, row in rows.items():
-                axis.plot(servers, [value(row[m]) for m in servers], marker="o", label=name)
+                axis.plot(servers, [value(row[m]) for m in servers], marker="o", label=name, color=_colour(name))
             for name, figures in paper.items():
                 published = dict(zip(PAPER_M, figures))
                 shown = [m for m in servers if m in published]
                 axis.plot(shown, [published[m] for m in shown], linestyle="--", marker="x",
-                          label=f"paper {name} (N=2M)")
+                          label=f"paper {name} (N=2M)", color=_colour(name))
             axis.set(title=f"{title}, N = {ratio}M", xlabel="M (servers)", yscale="log")
         _legend_below(figure, axes[0][0])
         written.append(_save(figure, out / filename))
     if results.training:
         written.append(_convergence_plot(results.training, out / "paper_convergence.png"))
     return written
+
+
+def _colour(row: str) -> str:
+    """One colour per row, shared by our row and the paper's row of the same name."""
+    return f"C{ROWS.index(row)}"
 
 
 def _convergence_plot(runs: list[TrainingRun], path: Path) -> Path:
@@ -405,7 +412,8 @@ def results_json(results: PaperResults) -> dict:
 def register(kinds) -> None:
     parser = kinds.add_parser("paper", help="regenerate the paper's Tables III-V and plots (docs/PAPER.md)")
     parser.add_argument("--quick", action="store_true", help="reduced run for CI; plots go to a temp dir")
-    parser.add_argument("--out", type=Path, help="directory for the PNG plots (default: docs/, or a temp dir with --quick)")
+    parser.add_argument("--out", type=Path,
+                        help="directory for the PNG plots (default: docs/, or a temp dir with --quick)")
     parser.add_argument("--json", type=Path, help="also write every number as JSON to this file")
     parser.add_argument("--servers", type=int, nargs="+", help="the M values")
     parser.add_argument("--ratios", type=int, nargs="+", help="N / M ratios (default 3 2)")
@@ -420,6 +428,7 @@ def register(kinds) -> None:
     parser.add_argument("--comparison-train", type=int, help="training cells of the comparison")
     parser.add_argument("--comparison-test", type=int)
     parser.add_argument("--comparison-epochs", type=int)
+    parser.add_argument("--comparison-lr", type=float, help="Adam learning rate of every comparison run")
     parser.add_argument("--label-generations", type=int, help="GA generations per supervised label")
     parser.add_argument("--fallback-steps", type=int, help="training steps of the stand-in LOGNN if no checkpoint")
     parser.add_argument("--model-store", type=Path, help="model store root (default: the shipped store)")
@@ -449,7 +458,7 @@ def config_from_args(args: argparse.Namespace) -> PaperBenchConfig:
     label_ga = replace(config.comparison.label_ga, **({"population": args.ga_population} if args.ga_population else {}),
                        generations=args.label_generations or config.comparison.label_ga.generations)
     comparison = replace(config.comparison, epochs=args.comparison_epochs or config.comparison.epochs,
-                         label_ga=label_ga)
+                         learning_rate=args.comparison_lr or config.comparison.learning_rate, label_ga=label_ga)
     return replace(config, ga=ga, mlp=mlp, mlp_di=mlp_di, comparison=comparison)
 
 

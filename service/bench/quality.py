@@ -10,6 +10,7 @@ feasible output at N = 90, M = 30, single-threaded and with the default threads.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from pathlib import Path
@@ -61,30 +62,39 @@ def size_row(model: LOGNN, users: int, servers: int, count: int, seed: int,
     return row
 
 
-def median_ms(model: LOGNN, scenario: Scenario, pipeline: str, threads: int, repeats: int) -> float:
-    """Median wall time of normalise + forward + post-processing for one scenario."""
+def median_ms(model: LOGNN, scenario: Scenario, pipeline: str, threads: int, repeats: int) -> tuple[float, float]:
+    """Median wall and CPU milliseconds of normalise + forward + post-processing for one scenario.
+
+    The CPU time is the process's own, so it stays meaningful on a machine shared with
+    other jobs, where the wall time also counts the waits for a core.
+    """
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
         batch = scenario.as_batch()
         for _ in range(3):
             allocate(model, batch, pipeline)
-        times = []
+        wall, cpu = [], []
         for _ in range(repeats):
-            started = time.perf_counter()
+            started, started_cpu = time.perf_counter(), time.process_time()
             allocate(model, batch, pipeline)
-            times.append(time.perf_counter() - started)
+            wall.append(time.perf_counter() - started)
+            cpu.append(time.process_time() - started_cpu)
     finally:
         torch.set_num_threads(previous)
-    return 1e3 * statistics.median(times)
+    return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
 
 
 def timing_rows(model: LOGNN, repeats: int, default_threads: int) -> list[dict]:
     users, servers = TIMING_SIZE
     scenario = paper_instances(users, servers, 1, BENCH_SEED)[0]
-    return [{"pipeline": pipeline, "ms_1_thread": median_ms(model, scenario, pipeline, 1, repeats),
-             f"ms_{default_threads}_threads": median_ms(model, scenario, pipeline, default_threads, repeats)}
-            for pipeline in PIPELINES]
+    rows = []
+    for pipeline in PIPELINES:
+        wall_1, cpu_1 = median_ms(model, scenario, pipeline, 1, repeats)
+        wall_default, _ = median_ms(model, scenario, pipeline, default_threads, repeats)
+        rows.append({"pipeline": pipeline, "ms_1_thread": wall_1, "cpu_ms_1_thread": cpu_1,
+                     "ms_default_threads": wall_default})
+    return rows
 
 
 def run(model: LOGNN, quick: bool, local_search_budget_s: float | None, seed: int = BENCH_SEED,
@@ -103,8 +113,10 @@ def run(model: LOGNN, quick: bool, local_search_budget_s: float | None, seed: in
     users, servers = GENERALISATION
     tables["generalisation"] = [size_row(model, users, servers, 3 if quick else 10, seed, local_search_budget_s)]
     default_threads = torch.get_num_threads()
-    return {"tables": tables, "timing": timing_rows(model, 10 if quick else 50, default_threads),
-            "default_threads": default_threads, "quick": quick, "local_search_budget_s": local_search_budget_s}
+    timing = timing_rows(model, 10 if quick else 50, default_threads)
+    return {"tables": tables, "timing": timing, "default_threads": default_threads, "quick": quick,
+            "local_search_budget_s": local_search_budget_s,
+            "load_average": " ".join(f"{value:.2f}" for value in os.getloadavg())}
 
 
 def quality_summary(model: LOGNN, quick: bool = True, local_search_budget_s: float | None = 0.3) -> dict:
@@ -120,6 +132,7 @@ def quality_summary(model: LOGNN, quick: bool = True, local_search_budget_s: flo
             summary[name][f"M={row['servers']}"] = entry
     timing = next(row for row in result["timing"] if row["pipeline"] == DEFAULT_PIPELINE)
     summary["ms_90x30_1_thread"] = round(timing["ms_1_thread"], 3)
+    summary["cpu_ms_90x30_1_thread"] = round(timing["cpu_ms_1_thread"], 3)
     return summary
 
 
@@ -156,9 +169,11 @@ def markdown(result: dict) -> str:
     users, servers = TIMING_SIZE
     threads = result["default_threads"]
     lines += [f"### Median time of one scenario (normalise + forward + feasible output), N={users}, M={servers}", "",
-              f"| pipeline | ms, 1 thread | ms, {threads} threads |", "|---|---|---|"]
+              f"| pipeline | wall ms, 1 thread | CPU ms, 1 thread | wall ms, {threads} threads |", "|---|---|---|---|"]
     for row in result["timing"]:
-        lines.append(f"| {row['pipeline']} | {row['ms_1_thread']:.2f} | {row[f'ms_{threads}_threads']:.2f} |")
+        lines.append(f"| {row['pipeline']} | {row['ms_1_thread']:.2f} | {row['cpu_ms_1_thread']:.2f} | "
+                     f"{row['ms_default_threads']:.2f} |")
+    lines += ["", f"load average while timing: {result['load_average']}"]
     return "\n".join(lines) + "\n"
 
 
@@ -173,6 +188,8 @@ def register(kinds) -> None:
     parser.add_argument("--no-local-search", action="store_true", help="skip the local-search reference")
     parser.add_argument("--seed", type=int, default=BENCH_SEED)
     parser.add_argument("--out", type=Path, help="also write the markdown tables to this file")
+    parser.add_argument("--layout", action="store_true",
+                        help="also time one attention layer in the dense and the edge-list layout")
     parser.set_defaults(handler=run_quality)
 
 
@@ -198,6 +215,9 @@ def run_quality(args: argparse.Namespace) -> int:
     text = (f"## lognn bench quality{' --quick' if args.quick else ''} ({source}, "
             f"default pipeline {DEFAULT_PIPELINE}, local-search budget {budget} s)\n\n" + markdown(result)
             + f"\nwall time {time.perf_counter() - started:.0f} s\n")
+    if args.layout:
+        from service.bench.layout import layout_markdown, layout_rows
+        text += "\n" + layout_markdown(layout_rows())
     print(text)
     if args.out is not None:
         args.out.write_text(text)

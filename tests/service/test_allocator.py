@@ -39,7 +39,7 @@ def test_every_pipeline_is_feasible_and_leaves_absent_links_at_exactly_zero(mode
         assert bool((tensor[padded] == 0).all())
 
 
-@pytest.mark.parametrize("pipeline", ["associate", "full-power", "power-control"])
+@pytest.mark.parametrize("pipeline", ["associate", "full-power", "improve", "power-control"])
 def test_association_pipelines_send_each_task_whole_and_silence_idle_links(model, pipeline):
     scenario = paper_scenario(10, 4, torch.Generator().manual_seed(2))
     batch = scenario.as_batch()
@@ -47,10 +47,26 @@ def test_association_pipelines_send_each_task_whole_and_silence_idle_links(model
     assert bool(((allocation.offload == 0) | (allocation.offload == 1)).all())
     assert bool((allocation.power[allocation.offload == 0] == 0).all())
     assert bool((allocation.cpu_share[allocation.offload == 0] == 0).all())
-    canonical, _ = normalise(batch)
-    with torch.no_grad():
-        chosen = network_association(canonical, link_scores(model, canonical))[0]
-    assert torch.equal(allocation.offload.argmax(-1), chosen)
+    if pipeline in ("associate", "full-power"):
+        canonical, _ = normalise(batch)
+        with torch.no_grad():
+            chosen = network_association(canonical, link_scores(model, canonical))[0]
+        assert torch.equal(allocation.offload.argmax(-1), chosen)
+
+
+def test_each_refinement_step_is_never_worse_than_the_one_before(model):
+    generator = torch.Generator().manual_seed(5)
+    scenarios = [paper_scenario(12, 4, generator) for _ in range(4)]
+    batch = collate(scenarios)
+    delays = {}
+    for pipeline in ("associate", "improve", "power-control"):
+        allocation = allocate(model, batch, pipeline)
+        delays[pipeline] = [evaluate(s, allocation.scenario(batch, i)).mean for i, s in enumerate(scenarios)]
+    for before, after in zip(delays["associate"], delays["improve"]):
+        assert after <= before * (1 + 1e-12)
+    assert sum(delays["improve"]) < sum(delays["associate"])
+    for before, after in zip(delays["improve"], delays["power-control"]):
+        assert after <= before * (1 + 1e-12)
 
 
 @pytest.mark.parametrize("users, servers", [(1, 1), (1, 7), (7, 1), (500, 100)])

@@ -7,7 +7,7 @@ from service.data import paper_scenario, to_real_units
 from service.problem import (Allocation, Params, Scenario, best_link, collate, computing_lower_bound,
                              denormalise, evaluate, feasibility_violations, kkt_cpu_split, make_feasible, normalise,
                              one_hot_association, optimise_power, relaxed_user_delays,
-                             server_computing_delay, user_delays)
+                             server_computing_delay, single_move_deltas, user_delays)
 
 @pytest.fixture(autouse=True)
 def one_torch_thread():
@@ -152,3 +152,29 @@ def test_normalise_maps_real_units_back_to_paper_proportions():
     paper_delay = evaluate(paper, denormalise(allocation, paper_scale).scenario(paper.as_batch(), 0)).mean
     ratio = float(real.task_size[0] / paper.task_size[0]) / real.params.bandwidth
     assert real_delay == pytest.approx(paper_delay * ratio, rel=1e-9)
+
+
+def test_single_move_deltas_are_the_exact_change_of_the_total_delay():
+    generator = torch.Generator().manual_seed(9)
+    batch = collate([paper_scenario(6, 3, generator), paper_scenario(4, 2, generator, link_density=0.6)])
+    association = best_link(batch)
+    power = torch.rand(batch.gain.shape, generator=generator, dtype=torch.float64) * batch.link_mask
+
+    def total(choice: torch.Tensor) -> torch.Tensor:
+        offload = one_hot_association(batch, choice)
+        return user_delays(batch, Allocation(offload, offload * power, kkt_cpu_split(batch, offload))).total()
+
+    deltas = single_move_deltas(batch, association, power)
+    base = total(association)
+    for scenario in range(2):
+        users, servers = int(batch.user_mask[scenario].sum()), int(batch.server_mask[scenario].sum())
+        for user in range(users):
+            for server in range(servers):
+                value = float(deltas[scenario, user, server])
+                if server == int(association[scenario, user]) or batch.gain[scenario, user, server] == 0:
+                    assert value == math.inf
+                    continue
+                moved = association.clone()
+                moved[scenario, user] = server
+                assert value == pytest.approx(float(total(moved)[scenario] - base[scenario]), rel=1e-9, abs=1e-12)
+    assert bool(torch.isinf(deltas[1, 4:]).all())

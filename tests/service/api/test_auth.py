@@ -14,20 +14,18 @@ def bearer(token: str) -> dict:
     return {"Authorization": f"Bearer {token}"}
 
 
-@pytest.mark.parametrize("method, path, body", [
-    ("POST", "/allocate", dense_body(3, 2)),
-])
-def test_allocate_needs_the_api_token(guarded, method, path, body):
-    missing = guarded.request(method, path, json=body)
-    wrong = guarded.request(method, path, json=body, headers=bearer("guess"))
-    admin = guarded.request(method, path, json=body, headers=bearer(ADMIN))
-    basic = guarded.request(method, path, json=body, headers={"Authorization": f"Basic {API}"})
+def test_allocate_needs_the_api_token(guarded):
+    body = dense_body(3, 2)
+    missing = guarded.post("/allocate", json=body)
+    wrong = guarded.post("/allocate", json=body, headers=bearer("guess"))
+    admin = guarded.post("/allocate", json=body, headers=bearer(ADMIN))
+    basic = guarded.post("/allocate", json=body, headers={"Authorization": f"Basic {API}"})
     assert missing.status_code == basic.status_code == 401
     assert missing.headers["WWW-Authenticate"] == "Bearer"
     assert missing.json()["error"]["code"] == "unauthorized"
     assert wrong.status_code == admin.status_code == 403
     assert wrong.json()["error"]["code"] == "forbidden"
-    assert guarded.request(method, path, json=body, headers=bearer(API)).status_code == 200
+    assert guarded.post("/allocate", json=body, headers=bearer(API)).status_code == 200
 
 
 @pytest.mark.parametrize("method, path", [

@@ -60,3 +60,22 @@ def test_corrupt_active_version_falls_back_to_the_previous_good_one(model_store_
     assert client.get("/readyz").json()["model_version"] == "1"
     assert client.post("/allocate", json=dense_body(4, 2)).headers["X-Model-Version"] == "1"
     assert f"active model version {second} refused" in caplog.text
+
+
+def test_finetune_validation_names_the_scenario_and_field(client):
+    good = dense_body(4, 2)
+    bad = dense_body(4, 2)
+    bad["channel_gains"][1] = [0.5]
+    response = client.post("/finetune", json={"scenarios": [good, bad]})
+    assert response.status_code == 422
+    assert response.json()["error"]["details"][0] == {
+        "field": "scenarios[1].channel_gains[1]",
+        "message": "scenarios[1].channel_gains row 1 has 1 values, expected 2 (one per server)"}
+    too_many = client.post("/finetune", json={"scenarios": [good, good], "steps": 10**6})
+    assert too_many.status_code == 422 and too_many.json()["error"]["details"][0]["field"] == "steps"
+    alone = client.post("/finetune", json={"scenarios": [good], "use_recent_traffic": False})
+    assert alone.status_code == 422
+    assert "at least 2 scenarios, got 1" in alone.json()["error"]["message"]
+    unknown = client.post("/finetune", json={"epochs": 3})
+    assert unknown.status_code == 422 and unknown.json()["error"]["details"][0]["field"] == "epochs"
+    assert client.app.state.service.jobs.busy() is False

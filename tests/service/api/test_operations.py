@@ -75,3 +75,16 @@ def test_concurrency_limit_answers_429_with_retry_after(make_client):
     assert rejected.json()["error"]["code"] == "overloaded"
     assert first["response"].status_code == 200
     assert client.post("/allocate", json=dense_body(4, 2)).status_code == 200
+
+
+def test_an_unexpected_error_is_a_500_in_the_error_body_with_the_headers(client):
+    def broken(parsed, solver):
+        raise RuntimeError("solver exploded")
+
+    client.app.state.service.solve = broken
+    response = client.post("/allocate", json=dense_body(4, 2), headers={"X-Request-ID": "boom-1"})
+    assert response.status_code == 500
+    assert response.json()["error"]["code"] == "internal_error"
+    assert response.headers["X-Model-Version"] == "1"
+    assert response.headers["X-Request-ID"] == "boom-1"
+    assert client.get("/healthz").status_code == 200

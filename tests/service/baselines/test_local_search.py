@@ -117,6 +117,8 @@ def test_never_worse_than_its_start_and_max_rounds_bounds_the_work():
     searched = local_search(scenario, time_budget_s=None, initial_association=everyone_on_zero)
     assert evaluate(scenario, searched).mean < evaluate(scenario, untouched).mean
     assert feasibility_violations(scenario, searched) == []
+    # No budget at all still gives the (power-controlled) start, feasible.
+    assert feasibility_violations(scenario, local_search(scenario, time_budget_s=0.0)) == []
 
 
 def test_rejects_a_start_on_an_absent_link():
@@ -146,3 +148,15 @@ def test_benchmark_rows_are_consistent():
     assert (row["servers"], row["users"], row["instances"]) == (3, 6, 2)
     assert row["ratio"] == pytest.approx(row["local_search_mean_delay"] / row["multi_start_mean_delay"])
     assert 1.0 <= row["ratio"] <= row["worst_ratio"]
+
+
+def test_real_units_give_the_same_association():
+    # SPEC "Scale": the same cell in bits, cycles/s and 1e-10 gains has the same optimum.
+    scenario = random_scenario(15, 5, 11)
+    params = Params(bandwidth=1e6, noise_power=1e-9 * 1e-10 * 0.5, cycles_per_bit=100.0, p_max=0.5)
+    real = Scenario(scenario.task_size * 1e6, scenario.cpu * 1e8, scenario.gain * 1e-10, params)
+    normalised = local_search(scenario, time_budget_s=None)
+    in_real_units = local_search(real, time_budget_s=None)
+    assert torch.equal(normalised.offload, in_real_units.offload)
+    assert torch.allclose(in_real_units.power, normalised.power * 0.5, rtol=1e-9)
+    assert feasibility_violations(real, in_real_units) == []
