@@ -181,6 +181,7 @@ class ModelStore:
         """Write ``model`` as a new version (id one above the highest) and return its id."""
         self.versions_dir.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=".tmp-", dir=self.versions_dir))
+        staging.chmod(0o755)  # mkdtemp makes it private; a version is as readable as its store
         try:
             weights = staging / WEIGHTS_FILE
             state = {name: tensor.detach().cpu().clone() for name, tensor in model.state_dict().items()}

@@ -23,15 +23,17 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from model_store.store import ModelStore, StoreError
+from service.api.answers import Solved
 from service.api.errors import install_handlers
 from service.api.middleware import ServiceMiddleware
-from service.api.schemas import AllocateRequest, FinetuneRequest
+from service.api.routes import router
 from service.api.scenarios import ParsedScenario
+from service.api.schemas import AllocateRequest, FinetuneRequest
 from service.data import paper_scenario
 from service.jobs import JobRunner
 from service.metrics import Metrics
 from service.model import LOGNN
-from service.problem import Allocation, Scenario, evaluate, feasibility_violations
+from service.problem import Allocation, Scenario, feasibility_violations
 from service.settings import Settings
 from service.solvers import SolverContext, SolverSpec, registry
 
@@ -49,14 +51,6 @@ class Serving:
     version: str
     model: LOGNN
     manifest: dict
-
-
-@dataclass(frozen=True)
-class Solved:
-    solver: str
-    model_version: str | None
-    allocation: Allocation
-    inference_s: float
 
 
 def resolve_device(setting: str) -> torch.device:
@@ -192,25 +186,6 @@ class Service:
         self.executor.shutdown(wait=True, cancel_futures=True)
 
 
-def response_body(parsed: ParsedScenario, solved: Solved) -> dict:
-    """The /allocate answer. ``predicted_delay`` is evaluated on the very floats returned:
-    Python floats are the tensors' float64 values, and JSON round-trips them exactly."""
-    allocation = solved.allocation
-    report = evaluate(parsed.scenario, allocation)
-    carries = (allocation.offload != 0) | (allocation.power != 0) | (allocation.cpu_share != 0)
-    rows, columns = torch.nonzero(carries, as_tuple=True)
-    offload, power, cpu = (t[rows, columns].tolist() for t in
-                           (allocation.offload, allocation.power, allocation.cpu_share))
-    links = [{"user": parsed.user_ids[i], "server": parsed.server_ids[j], "offload": x, "power": p, "cpu": f}
-             for i, j, x, p, f in zip(rows.tolist(), columns.tolist(), offload, power, cpu, strict=True)]
-    transmission, computing = report.transmission.tolist(), report.computing.tolist()
-    users = [{"id": uid, "delay": t + c, "transmission_delay": t, "computing_delay": c}
-             for uid, t, c in zip(parsed.user_ids, transmission, computing, strict=True)]
-    return {"model_version": solved.model_version, "solver": solved.solver, "allocations": links, "users": users,
-            "predicted_delay": {"mean": report.mean, "total": report.total, "max": report.max},
-            "inference_ms": solved.inference_s * 1000.0}
-
-
 BODY_MODELS = (AllocateRequest, FinetuneRequest)
 
 
@@ -232,8 +207,6 @@ def _openapi(app: FastAPI) -> Callable[[], dict]:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app; the model is loaded by the lifespan, never at import."""
-    from service.api.routes import router
-
     settings = settings or Settings()
     metrics = Metrics()
 

@@ -14,6 +14,7 @@ with the reason, so no job silently disappears.
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import math
@@ -28,7 +29,13 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
+import torch
+
+from model_store.store import ModelStore
+from service.allocator import DEFAULT_PIPELINE
+from service.model import LOGNN
 from service.problem import Scenario
+from service.training import Callback, TrainConfig, fit, mean_delay
 
 log = logging.getLogger(__name__)
 
@@ -36,8 +43,6 @@ FINAL_STATUSES = ("succeeded", "rejected", "failed", "cancelled")
 # Progress is persisted at most this often; status changes are persisted at once.
 PERSIST_INTERVAL_S = 1.0
 CANCEL_GRACE_S = 10.0
-# The training process yields the CPU to /allocate: it runs at the lowest scheduling priority.
-FINETUNE_NICENESS = 19
 
 
 class JobConflict(Exception):
@@ -65,6 +70,7 @@ class JobSpec:
     seed: int
     threads: int
     data: dict
+    niceness: int = 19
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -294,38 +300,36 @@ def run_training_process(spec: JobSpec, messages, cancelled, parent_pid: int) ->
         messages.put({"kind": "done", "status": "failed", "error": f"{type(error).__name__}: {error}"})
 
 
+class _Report(Callback):
+    """Sends each step's loss to the server; stops on cancel or when the server is gone."""
+
+    def __init__(self, messages, cancelled, parent_pid: int) -> None:
+        self.messages = messages
+        self.cancelled = cancelled
+        self.parent_pid = parent_pid
+
+    def on_step(self, step: int, total: int, loss: float) -> None:
+        self.messages.put({"kind": "step", "step": step, "total": total, "loss": loss})
+
+    def should_stop(self) -> bool:
+        # An orphaned child (the service was killed) stops instead of training on.
+        return self.cancelled.is_set() or os.getppid() != self.parent_pid
+
+
 def _fine_tune(spec: JobSpec, messages, cancelled, parent_pid: int) -> dict:
-    import copy
-
-    import torch
-
-    from model_store.store import ModelStore
-    from service.allocator import DEFAULT_PIPELINE
-    from service.training import Callback, TrainConfig, fit, mean_delay
-
     torch.set_num_threads(spec.threads)
-    os.nice(FINETUNE_NICENESS)
-
-    class Report(Callback):
-        def on_step(self, step: int, total: int, loss: float) -> None:
-            messages.put({"kind": "step", "step": step, "total": total, "loss": loss})
-
-        def should_stop(self) -> bool:
-            # An orphaned child (the service was killed) stops instead of training on.
-            return cancelled.is_set() or os.getppid() != parent_pid
-
+    os.nice(spec.niceness)
+    report = _Report(messages, cancelled, parent_pid)
     store = ModelStore(Path(spec.store_root))
     base = store.load(spec.base_version)
     candidate = copy.deepcopy(base.model)
     config = TrainConfig(steps=spec.steps, learning_rate=spec.learning_rate,
                          batch_size=min(32, len(spec.train)), seed=spec.seed,
                          eval_every=max(1, spec.steps // 5), threads=spec.threads, eval_pipeline=DEFAULT_PIPELINE)
-    report = Report()
     result = fit(candidate, spec.train, config, validation=spec.held_out, callbacks=[report])
     if report.should_stop():
         return {"kind": "done", "status": "cancelled"}
     candidate.load_state_dict(result.best_state)
-    candidate.eval()
     validation = {"active": mean_delay(base.model, spec.held_out, DEFAULT_PIPELINE),
                   "candidate": mean_delay(candidate, spec.held_out, DEFAULT_PIPELINE)}
     if not math.isfinite(validation["candidate"]):
@@ -334,14 +338,21 @@ def _fine_tune(spec: JobSpec, messages, cancelled, parent_pid: int) -> dict:
         return {"kind": "done", "status": "rejected",
                 "error": f"the candidate's held-out mean delay is {validation['candidate']} (training diverged)"}
     messages.put({"kind": "validation", "validation": validation})
+    if report.should_stop():
+        return {"kind": "done", "status": "cancelled"}
     if not validation["candidate"] <= validation["active"]:
         return {"kind": "done", "status": "rejected"}
+    return {"kind": "done", "status": "succeeded",
+            "version": _publish(store, candidate, spec, validation, result.best_metrics.get("step"))}
+
+
+def _publish(store: ModelStore, candidate: LOGNN, spec: JobSpec, validation: dict, best_step: int | None) -> str:
+    """Publish (not activate: the server does that) with the validation figures in the manifest."""
     metrics = {"held_out_mean_delay": validation["candidate"],
                "parent_held_out_mean_delay": validation["active"],
-               "held_out_pipeline": DEFAULT_PIPELINE, "best_step": result.best_metrics.get("step")}
+               "held_out_pipeline": DEFAULT_PIPELINE, "best_step": best_step}
     training_data = {**spec.data, "source": "fine-tune", "steps": spec.steps,
                      "learning_rate": spec.learning_rate, "seed": spec.seed}
-    version = store.publish(candidate, parent=spec.base_version, training_data=training_data,
-                            metrics=metrics, activate=False)
-    return {"kind": "done", "status": "succeeded", "version": version}
-
+    candidate.eval()
+    return store.publish(candidate, parent=spec.base_version, training_data=training_data,
+                         metrics=metrics, activate=False)

@@ -29,6 +29,8 @@ class Settings(BaseSettings):
     torch_threads: int = Field(1, ge=1, description="torch intra-op threads per /allocate solver thread")
     solver_workers: int = Field(2, ge=1, description="threads that run solvers off the event loop")
     finetune_threads: int = Field(1, ge=1, description="torch threads of the fine-tune process")
+    finetune_niceness: int = Field(19, ge=0, le=19, description="scheduling niceness of the fine-tune process; "
+                                   "19 yields the CPU to /allocate")
 
     max_users: int = Field(1000, ge=1)
     max_servers: int = Field(200, ge=1)

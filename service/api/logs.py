@@ -10,8 +10,10 @@ from datetime import datetime, timezone
 
 request_id_var: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
 
-# Attributes every LogRecord has; anything else was passed through ``extra=`` and is logged.
-_STANDARD = set(vars(logging.LogRecord("", 0, "", 0, "", (), None))) | {"message", "asctime", "request_id"}
+# Attributes every LogRecord has; anything else was passed through ``extra=`` and is logged,
+# except uvicorn's ANSI-coloured duplicate of the message.
+_NOT_EXTRA = {"message", "asctime", "request_id", "color_message"}
+_STANDARD = set(vars(logging.LogRecord("", 0, "", 0, "", (), None))) | _NOT_EXTRA
 
 
 class RequestIdFilter(logging.Filter):

@@ -16,11 +16,20 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ValidationError
 
 from model_store.store import CorruptVersion, UnknownVersion
+from service.api.answers import response_body
 from service.api.errors import ApiError, invalid, validation_problems
 from service.api.scenarios import ParsedScenario, bad_request, check_solver, read_scenario
-from service.api.schemas import (AllocateRequest, AllocateResponse, ErrorResponse, FinetuneAccepted,
-                                 FinetuneRequest, HealthOut, JobOut, ModelOut, ModelsOut)
-from service.app import response_body
+from service.api.schemas import (
+    AllocateRequest,
+    AllocateResponse,
+    ErrorResponse,
+    FinetuneAccepted,
+    FinetuneRequest,
+    HealthOut,
+    JobOut,
+    ModelOut,
+    ModelsOut,
+)
 from service.jobs import JobConflict, JobFinished, JobSpec, UnknownJob
 from service.settings import Settings, get_settings
 
@@ -162,7 +171,7 @@ def _job_spec(service, raw: bytes) -> JobSpec:
     data = {"from_body": len(from_body), "from_recent_traffic": len(from_traffic), "train": len(train),
             "held_out": len(held_out)}
     return JobSpec(str(settings.model_store), serving.version, train, held_out, body.steps, body.learning_rate,
-                   body.seed, settings.finetune_threads, data)
+                   body.seed, settings.finetune_threads, data, settings.finetune_niceness)
 
 
 def _conflict() -> ApiError:
@@ -224,7 +233,9 @@ async def active_model(service=Depends(get_service)) -> dict:
     if serving is None:
         raise ApiError(503, f"no model is being served: {service.not_ready_reason}")
     entries = await service.run(service.store.versions)
-    return next(_model_out(entry, serving) for entry in entries if entry["version"] == serving)
+    gone = {"version": serving, "active": False, "good": False, "lineage": [serving],
+            "error": "the serving version is no longer in the store"}
+    return _model_out(next((entry for entry in entries if entry["version"] == serving), gone), serving)
 
 
 @router.post("/models/{version}/activate", response_model=ModelOut, tags=["models"],

@@ -436,19 +436,16 @@ def search_association(cell: _Cell, association: torch.Tensor, deadline: float |
         if deadline is not None and round_started + last_round + reserve > deadline:
             break
         threshold = -MIN_RELATIVE_GAIN * abs(search.objective())
-        moves = search.best_moves(threshold)
-        if moves:
-            moves = moves if max_rounds is None else moves[:max_rounds - rounds]
+        left = None if max_rounds is None else max_rounds - rounds
+        if moves := search.best_moves(threshold)[:left]:
             search.apply_moves(moves)
-            rounds += len(moves)
-        elif swaps := search.best_swaps(threshold):
-            search.apply_swaps(swaps)
-            rounds += len(swaps)
-        elif exchanges := search.best_exchanges(threshold):
-            search.apply_exchanges(exchanges)
-            rounds += len(exchanges)
+        elif moves := search.best_swaps(threshold)[:left]:
+            search.apply_swaps(moves)
+        elif moves := search.best_exchanges(threshold)[:left]:
+            search.apply_exchanges(moves)
         else:
             break
+        rounds += len(moves)
         last_round = time.perf_counter() - round_started
     return search.association
 

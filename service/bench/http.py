@@ -70,7 +70,7 @@ def register(kinds) -> None:
     parser.add_argument("--servers", type=int, default=30)
     parser.add_argument("--requests", type=int, default=400, help="measured requests per server (bounded)")
     parser.add_argument("--rounds", type=int, default=8, help="interleaved rounds the requests are split into")
-    parser.add_argument("--finetune-requests", type=int, default=200, help="requests measured while fine-tuning")
+    parser.add_argument("--finetune-requests", type=int, default=600, help="requests measured while fine-tuning")
     parser.add_argument("--model-store", type=Path, default=None, help="store to copy (default: the shipped one)")
     parser.add_argument("--json-out", type=Path, help="also write the results as JSON here")
     parser.set_defaults(handler=run)

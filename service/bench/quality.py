@@ -48,8 +48,16 @@ def reference_delays(scenarios: Sequence[Scenario], local_search_budget_s: float
     rows = {"equal-split": statistics.mean(evaluate(s, equal_split_allocation(s)).mean for s in scenarios)}
     if local_search_budget_s is not None:
         from service.baselines.local_search import local_search
-        rows["local-search"] = statistics.mean(
-            evaluate(s, local_search(s, time_budget_s=local_search_budget_s, seed=0)).mean for s in scenarios)
+        delays, wall, cpu = [], [], []
+        for scenario in scenarios:
+            started, started_cpu = time.perf_counter(), time.process_time()
+            allocation = local_search(scenario, time_budget_s=local_search_budget_s, seed=0)
+            wall.append(time.perf_counter() - started)
+            cpu.append(time.process_time() - started_cpu)
+            delays.append(evaluate(scenario, allocation).mean)
+        rows["local-search"] = statistics.mean(delays)
+        rows["local_search_ms"] = 1e3 * statistics.median(wall)
+        rows["local_search_cpu_ms"] = 1e3 * statistics.median(cpu)
     return rows
 
 
@@ -154,12 +162,13 @@ def markdown(result: dict) -> str:
         lines += [f"### Mean delay per user, {title}", ""]
         header = ["M", "N", "paper LOGNN", "equal-split", *PIPELINES]
         if has_reference:
-            header += ["local-search", f"{DEFAULT_PIPELINE} / local-search"]
+            header += ["local-search", f"{DEFAULT_PIPELINE} / local-search", "local-search median wall / CPU ms"]
         lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         for row in rows:
             cells = [_format(row.get(name)) for name in columns]
             if has_reference:
-                cells.append(f"{row[DEFAULT_PIPELINE] / row['local-search']:.3f}")
+                cells += [f"{row[DEFAULT_PIPELINE] / row['local-search']:.3f}",
+                          f"{row['local_search_ms']:.1f} / {row['local_search_cpu_ms']:.1f}"]
             lines.append("| " + " | ".join(cells) + " |")
         if has_reference:
             ratios = [row[DEFAULT_PIPELINE] / row["local-search"] for row in rows]
@@ -211,10 +220,11 @@ def run_quality(args: argparse.Namespace) -> int:
     model, source = load_model(args)
     budget = None if args.no_local_search else args.local_search_budget
     started = time.perf_counter()
+    load_before = " ".join(f"{value:.2f}" for value in os.getloadavg())
     result = run(model, args.quick, budget, args.seed)
     text = (f"## lognn bench quality{' --quick' if args.quick else ''} ({source}, "
             f"default pipeline {DEFAULT_PIPELINE}, local-search budget {budget} s)\n\n" + markdown(result)
-            + f"\nwall time {time.perf_counter() - started:.0f} s\n")
+            + f"\nwall time {time.perf_counter() - started:.0f} s; load average at the start {load_before}\n")
     if args.layout:
         from service.bench.layout import layout_markdown, layout_rows
         text += "\n" + layout_markdown(layout_rows())

@@ -73,7 +73,7 @@ def test_each_refinement_step_is_never_worse_than_the_one_before(model):
 def test_sizes_from_one_by_one_to_five_hundred_by_one_hundred(users, servers):
     small = LOGNN(LOGNNConfig(hidden=16)).eval()
     scenario = paper_scenario(users, servers, torch.Generator().manual_seed(users * 1000 + servers))
-    allocation = allocate(small, scenario.as_batch(), "associate").scenario(scenario.as_batch(), 0)
+    allocation = allocate(small, scenario.as_batch()).scenario(scenario.as_batch(), 0)
     assert feasibility_violations(scenario, allocation) == []
 
 
@@ -98,3 +98,29 @@ def test_sparse_and_dense_inputs_give_the_same_allocation(model):
     first = allocate(model, dense.as_batch())
     second = allocate(model, sparse.as_batch())
     assert torch.equal(first.offload, second.offload) and torch.equal(first.power, second.power)
+
+
+def test_permuting_users_and_servers_permutes_the_default_allocation(model):
+    generator = torch.Generator().manual_seed(6)
+    scenario = paper_scenario(9, 4, generator, link_density=0.8)
+    users, servers = torch.randperm(9, generator=generator), torch.randperm(4, generator=generator)
+    permuted = Scenario(scenario.task_size[users], scenario.cpu[servers], scenario.gain[users][:, servers],
+                        scenario.params)
+    base = allocate(model, scenario.as_batch()).scenario(scenario.as_batch(), 0)
+    moved = allocate(model, permuted.as_batch()).scenario(permuted.as_batch(), 0)
+    for original, shuffled in zip((base.offload, base.power, base.cpu_share),
+                                  (moved.offload, moved.power, moved.cpu_share)):
+        assert torch.allclose(shuffled, original[users][:, servers], rtol=1e-5, atol=1e-12)
+
+
+def test_a_batched_allocation_equals_single_allocations(model):
+    generator = torch.Generator().manual_seed(7)
+    scenarios = [paper_scenario(10, 3, generator), paper_scenario(4, 4, generator, link_density=0.5)]
+    batch = collate(scenarios)
+    together = allocate(model, batch)
+    for index, scenario in enumerate(scenarios):
+        alone = allocate(model, scenario.as_batch()).scenario(scenario.as_batch(), 0)
+        mixed = together.scenario(batch, index)
+        assert torch.equal(mixed.offload, alone.offload)
+        assert torch.allclose(mixed.power, alone.power, rtol=1e-5, atol=1e-12)
+        assert torch.allclose(mixed.cpu_share, alone.cpu_share, rtol=1e-9)

@@ -79,3 +79,13 @@ def test_finetune_validation_names_the_scenario_and_field(client):
     unknown = client.post("/finetune", json={"epochs": 3})
     assert unknown.status_code == 422 and unknown.json()["error"]["details"][0]["field"] == "epochs"
     assert client.app.state.service.jobs.busy() is False
+
+
+def test_active_model_survives_its_directory_being_removed(model_store_copy, client):
+    import shutil
+
+    shutil.rmtree(model_store_copy.versions_dir / "1")
+    active = client.get("/models/active")
+    assert active.status_code == 200
+    assert active.json()["serving"] and not active.json()["good"]
+    assert client.post("/allocate", json=dense_body(4, 2)).headers["X-Model-Version"] == "1"

@@ -1,0 +1,37 @@
+"""The /allocate answer: a solver's allocation turned into the SPEC response body."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from service.api.scenarios import ParsedScenario
+from service.problem import Allocation, evaluate
+
+
+@dataclass(frozen=True)
+class Solved:
+    solver: str
+    model_version: str | None
+    allocation: Allocation
+    inference_s: float
+
+
+def response_body(parsed: ParsedScenario, solved: Solved) -> dict:
+    """The /allocate answer. ``predicted_delay`` is evaluated on the very floats returned:
+    Python floats are the tensors' float64 values, and JSON round-trips them exactly."""
+    allocation = solved.allocation
+    report = evaluate(parsed.scenario, allocation)
+    carries = (allocation.offload != 0) | (allocation.power != 0) | (allocation.cpu_share != 0)
+    rows, columns = torch.nonzero(carries, as_tuple=True)
+    offload, power, cpu = (t[rows, columns].tolist() for t in
+                           (allocation.offload, allocation.power, allocation.cpu_share))
+    links = [{"user": parsed.user_ids[i], "server": parsed.server_ids[j], "offload": x, "power": p, "cpu": f}
+             for i, j, x, p, f in zip(rows.tolist(), columns.tolist(), offload, power, cpu, strict=True)]
+    transmission, computing = report.transmission.tolist(), report.computing.tolist()
+    users = [{"id": uid, "delay": t + c, "transmission_delay": t, "computing_delay": c}
+             for uid, t, c in zip(parsed.user_ids, transmission, computing, strict=True)]
+    return {"model_version": solved.model_version, "solver": solved.solver, "allocations": links, "users": users,
+            "predicted_delay": {"mean": report.mean, "total": report.total, "max": report.max},
+            "inference_ms": solved.inference_s * 1000.0}
