@@ -44,7 +44,6 @@ class TrainConfig:
     cpu_head_weight: float = 0.2
     rate_floor: float = 1e-9
     sqrt_eps: float = 1e-12
-    offload_noise: float = 0.0
     eval_pipeline: str = DEFAULT_PIPELINE
     threads: int = 1
     min_servers: int = 2
@@ -141,8 +140,6 @@ def training_loss(model: LOGNN, batch: Batch, config: TrainConfig) -> torch.Tens
     """
     canonical, _ = normalise(batch)
     scores = link_scores(model, canonical)
-    if model.training and config.offload_noise > 0:
-        scores = scores._replace(offload=scores.offload + config.offload_noise * _gumbel(scores.offload))
     offload = soft_offload(canonical, scores)
     power = link_power(canonical, scores)
     delays = relaxed_user_delays(canonical, offload, power, config.rate_floor, config.sqrt_eps)
@@ -151,11 +148,6 @@ def training_loss(model: LOGNN, batch: Batch, config: TrainConfig) -> torch.Tens
     if config.cpu_head_weight > 0:
         loss = loss + config.cpu_head_weight * _cpu_head_loss(canonical, scores, offload.detach(), bound, config)
     return loss
-
-
-def _gumbel(like: torch.Tensor) -> torch.Tensor:
-    uniform = torch.rand_like(like).clamp(1e-9, 1 - 1e-9)
-    return -torch.log(-torch.log(uniform))
 
 
 def _cpu_head_loss(canonical: Batch, scores, offload: torch.Tensor, bound: torch.Tensor,
@@ -378,8 +370,13 @@ def register(subparsers) -> None:
 
 
 def config_from_args(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
-    """The run's config: ``base`` (a resumed run's own), then --config, --quick, then flags."""
-    values: dict = dict(base or {})
+    """The run's config: ``base`` (a resumed run's own), then --config, --quick, then flags.
+
+    Fields of ``base`` that this version no longer knows are dropped, so a checkpoint of an
+    older trainer still resumes; a --config file must name known fields only.
+    """
+    known = {f.name for f in fields(TrainConfig)}
+    values: dict = {name: value for name, value in (base or {}).items() if name in known}
     if args.config is not None:
         values.update(json.loads(args.config.read_text()))
     if args.quick:
