@@ -189,7 +189,7 @@ def _finetune(args: argparse.Namespace, client: LognnClient) -> int:
             if job.progress.total and bar.total != job.progress.total:
                 bar.total = job.progress.total
             bar.n = job.progress.step
-            bar.set_postfix(status=job.status, loss=f"{job.loss[-1]:.4g}" if job.loss else "-")
+            bar.set_postfix(status=job.status, loss=f"{job.loss[-1]:.4g}" if job.loss and job.loss[-1] is not None else "-")
         job = client.wait_for_job(accepted.job_id, poll_interval=args.poll_interval,
                                   timeout=args.wait_timeout, progress=show)
     if args.json:

@@ -122,7 +122,7 @@ class Job(_Response):
     job_id: str
     status: str
     progress: JobProgress = Field(default_factory=JobProgress)
-    loss: list[float] = Field(default_factory=list)
+    loss: list[float | None] = Field(default_factory=list)  # None: a step whose loss was not finite
     validation: JobValidation = Field(default_factory=JobValidation)
     model_version: str | None = None
     base_version: str | None = None

@@ -68,13 +68,14 @@ def to_real_units(scenario: Scenario, generator: torch.Generator) -> Scenario:
 
 @dataclass(frozen=True)
 class PaperDistribution:
-    """A sampler of training groups: each call draws ``group_size`` cells of one size.
+    """A sampler of training batches: each call draws one group of cells of one size.
 
     M is uniform in [min_servers, max_servers], N = round(ratio * M) with the ratio uniform
     in [min_ratio, max_ratio]. One size per group keeps padding (wasted compute) at zero; the
-    sizes still mix across groups (``equal_links`` scales the group to the cell size). A ``real_units_fraction`` of cells is re-expressed in
-    real units and a ``sparse_fraction`` drops links at random, so normalisation and
-    absent links are both exercised in training.
+    sizes still mix across groups. A group holds ``group_size`` cells, or with ``equal_links``
+    as many as cost about the same as ``group_size`` reference cells. A
+    ``real_units_fraction`` of cells is re-expressed in real units and a ``sparse_fraction``
+    drops links at random, so normalisation and absent links are both exercised in training.
     """
 
     min_servers: int = 2

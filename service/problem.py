@@ -666,7 +666,8 @@ def single_move_deltas(batch: Batch, association: torch.Tensor, link_power: torc
     after_leave = _delay_or_zero(task.unsqueeze(-2), own.unsqueeze(-2), left.clamp(min=0.0), noise.unsqueeze(-1),
                                  scale.unsqueeze(-1), same)
     home_load = load.gather(-1, association)
-    leave_cost = after_leave.sum(-1) + cycles * (home_load - roots).clamp(min=0.0).square() / cpu.gather(-1, association)
+    home_cpu = cpu.gather(-1, association)
+    leave_cost = after_leave.sum(-1) + cycles * (home_load - roots).clamp(min=0.0).square() / home_cpu
     # ... and once user i joins user k's server, adding its received power there.
     joining = received.gather(-1, association.unsqueeze(-2).expand(-1, association.shape[-1], -1))
     others = (home_total - own).unsqueeze(-2) + joining

@@ -107,7 +107,8 @@ class TrainingState:
         return {"config": self.model.config.to_dict(), "train_config": asdict(config),
                 "state_dict": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "generator": self.generator.get_state(),
-                "step": self.step, "elapsed_s": self.elapsed_s, "best_metrics": self.best_metrics, "best_state": self.best_state,
+                "step": self.step, "elapsed_s": self.elapsed_s, "best_metrics": self.best_metrics,
+                "best_state": self.best_state,
                 "history": self.history}
 
     def restore(self, checkpoint: dict) -> None:
@@ -363,7 +364,8 @@ def register(subparsers) -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/train"), help="run directory (checkpoints, history)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--init", type=Path, help="start from this checkpoint's weights (fine-tuning)")
-    parser.add_argument("--publish", type=Path, metavar="STORE_DIR", help="publish the best model into this model store")
+    parser.add_argument("--publish", type=Path, metavar="STORE_DIR",
+                        help="publish the best model into this model store")
     parser.add_argument("--bench-quick", action="store_true",
                         help="with --publish: add the quick quality benchmark's summary to the manifest metrics")
     parser.set_defaults(handler=run_train)

@@ -187,8 +187,10 @@ def markdown(result: dict) -> str:
 
 
 def register(kinds) -> None:
-    parser = kinds.add_parser("quality", help="delay of the learned allocator per size, beside the paper and local search")
-    parser.add_argument("--quick", action="store_true", help="5 instances at M in {2, 5, 15, 30} instead of 30 at 18 sizes")
+    parser = kinds.add_parser("quality",
+                              help="delay of the learned allocator per size, beside the paper and local search")
+    parser.add_argument("--quick", action="store_true",
+                        help="5 instances at M in {2, 5, 15, 30} instead of 30 at 18 sizes")
     parser.add_argument("--model-store", type=Path, help="model store directory (default: the shipped one)")
     parser.add_argument("--version", help="model version (default: the active one)")
     parser.add_argument("--checkpoint", type=Path, help="a training run's best.pt instead of a store version")
