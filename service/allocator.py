@@ -14,6 +14,8 @@ that reading).
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from service.model import LOGNN, LinkOutputs, masked_softmax
@@ -22,10 +24,12 @@ from service.problem import (Allocation, Batch, denormalise, kkt_cpu_split, make
 
 PIPELINES = ("paper", "kkt", "associate", "full-power", "improve", "power-control")
 DEFAULT_PIPELINE = "improve"
-# Rounds of simultaneous single-user moves: the default pipeline's few fit the 5 ms budget
-# at N = 90, M = 30 (docs/BENCHMARKS.md); power-control spends more for quality.
+# Rounds of simultaneous single-user moves per ROUND_USERS users (a round moves at most one
+# user per pair of servers, so bigger cells need more rounds): the default pipeline's 3 fit
+# the 5 ms budget at N = 90, M = 30 (docs/BENCHMARKS.md); power-control spends more.
 IMPROVE_ROUNDS = 3
 POLISH_ROUNDS = 8
+ROUND_USERS = 90
 # Per-server power-control iterations of the power-control pipeline (started from the network's powers).
 POWER_CONTROL_STEPS = 10
 
@@ -72,8 +76,8 @@ def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_P
     - ``associate``: each user's largest-offload link carries the whole task at the
       network's power for that link, every other link is exactly 0, CPU by KKT;
     - ``full-power``: as associate, but at p_max (the SPEC's reference post-processing);
-    - ``improve`` (default): as associate, then ``IMPROVE_ROUNDS`` rounds of exact improving
-      single-user moves at the network's powers;
+    - ``improve`` (default): as associate, then ``IMPROVE_ROUNDS`` rounds (per ``ROUND_USERS``
+      users) of exact improving single-user moves at the network's powers;
     - ``power-control``: ``POLISH_ROUNDS`` rounds of moves, then per-server power control.
     """
     if pipeline not in PIPELINES:
@@ -88,6 +92,7 @@ def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_P
     power = link_power(canonical, scores)
     if pipeline in ("improve", "power-control"):
         rounds = IMPROVE_ROUNDS if pipeline == "improve" else POLISH_ROUNDS
+        rounds = math.ceil(rounds * max(1.0, canonical.gain.shape[-2] / ROUND_USERS))
         association = improve_association(canonical, association, power, rounds)
         offload = one_hot_association(canonical, association)
     power = offload * power

@@ -78,7 +78,7 @@ class PaperBenchConfig:
 
     servers: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 15, 20, 25, 30)
     ratios: tuple[int, ...] = (3, 2)
-    instances: int = 5
+    instances: int = 10
     seed: int = 0
     ga: GAConfig = GAConfig()
     mlp_samples: int = 1024
