@@ -19,8 +19,8 @@ import math
 import torch
 
 from service.model import LOGNN, LinkOutputs, masked_softmax
-from service.problem import (Allocation, Batch, denormalise, kkt_cpu_split, make_feasible, normalise,
-                             one_hot_association, server_power_control, single_move_deltas)
+from service.problem import (Allocation, Batch, denormalise, fill_server_power, kkt_cpu_split, make_feasible,
+                             normalise, one_hot_association, server_power_control, single_move_deltas)
 
 PIPELINES = ("paper", "kkt", "associate", "full-power", "improve", "power-control")
 DEFAULT_PIPELINE = "improve"
@@ -74,7 +74,9 @@ def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_P
     - ``paper``: plain softmax heads, repaired only where feasibility demands it;
     - ``kkt``: as paper, but the CPU is split by the closed-form KKT rule;
     - ``associate``: each user's largest-offload link carries the whole task at the
-      network's power for that link, every other link is exactly 0, CPU by KKT;
+      network's power for that link, scaled up per server until its strongest sender is at
+      p_max (never worse: :func:`service.problem.fill_server_power`); every other link is
+      exactly 0, CPU by KKT;
     - ``full-power``: as associate, but at p_max (the SPEC's reference post-processing);
     - ``improve`` (default): as associate, then ``IMPROVE_ROUNDS`` rounds (per ``ROUND_USERS``
       users) of exact improving single-user moves at the network's powers;
@@ -95,7 +97,7 @@ def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_P
         rounds = math.ceil(rounds * max(1.0, canonical.gain.shape[-2] / ROUND_USERS))
         association = improve_association(canonical, association, power, rounds)
         offload = one_hot_association(canonical, association)
-    power = offload * power
+    power = fill_server_power(canonical, offload, offload * power)
     if pipeline == "power-control":
         power = server_grouped_power(canonical, association, power, POWER_CONTROL_STEPS)
     return Allocation(offload, power, kkt_cpu_split(canonical, offload))

@@ -426,58 +426,19 @@ def _feasible_cpu(batch: Batch, offload: torch.Tensor, cpu_share: torch.Tensor |
     return cpu * scale
 
 
-def optimise_power(batch: Batch, offload: torch.Tensor, steps: int = 40,
-                   initial: torch.Tensor | None = None) -> torch.Tensor:
-    """[B, N, M] transmit powers for a fixed offload, by projected descent on log-power.
+def fill_server_power(batch: Batch, offload: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
+    """[B, N, M] powers scaled up, server by server, until the strongest sender is at p_max.
 
-    Once the offload is fixed the servers decouple: each server's users compete only with
-    each other, so every server keeps its own best iterate. Only links that carry data get
-    power, each at most p_max / (its user's number of carrying links), so every user's total
-    stays within p_max. The descent works on log p, because good powers span orders of
-    magnitude, with Adam-style normalised steps. It never ends worse than its start (full
-    power on every carrying link, or ``initial``).
+    For an allocation where every user carries data on one link only. Scaling every power
+    on one server's band by the same factor above 1 raises every SINR there, since
+    q_i / (sum_k q_k + noise) grows with the factor, and it touches no other server, so the
+    result is never worse. A lone user on a server always ends at full power.
     """
-    carries = (offload > 0) & batch.link_mask
-    links_per_user = carries.sum(-1, keepdim=True).clamp(min=1)
-    cap = torch.where(carries, _column(batch.p_max, offload) / links_per_user, torch.zeros_like(offload))
-    start = cap if initial is None else torch.where(carries, initial, cap)
-    log_cap = cap.clamp(min=1e-300).log()
-    log_power = torch.minimum(start.clamp(min=1e-30).log(), log_cap)
-    best_power = log_power.exp() * carries
-    best = _server_transmission(batch, offload, best_power)
-    moment = torch.zeros_like(log_power)
-    second = torch.zeros_like(log_power)
-    step_size = 0.5
-    for step in range(1, steps + 1):
-        log_power = log_power.detach().requires_grad_(True)
-        with torch.enable_grad():
-            power = log_power.exp() * carries
-            per_server = _server_transmission(batch, offload, power)
-            grad, = torch.autograd.grad(per_server.sum(), log_power)
-        with torch.no_grad():
-            best, best_power = _keep_best(per_server, power, best, best_power)
-            grad = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0) * carries
-            moment = 0.8 * moment + 0.2 * grad
-            second = 0.95 * second + 0.05 * grad.square()
-            update = (moment / (1 - 0.8 ** step)) / ((second / (1 - 0.95 ** step)).sqrt() + 1e-12)
-            log_power = torch.minimum(log_power - step_size * update, log_cap).clamp(min=math.log(1e-30))
-            step_size *= 0.93
-    with torch.no_grad():
-        power = log_power.exp() * carries
-        _, best_power = _keep_best(_server_transmission(batch, offload, power), power, best, best_power)
-    return best_power
-
-
-def _server_transmission(batch: Batch, offload: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
-    """[B, M] sum of the transmission delays of each server's links."""
-    transmission, _ = link_delays(batch, Allocation(offload, power, torch.ones_like(offload)))
-    return transmission.sum(-2)
-
-
-def _keep_best(candidate: torch.Tensor, power: torch.Tensor, best: torch.Tensor,
-               best_power: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    improved = candidate < best
-    return torch.where(improved, candidate, best), torch.where(improved.unsqueeze(-2), power.detach(), best_power)
+    carried = power * ((offload > 0) & batch.link_mask)
+    peak = carried.amax(dim=-2, keepdim=True)
+    p_max = _column(batch.p_max, carried)
+    factor = torch.where(peak > 0, p_max / peak.clamp(min=1e-300), torch.ones_like(peak))
+    return (carried * factor.clamp(min=1.0)).minimum(p_max)
 
 
 # Received SNRs below this carry no useful rate; the floor keeps logs and steps finite.

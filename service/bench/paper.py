@@ -10,7 +10,7 @@ exact objective of :mod:`service.problem` on an allocation checked by
 delay, as the paper does. Table III and the convergence plot come from
 :mod:`service.baselines.training_methods`. The paper's own rows are printed beside ours.
 
-``--quick`` is a reduced run for CI (a few minutes on 2 cores); its plots go to a
+``--quick`` is a reduced run for CI (about 25 s on 2 cores); its plots go to a
 temporary directory unless ``--out`` is given. docs/PAPER.md describes the method.
 """
 

@@ -6,7 +6,7 @@ import torch
 from service.data import paper_scenario, to_real_units
 from service.problem import (Allocation, Params, Scenario, best_link, collate, computing_lower_bound,
                              denormalise, evaluate, feasibility_violations, kkt_cpu_split, make_feasible, normalise,
-                             one_hot_association, optimise_power, relaxed_user_delays,
+                             one_hot_association, fill_server_power, relaxed_user_delays,
                              server_computing_delay, single_move_deltas, user_delays)
 
 @pytest.fixture(autouse=True)
@@ -115,16 +115,28 @@ def test_make_feasible_repairs_arbitrary_output():
     assert feasibility_violations(scenario, repaired.scenario(batch, 0)) == []
 
 
-def test_power_control_is_never_worse_than_full_power():
+def test_filling_each_server_band_to_p_max_is_never_worse():
     generator = torch.Generator().manual_seed(6)
     batch = collate([paper_scenario(9, 3, generator) for _ in range(3)])
     offload = one_hot_association(batch, best_link(batch))
-    full = Allocation(offload, offload.clone(), kkt_cpu_split(batch, offload))
-    tuned = Allocation(offload, optimise_power(batch, offload, steps=10), full.cpu_share)
-    before = user_delays(batch, full).mean()
-    after = user_delays(batch, tuned).mean()
-    assert bool((after <= before).all())
-    assert bool((tuned.power[offload == 0] == 0).all())
+    weak = offload * torch.rand(batch.gain.shape, generator=generator, dtype=torch.float64) * 0.1
+    filled = fill_server_power(batch, offload, weak)
+    cpu = kkt_cpu_split(batch, offload)
+    before = user_delays(batch, Allocation(offload, weak, cpu)).transmission
+    after = user_delays(batch, Allocation(offload, filled, cpu)).transmission
+    assert bool((after <= before * (1 + 1e-12)).all())
+    assert bool((filled[offload == 0] == 0).all())
+    # Every server that carries data now has its strongest sender at exactly p_max = 1.
+    peak = filled.amax(-2)
+    assert torch.allclose(peak[offload.sum(-2) > 0], torch.ones(()).double())
+
+
+def test_a_lone_user_on_a_server_gets_full_power():
+    scenario = Scenario.from_dense([0.5, 0.5], [1.0, 1.0], [[0.8, 0.0], [0.0, 0.3]], Params(p_max=2.0))
+    batch = scenario.as_batch()
+    offload = one_hot_association(batch, best_link(batch))
+    filled = fill_server_power(batch, offload, offload * 1e-3)
+    assert filled[0].tolist() == [[2.0, 0.0], [0.0, 2.0]]
 
 
 def test_relaxation_is_exact_at_one_hot_offloads():
