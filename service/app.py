@@ -167,7 +167,8 @@ class Service:
         return solved
 
     def _timed(self, spec: SolverSpec, scenario: Scenario, serving: Serving | None) -> Solved:
-        context = SolverContext(model=serving.model if serving else None)
+        context = SolverContext(model=serving.model if serving else None,
+                                time_budget_s=self.settings.solver_time_budgets.get(spec.name))
         started = time.perf_counter()
         allocation = spec.solve(scenario, context)
         elapsed = time.perf_counter() - started

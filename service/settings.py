@@ -47,6 +47,10 @@ class Settings(BaseSettings):
     finetune_max_scenarios: int = Field(2048, ge=1)
     finetune_holdout_fraction: float = Field(0.25, gt=0, lt=1)
 
+    solver_time_budgets: dict[str, float] = Field(
+        {"ga": 10.0}, description="wall-time budget in seconds per solver name; a solver not listed uses its own "
+        "default (local-search 0.3 s, lognn-refine 0.02 s; the GA would otherwise run all 500 generations)")
+
     warmup_sizes: list[tuple[int, int]] = [(6, 2), (30, 10), (90, 30)]
     log_level: str = "info"
 

@@ -114,3 +114,12 @@ def start_service(tmp_path):
     yield start
     for service in started:
         service.stop()
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """The CI machine has 2 cores shared with other jobs; more threads only thrash."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

@@ -6,21 +6,6 @@ from service.data import paper_scenario, to_real_units
 from service.model import LOGNN, LOGNNConfig
 from service.problem import Scenario, collate, evaluate, feasibility_violations, normalise
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """The CI machine has 2 cores shared with other jobs; more threads only thrash."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
-
-@pytest.fixture(scope="module")
-def model() -> LOGNN:
-    torch.manual_seed(0)
-    return LOGNN().eval()
-
 
 @pytest.mark.parametrize("pipeline", PIPELINES)
 def test_every_pipeline_is_feasible_and_leaves_absent_links_at_exactly_zero(model, pipeline):

@@ -1,27 +1,11 @@
 import io
 
-import pytest
 import torch
 
 from service.allocator import link_scores
 from service.data import paper_scenario
 from service.model import LOGNN, LOGNNConfig
 from service.problem import Scenario, collate, normalise
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """The CI machine has 2 cores shared with other jobs; more threads only thrash."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
-
-@pytest.fixture(scope="module")
-def model() -> LOGNN:
-    torch.manual_seed(0)
-    return LOGNN().eval()
 
 
 def scores_of(model: LOGNN, scenarios: list[Scenario]):

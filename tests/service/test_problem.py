@@ -9,15 +9,6 @@ from service.problem import (Allocation, Params, Scenario, best_link, collate, c
                              one_hot_association, fill_server_power, relaxed_user_delays,
                              server_computing_delay, single_move_deltas, user_delays)
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """The CI machine has 2 cores shared with other jobs; more threads only thrash."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 
 def hand_case() -> tuple[Scenario, Allocation]:
     """User 0 sends everything to server 0; user 1 splits half/half, so it interferes with

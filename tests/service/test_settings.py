@@ -30,6 +30,7 @@ def test_environment_variables(monkeypatch, tmp_path):
     monkeypatch.setenv("LOGNN_RECENT_TRAFFIC", "16")
     monkeypatch.setenv("LOGNN_MAX_USERS", "50")
     monkeypatch.setenv("LOGNN_WARMUP_SIZES", "[[3, 1], [9, 3]]")
+    monkeypatch.setenv("LOGNN_SOLVER_TIME_BUDGETS", "{\"ga\": 0.5}")
     settings = Settings()
     assert (settings.host, settings.port, settings.model_store) == ("0.0.0.0", 9001, tmp_path)
     assert (settings.torch_threads, settings.finetune_threads, settings.device) == (2, 3, "auto")
@@ -38,6 +39,7 @@ def test_environment_variables(monkeypatch, tmp_path):
     assert settings.admin_token is None
     assert (settings.recent_traffic, settings.max_users) == (16, 50)
     assert settings.warmup_sizes == [(3, 1), (9, 3)]
+    assert settings.solver_time_budgets == {"ga": 0.5}
 
 
 @pytest.mark.parametrize("name, value", [("LOGNN_DEVICE", "tpu"), ("LOGNN_PORT", "http"),

@@ -14,15 +14,6 @@ from service.training import (Callback, Checkpointing, TrainConfig, fit, load_ch
 TINY = dict(batch_size=8, learning_rate=3e-3, min_servers=2, max_servers=4, held_out=6, eval_every=10,
             equal_links=False)
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """The CI machine has 2 cores shared with other jobs; more threads only thrash."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 
 def tiny_model() -> LOGNN:
     torch.manual_seed(0)

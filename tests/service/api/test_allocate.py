@@ -100,3 +100,20 @@ def test_successful_calls_feed_the_recent_traffic_buffer(make_client):
         assert client.post("/allocate", json=dense_body(3, 2, seed=seed)).status_code == 200
     assert len(service.recent_traffic) == 2
     assert service.recent_traffic[-1].num_users == 3
+
+
+def test_configured_solver_time_budgets_reach_the_solver(make_client, monkeypatch):
+    import service.baselines.ga as ga
+
+    budgets = []
+    real = ga.ga_allocation
+
+    def recording(scenario, *, seed=0, time_budget_s=None):
+        budgets.append(time_budget_s)
+        return real(scenario, seed=seed, time_budget_s=time_budget_s)
+
+    monkeypatch.setattr(ga, "ga_allocation", recording)
+    client = make_client(solver_time_budgets={"ga": 0.05})
+    assert client.post("/allocate", json=dense_body(4, 2, seed=3, solver="ga")).status_code == 200
+    assert client.post("/allocate", json=dense_body(4, 2, seed=3, solver="equal-split")).status_code == 200
+    assert budgets == [0.05]

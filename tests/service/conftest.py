@@ -1,0 +1,12 @@
+"""Fixtures shared by the core tests."""
+
+import pytest
+import torch
+
+from service.model import LOGNN
+
+
+@pytest.fixture(scope="module")
+def model() -> LOGNN:
+    torch.manual_seed(0)
+    return LOGNN().eval()
