@@ -2,8 +2,9 @@
 
 A solver maps one :class:`Scenario` (in the caller's units) to an exactly feasible
 :class:`Allocation` of the same shape. Solvers live in their own modules and register
-themselves with :func:`solver`; :func:`registry` imports every module in
-``SOLVER_MODULES`` once, so the registry is complete whoever asks first.
+themselves with :func:`solver`; this module registers ``equal-split`` and ``lognn``, and
+:func:`registry` imports every other module in ``SOLVER_MODULES``, so the registry is
+complete whoever asks first.
 """
 
 from __future__ import annotations
@@ -11,8 +12,6 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 from typing import Callable
-
-import torch
 
 from service.allocator import allocate
 from service.model import LOGNN
@@ -40,7 +39,6 @@ class SolverSpec:
 
 
 SOLVER_MODULES = (
-    "service.solvers",
     "service.baselines.local_search",
     "service.baselines.refine",
     "service.baselines.ga",
@@ -91,5 +89,5 @@ def _equal_split(scenario: Scenario, context: SolverContext) -> Allocation:
 def _lognn(scenario: Scenario, context: SolverContext) -> Allocation:
     if context.model is None:
         raise RuntimeError("the lognn solver needs a loaded model")
-    with torch.no_grad():
-        return allocate(context.model, scenario.as_batch()).scenario(scenario.as_batch(), 0)
+    batch = scenario.as_batch()
+    return allocate(context.model, batch).scenario(batch, 0)
