@@ -1,4 +1,4 @@
-"""Versioned LOGNN checkpoints on disk: atomic publishing, sha256 checks, an active pointer.
+"""Versioned model checkpoints on disk: atomic publishing, sha256 checks, an active pointer.
 
 Layout under ``root``::
 
@@ -24,10 +24,11 @@ import threading
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Callable
 
 import torch
 
-from service.model import LOGNN, LOGNNConfig
+from model_store.files import atomic_write, write_durably
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +57,7 @@ class NoGoodVersion(StoreError):
 @dataclass(frozen=True)
 class LoadedVersion:
     version: str
-    model: LOGNN
+    model: torch.nn.Module
     manifest: dict
 
 
@@ -68,18 +69,17 @@ def sha256_of(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _write_durably(path: Path, data: bytes) -> None:
-    with path.open("wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
+# Rebuilds a model from a checkpoint's config and state dict, raising on any mismatch; the
+# store knows nothing of the model's class, the caller passes this in.
+ModelBuilder = Callable[[dict, dict], torch.nn.Module]
 
 
 class ModelStore:
     """Reads and writes the versions under ``root``; safe to share between threads."""
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, build: ModelBuilder) -> None:
         self.root = Path(root)
+        self.build = build
         self.versions_dir = self.root / "versions"
         self._lock = threading.Lock()
 
@@ -113,13 +113,12 @@ class ModelStore:
         return manifest
 
     def load(self, version: str) -> LoadedVersion:
-        """Rebuild the version's LOGNN on the CPU, in eval mode; raises :class:`CorruptVersion`."""
+        """Rebuild the version's model on the CPU, in eval mode; raises :class:`CorruptVersion`."""
         manifest = self.manifest(version)
         try:
             checkpoint = torch.load(self._directory(version) / WEIGHTS_FILE, map_location="cpu",
                                     weights_only=True)
-            model = LOGNN(LOGNNConfig.from_dict(checkpoint["config"]))
-            model.load_state_dict(checkpoint["state_dict"])
+            model = self.build(checkpoint["config"], checkpoint["state_dict"])
         except Exception as error:  # any failure to rebuild means the version is unusable
             raise CorruptVersion(f"model version {version} does not rebuild: {error}") from None
         model.eval()
@@ -176,19 +175,20 @@ class ModelStore:
 
     # -- writing -------------------------------------------------------------------------
 
-    def publish(self, model: LOGNN, *, parent: str | None, training_data: dict, metrics: dict,
+    def publish(self, config: dict, state_dict: dict, *, parent: str | None, training_data: dict, metrics: dict,
                 activate: bool = True) -> str:
-        """Write ``model`` as a new version (id one above the highest) and return its id."""
+        """Write a model (its ``config`` and ``state_dict``) as a new version, with the id one above
+        the highest, and return that id."""
         self.versions_dir.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=".tmp-", dir=self.versions_dir))
         staging.chmod(0o755)  # mkdtemp makes it private; a version is as readable as its store
         try:
             weights = staging / WEIGHTS_FILE
-            state = {name: tensor.detach().cpu().clone() for name, tensor in model.state_dict().items()}
-            torch.save({"config": model.config.to_dict(), "state_dict": state}, weights)
+            state = {name: tensor.detach().cpu().clone() for name, tensor in state_dict.items()}
+            torch.save({"config": config, "state_dict": state}, weights)
             manifest = {
                 "format": MANIFEST_FORMAT,
-                "config": model.config.to_dict(),
+                "config": config,
                 "sha256": sha256_of(weights),
                 "weights_bytes": weights.stat().st_size,
                 "parent": parent,
@@ -226,7 +226,7 @@ class ModelStore:
             ids = self.version_ids()
             version = str(int(ids[-1]) + 1 if ids else 1)
             manifest["version"] = version
-            _write_durably(staging / MANIFEST_FILE, json.dumps(manifest, indent=2, sort_keys=True).encode())
+            write_durably(staging / MANIFEST_FILE, json.dumps(manifest, indent=2, sort_keys=True).encode())
             try:
                 os.rename(staging, self.versions_dir / version)
             except OSError:
@@ -237,9 +237,7 @@ class ModelStore:
 
     def _write_pointer(self, version: str) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
-        temporary = self.root / f".{ACTIVE_FILE}.tmp"
-        _write_durably(temporary, f"{version}\n".encode())
-        os.replace(temporary, self.root / ACTIVE_FILE)
+        atomic_write(self.root / ACTIVE_FILE, f"{version}\n".encode())
 
     @staticmethod
     def _lineage(version: str, manifests: dict[str, dict]) -> list[str]:

@@ -3,25 +3,23 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from typing import Sequence
 
+from clients import cli as client_commands
+from service import bench
+from service.commands import serve, train
+
 # Each module exposes ``register(subparsers)``, adding its commands with
 # ``set_defaults(handler=...)``; a handler takes the parsed args and returns an exit code.
-COMMAND_MODULES = (
-    "service.server",
-    "service.training",
-    "service.bench",
-    "clients.cli",
-)
+COMMAND_MODULES = (serve, train, bench, client_commands)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lognn", description="LOGNN edge-computing allocation service")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(subparsers)
+    for module in COMMAND_MODULES:
+        module.register(subparsers)
     return parser
 
 

@@ -1,7 +1,8 @@
 """The service's one settings object, read from ``LOGNN_`` environment variables.
 
 The app factory takes a :class:`Settings` (tests build one directly); routes receive it
-through :func:`get_settings`, so nothing reads the environment at import time.
+through a typed dependency (:mod:`service.api.deps`), so nothing reads the environment at
+import time.
 """
 
 from __future__ import annotations
@@ -9,7 +10,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from fastapi import Request
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -63,6 +63,3 @@ class Settings(BaseSettings):
     def jobs_dir(self) -> Path:
         return self.model_store / "jobs"
 
-
-def get_settings(request: Request) -> Settings:
-    return request.app.state.settings

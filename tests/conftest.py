@@ -22,24 +22,33 @@ import pytest
 import torch
 
 from model_store import DEFAULT_ROOT, ModelStore
-from service.model import LOGNN, LOGNNConfig
+from service.storage import open_store
+from service.core.model import LOGNN, LOGNNConfig
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 # Small warm-up sizes keep server start-up short in tests.
 TEST_SETTINGS = {"LOGNN_WARMUP_SIZES": "[[6, 2]]", "LOGNN_TORCH_THREADS": "1", "LOGNN_FINETUNE_THREADS": "1"}
 
 
+def publish_fresh(store: ModelStore, *, parent: str | None, training_data: dict, metrics: dict,
+                  activate: bool = True, config: LOGNNConfig = LOGNNConfig()) -> str:
+    """Publish a freshly initialised LOGNN (seed it first for a fixed one)."""
+    model = LOGNN(config)
+    return store.publish(model.config.to_dict(), model.state_dict(), parent=parent, training_data=training_data,
+                         metrics=metrics, activate=activate)
+
+
 def fill_store(root: Path) -> ModelStore:
     """``root`` holds the shipped versions (or one seeded random model when none is shipped)."""
-    shipped = ModelStore(DEFAULT_ROOT)
-    store = ModelStore(root)
+    shipped = open_store(DEFAULT_ROOT)
+    store = open_store(root)
     if shipped.version_ids():
         shutil.copytree(shipped.versions_dir, store.versions_dir,
                         ignore=shutil.ignore_patterns(".tmp-*"))
         store.activate(shipped.active_version() or shipped.version_ids()[-1])
     else:
         torch.manual_seed(0)
-        store.publish(LOGNN(LOGNNConfig()), parent=None, training_data={"source": "seeded random init"},
+        publish_fresh(store, parent=None, training_data={"source": "seeded random init"},
                       metrics={})
     return store
 

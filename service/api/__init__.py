@@ -1,1 +1,1 @@
-"""The HTTP layer: schemas, routes, errors, middleware and logs of the service."""
+"""The HTTP shell: app factory, routes, schemas, errors, dependencies, middleware and logs."""

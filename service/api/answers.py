@@ -1,28 +1,19 @@
-"""The /allocate answer: a solver's allocation turned into the SPEC response body."""
+"""The /allocate answer: a :class:`service.runtime.Solution` turned into the response body."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
-from service.api.scenarios import ParsedScenario
-from service.problem import Allocation, evaluate
+from service.runtime import Solution
+
+from .scenarios import ParsedScenario
 
 
-@dataclass(frozen=True)
-class Solved:
-    solver: str
-    model_version: str | None
-    allocation: Allocation
-    inference_s: float
-
-
-def response_body(parsed: ParsedScenario, solved: Solved) -> dict:
-    """The /allocate answer. ``predicted_delay`` is evaluated on the very floats returned:
-    Python floats are the tensors' float64 values, and JSON round-trips them exactly."""
-    allocation = solved.allocation
-    report = evaluate(parsed.scenario, allocation)
+def response_body(parsed: ParsedScenario, solution: Solution) -> dict:
+    """The /allocate answer. ``predicted_delay`` is the solution's exact evaluation of the very
+    floats returned: Python floats are the tensors' float64 values, and JSON round-trips them."""
+    allocation = solution.allocation
+    report = solution.report
     carries = (allocation.offload != 0) | (allocation.power != 0) | (allocation.cpu_share != 0)
     rows, columns = torch.nonzero(carries, as_tuple=True)
     offload, power, cpu = (t[rows, columns].tolist() for t in
@@ -32,6 +23,6 @@ def response_body(parsed: ParsedScenario, solved: Solved) -> dict:
     transmission, computing = report.transmission.tolist(), report.computing.tolist()
     users = [{"id": uid, "delay": t + c, "transmission_delay": t, "computing_delay": c}
              for uid, t, c in zip(parsed.user_ids, transmission, computing, strict=True)]
-    return {"model_version": solved.model_version, "solver": solved.solver, "allocations": links, "users": users,
-            "predicted_delay": {"mean": report.mean, "total": report.total, "max": report.max},
-            "inference_ms": solved.inference_s * 1000.0}
+    return {"model_version": solution.model_version, "solver": solution.solver, "allocations": links,
+            "users": users, "predicted_delay": {"mean": report.mean, "total": report.total, "max": report.max},
+            "inference_ms": solution.inference_s * 1000.0}

@@ -1,4 +1,4 @@
-"""The HTTP routes of SPEC section 3. Each one checks, delegates to :class:`service.app.Service`, answers.
+"""The HTTP routes (docs/API.md). Each one checks, delegates to :class:`service.runtime.Service`, answers.
 
 Request bodies are read by :func:`read_raw_body` and :func:`parse_body` rather than by
 FastAPI, so the content type, the byte limit and strict JSON (no NaN or Infinity
@@ -7,58 +7,37 @@ literals) are enforced before any parsing, and every failure gets the SPEC error
 
 from __future__ import annotations
 
-import hmac
 from typing import TypeVar
 
-import torch
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ValidationError
 
 from model_store.store import CorruptVersion, UnknownVersion
-from service.api.answers import response_body
-from service.api.errors import ApiError, invalid, validation_problems
-from service.api.scenarios import ParsedScenario, bad_request, check_solver, read_scenario
-from service.api.schemas import (
+from service.core.training import split_held_out
+from service.jobs import JobConflict, JobFinished, JobRecord, JobSpec, UnknownJob
+from service.runtime import Service
+from service.settings import Settings
+
+from .answers import response_body
+from .deps import ServiceDep, require_admin_token, require_api_token
+from .errors import ApiError, invalid, validation_problems
+from .scenarios import ParsedScenario, bad_request, check_solver, read_scenario
+from .schemas import (
     AllocateRequest,
     AllocateResponse,
     ErrorResponse,
     FinetuneAccepted,
     FinetuneRequest,
     HealthOut,
-    JobOut,
     ModelOut,
     ModelsOut,
 )
-from service.jobs import JobConflict, JobFinished, JobSpec, UnknownJob
-from service.settings import Settings, get_settings
 
 router = APIRouter()
 Body = TypeVar("Body", bound=BaseModel)
 
 ERRORS = {status: {"model": ErrorResponse} for status in (401, 403, 413, 415, 422, 429)}
-
-
-def get_service(request: Request):
-    return request.app.state.service
-
-
-def _bearer_guard(kind: str):
-    def check(request: Request, settings: Settings = Depends(get_settings)) -> None:
-        expected = settings.api_token if kind == "api" else settings.admin_token
-        if expected is None:
-            return
-        scheme, _, token = request.headers.get("authorization", "").partition(" ")
-        if scheme.lower() != "bearer" or not token.strip():
-            raise ApiError(401, f"this endpoint needs 'Authorization: Bearer <{kind} token>'",
-                           headers={"WWW-Authenticate": "Bearer"})
-        if not hmac.compare_digest(token.strip().encode(), expected.get_secret_value().encode()):
-            raise ApiError(403, f"the bearer token is not the {kind} token")
-    return check
-
-
-require_api_token = _bearer_guard("api")
-require_admin_token = _bearer_guard("admin")
 
 
 async def read_raw_body(request: Request, settings: Settings) -> bytes:
@@ -99,7 +78,7 @@ def parse_body(raw: bytes, model: type[Body], allow_empty: bool = False) -> Body
              openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
                  "schema": {"$ref": "#/components/schemas/AllocateRequest"}}}}},
              dependencies=[Depends(require_api_token)])
-async def allocate(request: Request, service=Depends(get_service)) -> Response:
+async def allocate(request: Request, service: ServiceDep) -> Response:
     """Allocate offload, power and CPU for one cell with the chosen solver."""
     settings = service.settings
     if service.allocate_in_flight >= settings.max_concurrent_requests:
@@ -117,12 +96,12 @@ async def allocate(request: Request, service=Depends(get_service)) -> Response:
     return JSONResponse(answer, headers={"X-Model-Version": answer["model_version"] or "none"})
 
 
-def _allocate(service, raw: bytes) -> tuple[ParsedScenario, dict]:
+def _allocate(service: Service, raw: bytes) -> tuple[ParsedScenario, dict]:
     """Parse, check, solve and evaluate, all on a solver thread (large bodies stay off the loop)."""
     body = parse_body(raw, AllocateRequest)
     check_solver(body.solver, list(service.solvers))
     parsed = read_scenario(body, service.settings)
-    return parsed, response_body(parsed, service.solve(parsed, body.solver))
+    return parsed, response_body(parsed, service.solve(parsed.scenario, body.solver))
 
 
 # -- /finetune -----------------------------------------------------------------------------
@@ -134,7 +113,7 @@ def _allocate(service, raw: bytes) -> tuple[ParsedScenario, dict]:
              openapi_extra={"requestBody": {"required": False, "content": {"application/json": {
                  "schema": {"$ref": "#/components/schemas/FinetuneRequest"}}}}},
              dependencies=[Depends(require_admin_token)])
-async def start_finetune(request: Request, service=Depends(get_service)) -> Response:
+async def start_finetune(request: Request, service: ServiceDep) -> Response:
     """Fine-tune a copy of the serving model in the background; publish it only if no worse."""
     raw = await read_raw_body(request, service.settings)
     if service.jobs.busy():
@@ -144,11 +123,11 @@ async def start_finetune(request: Request, service=Depends(get_service)) -> Resp
         record = service.jobs.submit(spec)
     except JobConflict:
         raise _conflict() from None
-    url = f"/finetune/{record['job_id']}"
-    return JSONResponse({"job_id": record["job_id"], "status_url": url}, status_code=202, headers={"Location": url})
+    url = f"/finetune/{record.job_id}"
+    return JSONResponse({"job_id": record.job_id, "status_url": url}, status_code=202, headers={"Location": url})
 
 
-def _job_spec(service, raw: bytes) -> JobSpec:
+def _job_spec(service: Service, raw: bytes) -> JobSpec:
     """Validate a /finetune body and gather its scenarios (on a solver thread: there may be many)."""
     settings = service.settings
     body = parse_body(raw, FinetuneRequest, allow_empty=True)
@@ -179,16 +158,9 @@ def _conflict() -> ApiError:
                     "has finished", headers={"Retry-After": "5"})
 
 
-def split_held_out(scenarios: list, fraction: float, seed: int) -> tuple[list, list]:
-    """A seeded shuffle, then at least one scenario held out and at least one trained on."""
-    order = torch.randperm(len(scenarios), generator=torch.Generator().manual_seed(seed)).tolist()
-    held = min(max(1, round(fraction * len(scenarios))), len(scenarios) - 1)
-    return [scenarios[i] for i in order[held:]], [scenarios[i] for i in order[:held]]
-
-
-@router.get("/finetune/{job_id}", response_model=JobOut, tags=["finetune"],
+@router.get("/finetune/{job_id}", response_model=JobRecord, tags=["finetune"],
             responses={404: {"model": ErrorResponse}}, dependencies=[Depends(require_admin_token)])
-async def finetune_status(job_id: str, service=Depends(get_service)) -> dict:
+async def finetune_status(job_id: str, service: ServiceDep) -> JobRecord:
     """Status, progress, loss per step and held-out validation of one job."""
     try:
         return service.jobs.get(job_id)
@@ -196,10 +168,10 @@ async def finetune_status(job_id: str, service=Depends(get_service)) -> dict:
         raise ApiError(404, str(error)) from None
 
 
-@router.delete("/finetune/{job_id}", response_model=JobOut, tags=["finetune"],
+@router.delete("/finetune/{job_id}", response_model=JobRecord, tags=["finetune"],
                responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
                dependencies=[Depends(require_admin_token)])
-async def cancel_finetune(job_id: str, service=Depends(get_service)) -> dict:
+async def cancel_finetune(job_id: str, service: ServiceDep) -> JobRecord:
     """Ask a queued or running job to stop; it ends ``cancelled`` and publishes nothing."""
     try:
         return service.jobs.cancel(job_id)
@@ -217,7 +189,7 @@ def _model_out(entry: dict, serving: str | None) -> dict:
 
 
 @router.get("/models", response_model=ModelsOut, tags=["models"])
-async def list_models(service=Depends(get_service)) -> dict:
+async def list_models(service: ServiceDep) -> dict:
     """Every version in the store with its metrics, lineage and health."""
     entries = await service.run(service.store.versions)
     serving = service.model_version
@@ -227,7 +199,7 @@ async def list_models(service=Depends(get_service)) -> dict:
 
 @router.get("/models/active", response_model=ModelOut, tags=["models"],
             responses={503: {"model": ErrorResponse}})
-async def active_model(service=Depends(get_service)) -> dict:
+async def active_model(service: ServiceDep) -> dict:
     """The version answering /allocate (the store's pointer, or its fallback when that is corrupt)."""
     serving = service.model_version
     if serving is None:
@@ -241,7 +213,7 @@ async def active_model(service=Depends(get_service)) -> dict:
 @router.post("/models/{version}/activate", response_model=ModelOut, tags=["models"],
              responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
              dependencies=[Depends(require_admin_token)])
-async def activate_model(version: str, service=Depends(get_service)) -> dict:
+async def activate_model(version: str, service: ServiceDep) -> dict:
     """Roll back or forward to a stored version (no upload: only versions already in the store)."""
     try:
         await service.run(service.activate, version)
@@ -263,7 +235,7 @@ async def healthz() -> dict:
 
 
 @router.get("/readyz", response_model=HealthOut, tags=["operations"], responses={503: {"model": ErrorResponse}})
-async def readyz(service=Depends(get_service)) -> dict:
+async def readyz(service: ServiceDep) -> dict:
     """Readiness: 503 until the model is loaded and warmed up."""
     if not service.ready:
         raise ApiError(503, service.not_ready_reason, headers={"Retry-After": str(service.settings.retry_after_s)})
@@ -271,6 +243,6 @@ async def readyz(service=Depends(get_service)) -> dict:
 
 
 @router.get("/metrics", tags=["operations"], response_class=Response)
-async def metrics(service=Depends(get_service)) -> Response:
+async def metrics(service: ServiceDep) -> Response:
     """Prometheus text format."""
     return Response(service.metrics.render(), media_type=service.metrics.content_type)

@@ -13,7 +13,7 @@ import torch
 
 from service.api.errors import ApiError, invalid
 from service.api.schemas import AllocateRequest
-from service.problem import Params, Scenario
+from service.core.problem import Params, Scenario
 from service.settings import Settings
 
 

@@ -6,7 +6,7 @@ types ("0.4" is not a number), so a malformed request fails here with a located 
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -102,36 +102,6 @@ class FinetuneRequest(RequestModel):
 class FinetuneAccepted(BaseModel):
     job_id: str
     status_url: str
-
-
-JobStatus = Literal["queued", "running", "succeeded", "rejected", "failed", "cancelled"]
-
-
-class Progress(BaseModel):
-    step: int
-    total: int
-
-
-class Validation(BaseModel):
-    active: float | None = None
-    candidate: float | None = None
-
-
-class JobOut(BaseModel):
-    job_id: str
-    status: JobStatus
-    progress: Progress
-    loss: list[float | None] = Field(description="training loss per step; null where the loss was not finite "
-                                                  "and the step was skipped")
-    validation: Validation
-    model_version: str | None = Field(description="the published candidate, when the job succeeded")
-    base_version: str
-    data: dict = Field(description="how many scenarios came from the body and from recent traffic, "
-                                    "and how many were trained on and held out")
-    error: str | None = None
-    created_at: str
-    started_at: str | None = None
-    finished_at: str | None = None
 
 
 class ModelOut(BaseModel):

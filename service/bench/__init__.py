@@ -1,14 +1,16 @@
-"""``lognn bench ...``: quality, http and paper benchmarks (docs/BENCHMARKS.md)."""
+"""``lognn bench ...``: quality, http, paper and solver benchmarks (docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
-import importlib
+import argparse
 
-BENCH_MODULES = ("service.bench.quality", "service.bench.http", "service.bench.paper")
+from . import http, paper, quality, solvers
+
+BENCH_MODULES = (quality, http, paper, solvers)
 
 
-def register(subparsers) -> None:
+def register(subparsers: argparse._SubParsersAction) -> None:
     bench = subparsers.add_parser("bench", help="run a benchmark (see docs/BENCHMARKS.md)")
     kinds = bench.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
-    for name in BENCH_MODULES:
-        importlib.import_module(name).register(kinds)
+    for module in BENCH_MODULES:
+        module.register(kinds)

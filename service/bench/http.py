@@ -111,7 +111,7 @@ def _server(command: list[str], port: int, env: dict[str, str], ready_path: str)
 def _payload(users: int, servers: int) -> bytes:
     import torch
 
-    from service.data import paper_scenario
+    from service.core.data import paper_scenario
 
     scenario = paper_scenario(users, servers, torch.Generator().manual_seed(1234))
     return json.dumps({"users": [{"id": f"u{i}", "task_size": d} for i, d in enumerate(scenario.task_size.tolist())],
@@ -141,9 +141,10 @@ def _summary(times: list[float]) -> dict:
 
 
 def _store_copy(source: Path | None) -> Path:
-    from model_store import DEFAULT_ROOT, ModelStore
+    from model_store import DEFAULT_ROOT
+    from service.storage import open_store
 
-    shipped = ModelStore(source or DEFAULT_ROOT)
+    shipped = open_store(source or DEFAULT_ROOT)
     if not shipped.version_ids():
         raise SystemExit(f"no model version under {shipped.root}; train one first (docs/BENCHMARKS.md)")
     root = Path(tempfile.mkdtemp(prefix="lognn-bench-http-"))
@@ -178,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
     import httpx
     import torch
 
-    from service.data import paper_scenario
+    from service.core.data import paper_scenario
 
     body = _payload(args.users, args.servers)
     store = _store_copy(args.model_store)

@@ -2,7 +2,7 @@
 
 docs/MODEL.md argues for the dense layout with these figures; ``lognn bench quality
 --layout`` prints them. The edge-list variant computes exactly the same layer as
-:class:`service.model.BipartiteAttention` (it is checked against it before timing), with
+:class:`service.core.model.BipartiteAttention` (it is checked against it before timing), with
 ``index_add_`` and ``scatter_reduce`` over the present links only.
 """
 
@@ -13,7 +13,7 @@ import time
 
 import torch
 
-from service.model import BipartiteAttention
+from service.core.model import BipartiteAttention
 
 
 def edge_list_attention(layer: BipartiteAttention, target: torch.Tensor, source: torch.Tensor,

@@ -5,10 +5,10 @@ same paper-distribution cells are solved by every row: LOGNN (the shipped checkp
 default pipeline and the paper's plain softmax heads), lognn-refine, local-search, the
 paper's GA, MLP(TR) (trained for that size; its training time counts as inference time
 in Table V), MLP(DI) (trained at the smallest size) and equal-split. Every delay is the
-exact objective of :mod:`service.problem` on an allocation checked by
+exact objective of :mod:`service.core.problem` on an allocation checked by
 ``feasibility_violations``. Table V adds each solver's wall time, in seconds, to its mean
 delay, as the paper does. Table III and the convergence plot come from
-:mod:`service.baselines.training_methods`. The paper's own rows are printed beside ours.
+:mod:`service.paper.training_methods`. The paper's own rows are printed beside ours.
 
 ``--quick`` is a reduced run for CI (about 25 s on 2 cores); its plots go to a
 temporary directory unless ``--out`` is given. docs/PAPER.md describes the method.
@@ -27,17 +27,19 @@ from typing import Callable
 
 import torch
 
-from model_store import DEFAULT_ROOT, ModelStore, StoreError
-from service.allocator import allocate
-from service.baselines.ga import GAConfig, ga_allocation
-from service.baselines.mlp import AllocationMLP, MLPConfig, mlp_allocation, mlp_di_allocation
-from service.baselines.training_methods import (MethodConfig, TrainingRun, lognn_policy, mlp_policy,
+from model_store import DEFAULT_ROOT, StoreError
+from service.bench.harness import Entry, SeededSolve, run_entry
+from service.core.postprocess import allocate
+from service.paper.ga import GAConfig, ga_allocation
+from service.paper.mlp import AllocationMLP, MLPConfig, mlp_allocation, mlp_di_allocation
+from service.paper.training_methods import (MethodConfig, TrainingRun, lognn_policy, mlp_policy,
                                                 train, train_mlp)
-from service.data import paper_instances
-from service.model import LOGNN, LOGNNConfig
-from service.problem import Allocation, Scenario, evaluate, feasibility_violations
+from service.core.data import paper_instances
+from service.core.model import LOGNN, LOGNNConfig
+from service.core.problem import Allocation, Scenario
 from service.solvers import SolverContext, get_solver
-from service.training import TrainConfig, fit
+from service.core.training import TrainConfig, fit
+from service.storage import open_store
 
 PAPER_M = (2, 3, 4, 5, 6, 7, 15, 16, 17, 18, 19, 20, 25, 26, 27, 28, 29, 30)
 # The paper's Tables IV and V (mean delay per user, N = 2M per its text), for comparison.
@@ -105,55 +107,29 @@ QUICK = PaperBenchConfig(
 
 
 @dataclass
-class Cell:
-    """One row at one size: per-instance delays and wall seconds, plus a fixed cost
-    (MLP(TR)'s training) that Table V adds to every instance."""
-
-    delays: list[float] = field(default_factory=list)
-    seconds: list[float] = field(default_factory=list)
-    fixed_seconds: float = 0.0
-    infeasible: int = 0
-
-    @property
-    def mean_delay(self) -> float:
-        return statistics.fmean(self.delays)
-
-    @property
-    def median_seconds(self) -> float:
-        return statistics.median(self.seconds) + self.fixed_seconds
-
-    @property
-    def mean_delay_plus_time(self) -> float:
-        return statistics.fmean(d + s + self.fixed_seconds for d, s in zip(self.delays, self.seconds))
-
-
-@dataclass
 class PaperResults:
     config: PaperBenchConfig
     lognn_source: str
-    cells: dict[int, dict[str, dict[int, Cell]]] = field(default_factory=dict)  # ratio -> row -> M -> Cell
+    entries: dict[int, dict[str, dict[int, Entry]]] = field(default_factory=dict)  # ratio -> row -> M -> Entry
     training: list[TrainingRun] = field(default_factory=list)
     wall_seconds: float = 0.0
 
 
 # -- the rows --------------------------------------------------------------------------------
 
-Solve = Callable[[Scenario, int], Allocation]
-
-
-def _registry_row(name: str, model: LOGNN) -> Solve:
+def _registry_row(name: str, model: LOGNN) -> SeededSolve:
     spec = get_solver(name)
     return lambda scenario, seed: spec.solve(scenario, SolverContext(model=model, seed=seed))
 
 
-def _paper_heads_row(model: LOGNN) -> Solve:
+def _paper_heads_row(model: LOGNN) -> SeededSolve:
     def solve(scenario: Scenario, seed: int) -> Allocation:
         batch = scenario.as_batch()
         return allocate(model, batch, "paper").scenario(batch, 0)
     return solve
 
 
-def _mlp_row(model: AllocationMLP, distribution_free: bool) -> Solve:
+def _mlp_row(model: AllocationMLP, distribution_free: bool) -> SeededSolve:
     def solve(scenario: Scenario, seed: int) -> Allocation:
         batch = scenario.as_batch()
         with torch.no_grad():
@@ -162,25 +138,11 @@ def _mlp_row(model: AllocationMLP, distribution_free: bool) -> Solve:
     return solve
 
 
-def _measure(solve: Solve, scenarios: list[Scenario], seed: int, warm_up: bool) -> Cell:
-    cell = Cell()
-    if warm_up:
-        solve(scenarios[0], seed)
-    for index, scenario in enumerate(scenarios):
-        started = time.perf_counter()
-        allocation = solve(scenario, seed + index)
-        cell.seconds.append(time.perf_counter() - started)
-        if feasibility_violations(scenario, allocation):
-            cell.infeasible += 1
-        cell.delays.append(evaluate(scenario, allocation).mean)
-    return cell
-
-
 def load_lognn(config: PaperBenchConfig, log: Callable[[str], None]) -> tuple[LOGNN, str]:
     """The store's active model, or else a stand-in trained now (said so in the output)."""
     root = config.model_store or DEFAULT_ROOT
     try:
-        loaded = ModelStore(root).active()
+        loaded = open_store(root).active()
         return loaded.model, f"shipped checkpoint, version {loaded.version} from {root}"
     except (StoreError, OSError) as error:
         log(f"note: no usable checkpoint under {root} ({error}); training a stand-in LOGNN "
@@ -207,37 +169,37 @@ def run_paper_bench(config: PaperBenchConfig, log: Callable[[str], None] = print
         if "MLP(DI)" in config.rows:
             di_model, _ = train_mlp(ratio * smallest, smallest, paper_instances(
                 ratio * smallest, smallest, config.mlp_di_samples, config.seed + 7_000 + ratio), config.mlp_di)
-        rows: dict[str, dict[int, Cell]] = {name: {} for name in config.rows}
+        rows: dict[str, dict[int, Entry]] = {name: {} for name in config.rows}
         for servers in config.servers:
             users = ratio * servers
             scenarios = paper_instances(users, servers, config.instances, config.seed + 1_000 * servers + ratio)
             log(f"N={users} M={servers}: {config.instances} instances")
             for name in config.rows:
-                rows[name][servers] = _row_cell(name, scenarios, config, model, di_model)
-        results.cells[ratio] = rows
+                rows[name][servers] = _row_entry(name, scenarios, config, model, di_model)
+        results.entries[ratio] = rows
     if config.comparison_runs:
         results.training = run_comparison(config, log)
     results.wall_seconds = time.perf_counter() - started
     return results
 
 
-def _row_cell(name: str, scenarios: list[Scenario], config: PaperBenchConfig, model: LOGNN | None,
-              di_model: AllocationMLP | None) -> Cell:
+def _row_entry(name: str, scenarios: list[Scenario], config: PaperBenchConfig, model: LOGNN | None,
+              di_model: AllocationMLP | None) -> Entry:
     """Solve every scenario with the row ``name`` (MLP(TR) is trained here, for this size)."""
     if name in REGISTRY_ROWS:
-        return _measure(_registry_row(REGISTRY_ROWS[name], model), scenarios, config.seed, warm_up=True)
+        return run_entry(_registry_row(REGISTRY_ROWS[name], model), scenarios, config.seed, warm_up=True)
     if name == "LOGNN (paper heads)":
-        return _measure(_paper_heads_row(model), scenarios, config.seed, warm_up=True)
+        return run_entry(_paper_heads_row(model), scenarios, config.seed, warm_up=True)
     if name == "GA":
-        return _measure(lambda s, seed: ga_allocation(s, config.ga, seed), scenarios, config.seed, warm_up=False)
+        return run_entry(lambda s, seed: ga_allocation(s, config.ga, seed), scenarios, config.seed, warm_up=False)
     if name == "MLP(DI)":
-        return _measure(_mlp_row(di_model, True), scenarios, config.seed, warm_up=True)
+        return run_entry(_mlp_row(di_model, True), scenarios, config.seed, warm_up=True)
     users, servers = scenarios[0].num_users, scenarios[0].num_servers
     tr_model, tr_run = train_mlp(users, servers, paper_instances(
         users, servers, config.mlp_samples, config.seed + 5_000 + 1_000 * servers + users), config.mlp)
-    cell = _measure(_mlp_row(tr_model, False), scenarios, config.seed, warm_up=True)
-    cell.fixed_seconds = tr_run.training_seconds
-    return cell
+    entry = run_entry(_mlp_row(tr_model, False), scenarios, config.seed, warm_up=True)
+    entry.fixed_seconds = tr_run.training_seconds
+    return entry
 
 
 def run_comparison(config: PaperBenchConfig, log: Callable[[str], None] = print) -> list[TrainingRun]:
@@ -280,7 +242,7 @@ def _paper_row(table: dict[str, tuple[float, ...]], name: str, servers: tuple[in
 def delay_tables(results: PaperResults) -> str:
     servers = results.config.servers
     parts = []
-    for ratio, rows in results.cells.items():
+    for ratio, rows in results.entries.items():
         header = ["method"] + [f"M={m} (N={ratio * m})" for m in servers]
         names = list(rows)
         table_iv = [[name] + [_number(rows[name][m].mean_delay) for m in servers] for name in names]
@@ -295,12 +257,12 @@ def delay_tables(results: PaperResults) -> str:
         if "local-search" in rows:
             parts += [f"\n### N = {ratio}M: median per-cell delay ratio to local-search\n",
                       _table(header, _ratio_rows(rows, rows["local-search"], servers))]
-        infeasible = sum(cell.infeasible for row in rows.values() for cell in row.values())
+        infeasible = sum(entry.infeasible for row in rows.values() for entry in row.values())
         parts.append(f"\nInfeasible allocations: {infeasible} (every delay above is of a checked allocation).\n")
     return "\n".join(parts)
 
 
-def _ratio_rows(rows: dict[str, dict[int, Cell]], reference: dict[int, Cell], servers: tuple[int, ...]
+def _ratio_rows(rows: dict[str, dict[int, Entry]], reference: dict[int, Entry], servers: tuple[int, ...]
                 ) -> list[list[str]]:
     return [[name] + [_number(statistics.median(d / r for d, r in zip(row[m].delays, reference[m].delays)))
                       for m in servers] for name, row in rows.items()]
@@ -346,8 +308,8 @@ def write_plots(results: PaperResults, out: Path) -> list[Path]:
             ("paper_delay_vs_m.png", lambda c: c.mean_delay, PAPER_TABLE_IV, "mean delay per user"),
             ("paper_delay_inference_vs_m.png", lambda c: c.mean_delay_plus_time, PAPER_TABLE_V,
              "mean delay + inference seconds")):
-        figure, axes = pyplot.subplots(1, len(results.cells), figsize=(6 * len(results.cells), 5), squeeze=False)
-        for axis, (ratio, rows) in zip(axes[0], results.cells.items()):
+        figure, axes = pyplot.subplots(1, len(results.entries), figsize=(6 * len(results.entries), 5), squeeze=False)
+        for axis, (ratio, rows) in zip(axes[0], results.entries.items()):
             for name, row in rows.items():
                 axis.plot(servers, [value(row[m]) for m in servers], marker="o", label=name, color=_colour(name))
             for name, figures in paper.items():
@@ -400,8 +362,8 @@ def results_json(results: PaperResults) -> dict:
         "config": json.loads(json.dumps(asdict(results.config), default=str)),
         "lognn": results.lognn_source,
         "wall_seconds": results.wall_seconds,
-        "cells": {str(ratio): {name: {str(m): asdict(cell) for m, cell in row.items()} for name, row in rows.items()}
-                  for ratio, rows in results.cells.items()},
+        "entries": {str(ratio): {name: {str(m): asdict(entry) for m, entry in row.items()} for name, row in rows.items()}
+                  for ratio, rows in results.entries.items()},
         "training": [{"policy": run.policy, "method": run.method, "label_seconds": run.label_seconds,
                       "epochs": [asdict(record) for record in run.epochs]} for run in results.training],
     }

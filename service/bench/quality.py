@@ -18,11 +18,15 @@ from typing import Sequence
 
 import torch
 
-from service.allocator import DEFAULT_PIPELINE, PIPELINES, allocate
-from service.data import paper_instances
-from service.model import LOGNN
-from service.problem import Scenario, collate, evaluate
-from service.solvers import equal_split_allocation
+from service.core.postprocess import DEFAULT_PIPELINE, PIPELINES, allocate
+from service.core.data import paper_instances
+from model_store import DEFAULT_ROOT
+from service.core.model import LOGNN
+from service.core.problem import Scenario, collate, evaluate
+from service.storage import model_from_checkpoint, open_store
+from service.bench.harness import run_entry
+from service.solvers.equal_split import equal_split_allocation
+from service.solvers.local_search import local_search
 
 # Paper Table IV, LOGNN row: mean delay per user by M (SPEC section 2).
 PAPER_LOGNN = {2: 6.48, 3: 7.80, 4: 6.08, 5: 6.39, 6: 7.13, 7: 6.08, 15: 5.15, 20: 5.15, 25: 5.01, 30: 5.17}
@@ -45,19 +49,14 @@ def pipeline_delays(model: LOGNN, scenarios: Sequence[Scenario]) -> dict[str, fl
 
 
 def reference_delays(scenarios: Sequence[Scenario], local_search_budget_s: float | None) -> dict[str, float]:
-    rows = {"equal-split": statistics.mean(evaluate(s, equal_split_allocation(s)).mean for s in scenarios)}
+    equal = run_entry(lambda scenario, seed: equal_split_allocation(scenario), scenarios)
+    rows = {"equal-split": statistics.mean(equal.delays)}
     if local_search_budget_s is not None:
-        from service.baselines.local_search import local_search
-        delays, wall, cpu = [], [], []
-        for scenario in scenarios:
-            started, started_cpu = time.perf_counter(), time.process_time()
-            allocation = local_search(scenario, time_budget_s=local_search_budget_s, seed=0)
-            wall.append(time.perf_counter() - started)
-            cpu.append(time.process_time() - started_cpu)
-            delays.append(evaluate(scenario, allocation).mean)
-        rows["local-search"] = statistics.mean(delays)
-        rows["local_search_ms"] = 1e3 * statistics.median(wall)
-        rows["local_search_cpu_ms"] = 1e3 * statistics.median(cpu)
+        search = run_entry(lambda scenario, seed: local_search(scenario, time_budget_s=local_search_budget_s, seed=0),
+                           scenarios)
+        rows["local-search"] = statistics.mean(search.delays)
+        rows["local_search_ms"] = 1e3 * statistics.median(search.seconds)
+        rows["local_search_cpu_ms"] = 1e3 * search.median_cpu_seconds
     return rows
 
 
@@ -205,16 +204,13 @@ def register(kinds) -> None:
 
 
 def load_model(args: argparse.Namespace) -> tuple[LOGNN, str]:
+    """The model a bench command names: a training checkpoint, a store version or the active one."""
     if args.checkpoint is not None:
-        from service.training import load_checkpoint
-        from service.model import LOGNNConfig
-        checkpoint = load_checkpoint(args.checkpoint)
-        model = LOGNN(LOGNNConfig.from_dict(checkpoint["config"]))
-        model.load_state_dict(checkpoint["state_dict"])
-        return model.eval(), f"checkpoint {args.checkpoint}"
-    from model_store import DEFAULT_ROOT, ModelStore
-    store = ModelStore(args.model_store or DEFAULT_ROOT)
+        return model_from_checkpoint(args.checkpoint).eval(), f"checkpoint {args.checkpoint}"
+    store = open_store(args.model_store or DEFAULT_ROOT)
     loaded = store.load(args.version) if args.version else store.active()
+    if not isinstance(loaded.model, LOGNN):
+        raise TypeError(f"model version {loaded.version} is not a LOGNN")
     return loaded.model.eval(), f"model version {loaded.version}"
 
 

@@ -20,14 +20,15 @@ READY_TIMEOUT_S = 60.0
 def make_store(root: Path, versions: int = 2) -> Path:
     import torch
 
-    from model_store.store import ModelStore
-    from service.model import LOGNN, LOGNNConfig
+    from service.core.model import LOGNN, LOGNNConfig
+    from service.storage import open_store
 
-    store = ModelStore(root)
+    store = open_store(root)
     parent = None
     for seed in range(versions):
         torch.manual_seed(seed)
-        parent = store.publish(LOGNN(LOGNNConfig()), parent=parent, training_data={"kind": "untrained", "seed": seed},
+        model = LOGNN(LOGNNConfig())
+        parent = store.publish(model.config.to_dict(), model.state_dict(), parent=parent, training_data={"kind": "untrained", "seed": seed},
                                metrics={"seed": seed}, activate=seed == 0)
     return root
 
@@ -52,7 +53,7 @@ def store_root(tmp_path_factory) -> Path:
 def _app_client(root: Path, **settings):
     from fastapi.testclient import TestClient
 
-    from service.app import create_app
+    from service.api.app import create_app
     from service.settings import Settings
 
     app = create_app(Settings(model_store=root, warmup_sizes=[(3, 1)], **settings))

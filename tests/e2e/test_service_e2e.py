@@ -13,7 +13,8 @@ import time
 import torch
 
 from model_store.store import WEIGHTS_FILE
-from service.model import LOGNN, LOGNNConfig
+from service.core.model import LOGNN, LOGNNConfig
+from tests.conftest import publish_fresh
 from tests.service.api.payloads import dense_body, sparse_from_dense
 
 ADMIN = {"Authorization": "Bearer admin-token"}
@@ -47,7 +48,7 @@ def start_job(client, **body) -> str:
 def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_service):
     store = model_store_copy
     torch.manual_seed(1)
-    untrained = store.publish(LOGNN(LOGNNConfig()), parent=None, training_data={"source": "random init"},
+    untrained = publish_fresh(store, parent=None, training_data={"source": "random init"},
                               metrics={}, activate=False)
     assert untrained == "2"
     server = start_service(store.root, **SETTINGS)

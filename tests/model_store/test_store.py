@@ -4,9 +4,10 @@ import logging
 import pytest
 import torch
 
+from service.core.model import LOGNN
 from model_store.store import (ACTIVE_FILE, MANIFEST_FILE, WEIGHTS_FILE, CorruptVersion, ModelStore,
                                NoGoodVersion, UnknownVersion, sha256_of)
-from service.model import LOGNN, LOGNNConfig
+from service.core.model import LOGNN, LOGNNConfig
 
 
 def tiny_model(seed: int) -> LOGNN:
@@ -25,14 +26,15 @@ def outputs(model: LOGNN) -> torch.Tensor:
 
 
 def publish(store: ModelStore, seed: int, parent: str | None = None, activate: bool = True) -> str:
-    return store.publish(tiny_model(seed), parent=parent, training_data={"scenarios": seed},
+    model = tiny_model(seed)
+    return store.publish(model.config.to_dict(), model.state_dict(), parent=parent, training_data={"scenarios": seed},
                          metrics={"mean_delay": float(seed)}, activate=activate)
 
 
 def test_round_trip_rebuilds_identical_outputs(tmp_path):
-    store = ModelStore(tmp_path)
+    store = ModelStore(tmp_path, build=LOGNN.from_checkpoint)
     model = tiny_model(1)
-    version = store.publish(model, parent=None, training_data={"scenarios": 8}, metrics={"mean_delay": 1.5})
+    version = store.publish(model.config.to_dict(), model.state_dict(), parent=None, training_data={"scenarios": 8}, metrics={"mean_delay": 1.5})
     loaded = store.load(version)
     assert version == "1"
     assert loaded.model.config == model.config
@@ -46,7 +48,7 @@ def test_round_trip_rebuilds_identical_outputs(tmp_path):
 
 
 def test_versions_count_up_and_record_lineage(tmp_path):
-    store = ModelStore(tmp_path)
+    store = ModelStore(tmp_path, build=LOGNN.from_checkpoint)
     first = publish(store, 1)
     second = publish(store, 2, parent=first)
     third = publish(store, 3, parent=second, activate=False)
@@ -59,17 +61,17 @@ def test_versions_count_up_and_record_lineage(tmp_path):
 
 
 def test_pointer_survives_reopen(tmp_path):
-    store = ModelStore(tmp_path)
+    store = ModelStore(tmp_path, build=LOGNN.from_checkpoint)
     publish(store, 1)
     publish(store, 2, parent="1")
     store.activate("1")
-    reopened = ModelStore(tmp_path)
+    reopened = ModelStore(tmp_path, build=LOGNN.from_checkpoint)
     assert reopened.active_version() == "1"
     assert reopened.active().version == "1"
 
 
 def test_corrupt_weights_fall_back_to_newest_good_version(tmp_path, caplog):
-    store = ModelStore(tmp_path)
+    store = ModelStore(tmp_path, build=LOGNN.from_checkpoint)
     publish(store, 1)
     publish(store, 2, parent="1")
     publish(store, 3, parent="2")
@@ -85,7 +87,7 @@ def test_corrupt_weights_fall_back_to_newest_good_version(tmp_path, caplog):
 
 
 def test_partial_version_is_refused(tmp_path):
-    store = ModelStore(tmp_path)
+    store = ModelStore(tmp_path, build=LOGNN.from_checkpoint)
     publish(store, 1)
     partial = tmp_path / "versions" / "2"
     partial.mkdir()
@@ -101,7 +103,7 @@ def test_partial_version_is_refused(tmp_path):
 
 
 def test_weights_that_do_not_fit_their_config_are_refused(tmp_path):
-    store = ModelStore(tmp_path)
+    store = ModelStore(tmp_path, build=LOGNN.from_checkpoint)
     publish(store, 1)
     weights = tmp_path / "versions" / "1" / WEIGHTS_FILE
     checkpoint = torch.load(weights, weights_only=True)
@@ -116,7 +118,7 @@ def test_weights_that_do_not_fit_their_config_are_refused(tmp_path):
 
 
 def test_unknown_and_empty(tmp_path):
-    store = ModelStore(tmp_path)
+    store = ModelStore(tmp_path, build=LOGNN.from_checkpoint)
     assert store.active_version() is None
     assert store.versions() == []
     with pytest.raises(NoGoodVersion):
@@ -128,9 +130,9 @@ def test_unknown_and_empty(tmp_path):
 
 
 def test_failed_publish_leaves_no_version(tmp_path):
-    store = ModelStore(tmp_path)
+    store = ModelStore(tmp_path, build=LOGNN.from_checkpoint)
     with pytest.raises(TypeError):
-        store.publish(tiny_model(1), parent=None, training_data={"bad": object()}, metrics={})
+        store.publish(tiny_model(1).config.to_dict(), {}, parent=None, training_data={"bad": object()}, metrics={})
     assert store.version_ids() == []
     assert list((tmp_path / "versions").iterdir()) == []
     assert store.active_version() is None

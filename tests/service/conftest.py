@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from service.model import LOGNN
+from service.core.model import LOGNN
 
 
 @pytest.fixture(scope="module")

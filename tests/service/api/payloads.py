@@ -2,7 +2,7 @@
 
 import torch
 
-from service.data import paper_scenario
+from service.core.data import paper_scenario
 
 
 def dense_body(users: int = 4, servers: int = 2, seed: int = 0, **extra) -> dict:

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from service.problem import Allocation, Params, Scenario, evaluate, feasibility_violations
+from service.core.problem import Allocation, Params, Scenario, evaluate, feasibility_violations
 from tests.service.api.payloads import dense_body, sparse_from_dense
 
 
@@ -103,7 +103,7 @@ def test_successful_calls_feed_the_recent_traffic_buffer(make_client):
 
 
 def test_configured_solver_time_budgets_reach_the_solver(make_client, monkeypatch):
-    import service.baselines.ga as ga
+    import service.solvers.ga as ga
 
     budgets = []
     real = ga.ga_allocation

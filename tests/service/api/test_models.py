@@ -1,13 +1,14 @@
+from tests.conftest import publish_fresh
 import torch
 
 from model_store.store import WEIGHTS_FILE
-from service.model import LOGNN, LOGNNConfig
+from service.core.model import LOGNN, LOGNNConfig
 from tests.service.api.payloads import dense_body
 
 
 def publish_second(store, activate: bool = False) -> str:
     torch.manual_seed(7)
-    return store.publish(LOGNN(LOGNNConfig()), parent="1", training_data={"source": "test"},
+    return publish_fresh(store, parent="1", training_data={"source": "test"},
                          metrics={"held_out_mean_delay": 1.0}, activate=activate)
 
 

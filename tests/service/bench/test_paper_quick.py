@@ -19,11 +19,11 @@ def test_quick_paper_bench_writes_tables_and_plots(tmp_path, capsys):
     for name in ("paper_delay_vs_m.png", "paper_delay_inference_vs_m.png", "paper_convergence.png"):
         assert (tmp_path / name).read_bytes().startswith(b"\x89PNG")
     data = json.loads(results.read_text())
-    assert set(data["cells"]) == {"3", "2"}
-    for rows in data["cells"].values():
+    assert set(data["entries"]) == {"3", "2"}
+    for rows in data["entries"].values():
         assert set(rows) == {"LOGNN", "LOGNN (paper heads)", "lognn-refine", "local-search", "GA", "MLP(TR)",
                              "MLP(DI)", "equal-split"}
         for row in rows.values():
-            for cell in row.values():
-                assert cell["infeasible"] == 0 and len(cell["delays"]) == 1
+            for entry in row.values():
+                assert entry["infeasible"] == 0 and len(entry["delays"]) == 1
     assert len(data["training"]) == 6

@@ -1,1 +1,0 @@
-"""Classical and paper baselines: local search, lognn-refine, GA, MLPs and training methods."""

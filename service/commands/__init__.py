@@ -1,0 +1,1 @@
+"""The ``lognn`` subcommands that run the service and train models (``serve``, ``train``)."""

@@ -1,0 +1,134 @@
+"""``lognn train``: pretrain (or fine-tune from a checkpoint) a LOGNN and optionally publish it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, fields
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from service.core.data import held_out_set
+from service.core.model import LOGNN, LOGNNConfig
+from service.core.problem import Scenario
+from service.core.training import SAMPLES_PER_EPOCH, Callback, FitResult, TimeLimit, TrainConfig, TrainingState, fit
+from service.storage import Checkpointing, load_checkpoint, model_from_checkpoint, open_store, publish_model
+
+QUICK = {"steps": 30, "batch_size": 8, "eval_every": 15, "max_servers": 6, "held_out": 8,
+         "learning_rate": 1e-3}
+
+
+class ProgressBar(Callback):
+    """A tqdm bar with the running loss; tqdm shows the ETA."""
+
+    def __init__(self, description: str = "train") -> None:
+        self.description = description
+        self.bar: Any = None
+
+    def on_step(self, step: int, total: int, loss: float) -> None:
+        if self.bar is None:
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, initial=step - 1, desc=self.description, unit="step")
+        self.bar.update(1)
+        self.bar.set_postfix(loss=f"{loss:.4f}")
+
+    def on_evaluate(self, step: int, metrics: dict[str, float]) -> None:
+        if self.bar is not None and "mean_delay" in metrics:
+            self.bar.write(f"step {step}: held-out loss {metrics['loss']:.4f}, mean delay {metrics['mean_delay']:.4f}")
+
+    def on_end(self, state: TrainingState) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("train", help="train a LOGNN by unsupervised delay minimisation")
+    parser.add_argument("--config", type=Path, help="JSON file of TrainConfig fields (flags override it)")
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--steps", type=int, help="optimiser steps")
+    group.add_argument("--epochs", type=float, help=f"epochs of {SAMPLES_PER_EPOCH} samples (the paper's unit)")
+    parser.add_argument("--lr", type=float, dest="learning_rate")
+    parser.add_argument("--batch-size", type=int)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--eval-every", type=int)
+    parser.add_argument("--threads", type=int)
+    parser.add_argument("--quick", action="store_true", help="a tiny run that finishes in seconds (smoke tests)")
+    parser.add_argument("--time-limit", type=float, help="stop after this many seconds of wall time")
+    parser.add_argument("--out", type=Path, default=Path("runs/train"), help="run directory (checkpoints, history)")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument("--init", type=Path, help="start from this checkpoint's model, architecture included "
+                        "(fine-tuning)")
+    parser.add_argument("--publish", type=Path, metavar="STORE_DIR",
+                        help="publish the best model into this model store")
+    parser.add_argument("--bench-quick", action="store_true",
+                        help="with --publish: add the quick quality benchmark's summary to the manifest metrics")
+    parser.set_defaults(handler=run_train)
+
+
+def config_from_args(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
+    """The run's config: ``base`` (a resumed run's own), then --config, --quick, then flags.
+
+    Fields of ``base`` that this version no longer knows are dropped, so a checkpoint of an
+    older trainer still resumes; a --config file must name known fields only.
+    """
+    known = {f.name for f in fields(TrainConfig)}
+    values: dict = {name: value for name, value in (base or {}).items() if name in known}
+    if args.config is not None:
+        values.update(json.loads(args.config.read_text()))
+    if args.quick:
+        values.update(QUICK)
+    for name in ("steps", "learning_rate", "batch_size", "seed", "eval_every", "threads"):
+        if getattr(args, name) is not None:
+            values[name] = getattr(args, name)
+    config = TrainConfig.from_dict(values)
+    if args.epochs is not None:
+        config.steps = max(1, round(args.epochs * SAMPLES_PER_EPOCH / config.batch_size))
+    return config
+
+
+def initial_model(args: argparse.Namespace, config: TrainConfig) -> LOGNN:
+    """The model to train: ``--init``'s checkpoint rebuilt from its own config, or a fresh one."""
+    if args.init is not None:
+        return model_from_checkpoint(args.init)
+    return LOGNN(LOGNNConfig.from_dict(config.model))
+
+
+def run_train(args: argparse.Namespace) -> int:
+    resume = load_checkpoint(args.out / "checkpoint.pt") if args.resume else None
+    config = config_from_args(args, resume["train_config"] if resume else None)
+    torch.set_num_threads(config.threads)
+    model = initial_model(args, config)
+    validation = held_out_set(config.held_out, distribution=config.distribution())
+    callbacks: list[Callback] = [ProgressBar(), Checkpointing(args.out, config)]
+    if args.time_limit is not None:
+        callbacks.append(TimeLimit(args.time_limit))
+    started = time.monotonic()
+    result = fit(model, config.distribution(), config, validation, callbacks, resume=resume)
+    wall = time.monotonic() - started
+    print(json.dumps({"best": result.best_metrics, "wall_s": round(wall, 1), "out": str(args.out)}))
+    if args.publish is not None:
+        model.load_state_dict(result.best_state)
+        version = publish(model, args.publish, config, result, validation, args.bench_quick)
+        print(f"published version {version} into {args.publish}")
+    return 0
+
+
+def publish(model: LOGNN, store_dir: Path, config: TrainConfig, result: FitResult,
+            validation: Sequence[Scenario], bench_quick: bool) -> str:
+    """Publish ``model`` (the best one of ``result``) as a new active version of the store."""
+    last = result.history[-1] if result.history else {}
+    metrics: dict = {"held_out_loss": result.best_metrics.get("loss"), "best_step": result.best_metrics.get("step"),
+                     "selection_pipeline": config.eval_pipeline}
+    if bench_quick:
+        from service.bench.quality import quality_summary
+        metrics["bench_quality_quick"] = quality_summary(model, quick=True)
+    training_data = {"distribution": "paper U(0,1)", "servers": [config.min_servers, config.max_servers],
+                     "users_per_server": [config.min_ratio, config.max_ratio],
+                     "real_units_fraction": config.real_units_fraction,
+                     "sparse_fraction": config.sparse_fraction, "steps_run": last.get("step", 0),
+                     "wall_s": last.get("elapsed_s"), "seed": config.seed, "train_config": asdict(config)}
+    return publish_model(open_store(store_dir), model, parent=None, held_out=validation,
+                         training_data=training_data, metrics=metrics, activate=True)

@@ -1,0 +1,83 @@
+"""Solve, then evaluate: the one loop that scores an allocator on scenarios with the exact objective.
+
+Training (held-out figures), fine-tuning (the publish gate) and every benchmark measure a
+solver through :func:`measure`, so a figure from one of them means the same in the others.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import torch
+
+from service.core.model import LOGNN
+from service.core.postprocess import DEFAULT_PIPELINE, allocate
+from service.core.problem import Allocation, DelayReport, Scenario, checked_report
+
+Allocator = Callable[[Scenario], Allocation]
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One solver on one scenario: its exact delay report, its wall and CPU time, and the
+    constraints its answer breaks (none for a feasible answer)."""
+
+    report: DelayReport
+    wall_s: float
+    cpu_s: float
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def feasible(self) -> bool:
+        return not self.problems
+
+    @property
+    def mean_delay(self) -> float:
+        return self.report.mean
+
+
+def measure(solve: Allocator, scenario: Scenario) -> Measurement:
+    """Run ``solve`` once on ``scenario``, then check and evaluate its answer exactly."""
+    started, started_cpu = time.perf_counter(), time.process_time()
+    allocation = solve(scenario)
+    wall, cpu = time.perf_counter() - started, time.process_time() - started_cpu
+    report, problems = checked_report(scenario, allocation)
+    if report is None:
+        raise ValueError(f"the solver's answer does not fit the scenario: {problems[0]}")
+    return Measurement(report, wall, cpu, problems)
+
+
+def measure_all(solve: Allocator, scenarios: Sequence[Scenario]) -> list[Measurement]:
+    return [measure(solve, scenario) for scenario in scenarios]
+
+
+def mean_of_means(measurements: Sequence[Measurement]) -> float:
+    """The mean over scenarios of each scenario's mean per-user delay."""
+    if not measurements:
+        raise ValueError("no measurements to average")
+    return statistics.mean(m.mean_delay for m in measurements)
+
+
+def model_allocator(model: LOGNN, pipeline: str = DEFAULT_PIPELINE) -> Allocator:
+    """The model's feasible allocation of one scenario, in the scenario's own units."""
+    def solve(scenario: Scenario) -> Allocation:
+        batch = scenario.as_batch()
+        with torch.no_grad():
+            return allocate(model, batch, pipeline).scenario(batch, 0)
+    return solve
+
+
+def model_mean_delay(model: LOGNN, scenarios: Sequence[Scenario], pipeline: str = DEFAULT_PIPELINE) -> float:
+    """Exact mean per-user delay of the model's allocations, averaged over ``scenarios``;
+    the model is evaluated in eval mode and put back in the mode it was in."""
+    if not scenarios:
+        raise ValueError("model_mean_delay needs at least one scenario")
+    was_training = model.training
+    model.eval()
+    try:
+        return mean_of_means(measure_all(model_allocator(model, pipeline), scenarios))
+    finally:
+        model.train(was_training)

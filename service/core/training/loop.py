@@ -1,0 +1,196 @@
+"""One unsupervised trainer for pretraining and fine-tuning: :func:`fit` with callbacks.
+
+The loss is the delay objective itself (:mod:`.loss`). :func:`fit` is one loop with callbacks for
+progress, evaluation, checkpointing and stopping; ``lognn train`` and the service's fine-tune jobs
+both call it. Evaluation runs under ``torch.no_grad()`` with explicit ``eval()``/``train()``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Sequence
+
+import torch
+
+from service.core.evaluation import model_mean_delay
+from service.core.model import LOGNN
+from service.core.problem import Batch, Scenario, collate
+
+from .config import TrainConfig
+from .loss import training_loss
+
+
+class Callback:
+    """Hooks of :func:`fit`; every method is a no-op unless overridden."""
+
+    def on_start(self, state: "TrainingState") -> None:
+        """Called once before the first step, with the live training state."""
+
+    def on_step(self, step: int, total: int, loss: float) -> None:
+        """After optimiser step ``step`` (1-based) of ``total``."""
+
+    def on_evaluate(self, step: int, metrics: dict[str, float]) -> None:
+        """After each evaluation on the validation set."""
+
+    def should_stop(self) -> bool:
+        return False
+
+    def on_end(self, state: "TrainingState") -> None:
+        """Called once after the last step."""
+
+
+@dataclass
+class TrainingState:
+    """What a checkpoint holds, so a run resumes where it stopped."""
+
+    model: LOGNN
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    generator: torch.Generator
+    step: int = 0
+    elapsed_s: float = 0.0
+    best_metrics: dict = field(default_factory=dict)
+    best_state: dict = field(default_factory=dict)
+    history: list = field(default_factory=list)
+
+    def to_checkpoint(self, config: TrainConfig) -> dict:
+        return {"config": self.model.config.to_dict(), "train_config": asdict(config),
+                "state_dict": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "generator": self.generator.get_state(),
+                "step": self.step, "elapsed_s": self.elapsed_s, "best_metrics": self.best_metrics,
+                "best_state": self.best_state,
+                "history": self.history}
+
+    def restore(self, checkpoint: dict) -> None:
+        self.model.load_state_dict(checkpoint["state_dict"])
+        self.optimizer.load_state_dict(checkpoint["optimizer"])
+        self.scheduler.load_state_dict(checkpoint["scheduler"])
+        self.generator.set_state(checkpoint["generator"])
+        self.step = int(checkpoint["step"])
+        self.elapsed_s = float(checkpoint.get("elapsed_s", 0.0))
+        self.best_metrics = dict(checkpoint["best_metrics"])
+        self.best_state = dict(checkpoint["best_state"])
+        self.history = list(checkpoint["history"])
+
+
+@dataclass
+class FitResult:
+    best_state: dict
+    best_metrics: dict
+    history: list[dict]
+
+
+
+def validation_metrics(model: LOGNN, scenarios: Sequence[Scenario], config: TrainConfig) -> dict[str, float]:
+    """Held-out relaxed loss and exact mean delay (the model is switched to eval and back)."""
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            losses = [float(training_loss(model, collate([s]), config)) for s in scenarios]
+        delay = model_mean_delay(model, scenarios, config.eval_pipeline)
+    finally:
+        model.train(was_training)
+    return {"loss": sum(losses) / len(losses), "mean_delay": delay}
+
+
+def fit(model: LOGNN, train: Sequence[Scenario] | Callable[[torch.Generator], list[Scenario]],
+        config: TrainConfig, validation: Sequence[Scenario] = (),
+        callbacks: Sequence[Callback] = (), resume: dict | None = None) -> FitResult:
+    """Train ``model`` in place by minimising the delay objective; keep the best validation model.
+
+    ``train`` is a fixed list of scenarios (batches of ``batch_size`` are sampled from it)
+    or a sampler called with the run's generator, each call returning one batch.
+    Without validation scenarios the last model counts as the best. ``resume`` is a
+    checkpoint written by :class:`Checkpointing`.
+    """
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _cosine(config))
+    state = TrainingState(model, optimizer, scheduler, generator)
+    if resume is not None:
+        state.restore(resume)
+    for callback in callbacks:
+        callback.on_start(state)
+    model.train()
+    stopped = False
+    resumed_at, started = state.elapsed_s, time.monotonic()
+    while state.step < config.steps and not stopped:
+        batch = collate(_draw(train, config.batch_size, generator))
+        loss = _optimise(model, optimizer, batch, config)
+        scheduler.step()
+        state.step += 1
+        for callback in callbacks:
+            callback.on_step(state.step, config.steps, loss)
+        stopped = any(callback.should_stop() for callback in callbacks)
+        state.elapsed_s = resumed_at + time.monotonic() - started
+        if state.step % config.eval_every == 0 or state.step == config.steps or stopped:
+            _evaluate(state, validation, config, callbacks, train_loss=loss)
+    if not state.best_state:
+        state.best_state = copy.deepcopy(model.state_dict())
+    for callback in callbacks:
+        callback.on_end(state)
+    return FitResult(state.best_state, state.best_metrics, state.history)
+
+
+def _cosine(config: TrainConfig) -> Callable[[int], float]:
+    floor = config.final_lr_fraction
+
+    def factor(step: int) -> float:
+        progress = min(step / max(config.steps, 1), 1.0)
+        return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+    return factor
+
+
+def _draw(train, count: int, generator: torch.Generator) -> list[Scenario]:
+    if callable(train):
+        return train(generator)
+    if not train:
+        raise ValueError("no training scenarios")
+    picks = torch.randint(len(train), (min(count, len(train)),), generator=generator)
+    return [train[int(i)] for i in picks]
+
+
+def _optimise(model: LOGNN, optimizer: torch.optim.Optimizer, batch: Batch, config: TrainConfig) -> float:
+    optimizer.zero_grad(set_to_none=True)
+    loss = training_loss(model, batch, config)
+    if not torch.isfinite(loss):
+        # A non-finite loss carries no usable direction; skip the step rather than poison Adam.
+        return float("nan")
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip, error_if_nonfinite=False)
+    if all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters()):
+        optimizer.step()
+    return float(loss.detach())
+
+
+def _evaluate(state: TrainingState, validation: Sequence[Scenario], config: TrainConfig,
+              callbacks: Sequence[Callback], train_loss: float) -> None:
+    metrics = {"step": state.step, "train_loss": train_loss, "elapsed_s": round(state.elapsed_s, 1)}
+    if validation:
+        metrics.update(validation_metrics(state.model, validation, config))
+        if not state.best_metrics or metrics["mean_delay"] < state.best_metrics["mean_delay"]:
+            state.best_metrics = dict(metrics)
+            state.best_state = copy.deepcopy(state.model.state_dict())
+    else:
+        state.best_metrics = dict(metrics)
+        state.best_state = copy.deepcopy(state.model.state_dict())
+    state.history.append(metrics)
+    for callback in callbacks:
+        callback.on_evaluate(state.step, metrics)
+
+
+
+class TimeLimit(Callback):
+    """Stops the run once ``seconds`` of wall time have passed."""
+
+    def __init__(self, seconds: float) -> None:
+        self.deadline = time.monotonic() + seconds
+
+    def should_stop(self) -> bool:
+        return time.monotonic() >= self.deadline
+

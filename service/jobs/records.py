@@ -1,0 +1,48 @@
+"""A fine-tune job's record: what ``GET /finetune/{id}`` answers and what is kept on disk."""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+JobStatus = Literal["queued", "running", "succeeded", "rejected", "failed", "cancelled"]
+FINAL_STATUSES: tuple[JobStatus, ...] = ("succeeded", "rejected", "failed", "cancelled")
+
+
+def now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+class Progress(BaseModel):
+    step: int
+    total: int
+
+
+class Validation(BaseModel):
+    active: float | None = None
+    candidate: float | None = None
+
+
+class JobRecord(BaseModel):
+    """One job, from queued to its final status; persisted as JSON under ``<store>/jobs/``."""
+
+    job_id: str
+    status: JobStatus
+    progress: Progress
+    loss: list[float | None] = Field(description="training loss per step; null where the loss was not finite "
+                                                  "and the step was skipped")
+    validation: Validation = Field(default_factory=Validation)
+    model_version: str | None = Field(None, description="the published candidate, when the job succeeded")
+    base_version: str
+    data: dict = Field(description="how many scenarios came from the body and from recent traffic, "
+                                    "and how many were trained on and held out")
+    error: str | None = None
+    created_at: str = Field(default_factory=now)
+    started_at: str | None = None
+    finished_at: str | None = None
+
+    @property
+    def finished(self) -> bool:
+        return self.status in FINAL_STATUSES

@@ -1,0 +1,201 @@
+"""The :class:`Service`: the serving model, the solvers, recent traffic and fine-tune jobs.
+
+Its inputs and outputs are domain objects (a :class:`Scenario` in, a :class:`Solution` out),
+so it knows nothing of HTTP; the API layer (:mod:`service.api`) turns requests into
+scenarios and solutions into answers. The model loads in the app's lifespan, in the
+background, so the server answers from its first second: until the model is loaded and
+warmed up, ``/readyz`` says 503 and model solvers fall back to the classical one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextvars
+import logging
+import threading
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Callable, TypeVar
+
+import torch
+
+from model_store import ModelStore, StoreError
+from service.core.data import paper_scenario
+from service.core.model import LOGNN
+from service.core.problem import Allocation, DelayReport, Scenario, checked_report
+from service.jobs import JobRunner
+from service.metrics import Metrics
+from service.settings import Settings
+from service.solvers import SOLVERS, SolverContext, SolverSpec
+from service.storage import open_store
+
+log = logging.getLogger(__name__)
+
+FALLBACK_SOLVERS = ("local-search", "equal-split")
+WARMUP_ROUNDS = 2
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Serving:
+    """The model answering /allocate; replaced as a whole on activation."""
+
+    version: str
+    model: LOGNN
+    manifest: dict
+
+
+@dataclass(frozen=True)
+class Solution:
+    """A feasible allocation of one scenario, its exact delay and who produced it how fast."""
+
+    solver: str
+    model_version: str | None
+    allocation: Allocation
+    report: DelayReport
+    inference_s: float
+
+
+def resolve_device(setting: str) -> torch.device:
+    if setting == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if setting == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("LOGNN_DEVICE=cuda but torch sees no CUDA device")
+    return torch.device(setting)
+
+
+class Service:
+    """State shared by the routes: settings, store, serving model, solver threads, jobs."""
+
+    def __init__(self, settings: Settings, metrics: Metrics) -> None:
+        self.settings = settings
+        self.store: ModelStore = open_store(settings.model_store)
+        self.metrics = metrics
+        self.device = resolve_device(settings.device)
+        self.solvers: dict[str, SolverSpec] = dict(SOLVERS)
+        self.serving: Serving | None = None
+        self.ready = False
+        self.not_ready_reason = "the model is loading"
+        self.recent_traffic: deque[Scenario] = deque(maxlen=settings.recent_traffic)
+        self.allocate_in_flight = 0
+        self._activation = threading.Lock()
+        self.executor = ThreadPoolExecutor(settings.solver_workers, thread_name_prefix="solver",
+                                           initializer=torch.set_num_threads, initargs=(settings.torch_threads,))
+        self.jobs = JobRunner(settings.jobs_dir, on_candidate=self._activate_candidate,
+                              on_finished=lambda status: self.metrics.finetune_jobs.labels(status).inc())
+
+    @property
+    def model_version(self) -> str | None:
+        serving = self.serving
+        return serving.version if serving else None
+
+    async def run(self, fn: Callable[..., T], *args: Any) -> T:
+        """Run ``fn`` on a solver thread, keeping the request id for its log lines."""
+        context = contextvars.copy_context()
+        return await asyncio.get_running_loop().run_in_executor(self.executor, context.run, fn, *args)
+
+    # -- model lifecycle ----------------------------------------------------------------------
+
+    def load_and_warm_up(self) -> None:
+        """Load the active version (or the newest good one) and run it on several sizes."""
+        try:
+            loaded = self.store.active()
+        except StoreError as error:
+            self.not_ready_reason = f"no usable model: {error}"
+            log.error("no model to serve (%s); /allocate answers with %s", error, self.fallback_solver().name)
+            return
+        self._serve(loaded.version, loaded.model, loaded.manifest)
+        self.not_ready_reason = "the model is warming up"
+        started = time.perf_counter()
+        self._warm_up(loaded.model)
+        self.ready = True
+        self.metrics.ready.set(1)
+        log.info("model version %s loaded and warmed up in %.2f s", loaded.version,
+                 time.perf_counter() - started, extra={"model_version": loaded.version})
+
+    def _warm_up(self, model: LOGNN) -> None:
+        generator = torch.Generator().manual_seed(0)
+        lognn = self.solvers["lognn"]
+        for users, servers in self.settings.warmup_sizes:
+            scenario = paper_scenario(users, servers, generator)
+            for _ in range(WARMUP_ROUNDS):
+                lognn.solve(scenario, SolverContext(model=model))
+
+    def _serve(self, version: str, model: torch.nn.Module, manifest: dict) -> None:
+        if not isinstance(model, LOGNN):
+            raise TypeError(f"model version {version} is a {type(model).__name__}, not a LOGNN")
+        self.serving = Serving(version, model.to(self.device).eval(), manifest)
+        self.metrics.set_active(version, manifest)
+
+    def activate(self, version: str) -> Serving:
+        """Load ``version``, point the store at it and serve it (raises StoreError)."""
+        # One activation at a time, so the store's pointer and the served model agree.
+        with self._activation:
+            loaded = self.store.load(version)
+            self.store.activate(version)
+            self._serve(loaded.version, loaded.model, loaded.manifest)
+            if not self.ready:
+                self._warm_up(loaded.model)
+                self.ready = True
+                self.metrics.ready.set(1)
+            serving = self.serving
+        log.info("serving model version %s", version, extra={"model_version": version})
+        assert serving is not None
+        return serving
+
+    def _activate_candidate(self, version: str, base_version: str) -> str | None:
+        if self.model_version != base_version:
+            note = (f"published as version {version} but not activated: the serving version changed from "
+                    f"{base_version} to {self.model_version} while the job ran")
+            log.warning(note)
+            return note
+        self.activate(version)
+        return None
+
+    # -- solving -------------------------------------------------------------------------------
+
+    def fallback_solver(self) -> SolverSpec:
+        return next(self.solvers[name] for name in FALLBACK_SOLVERS if name in self.solvers)
+
+    def solve(self, scenario: Scenario, solver_name: str) -> Solution:
+        """Run the requested solver (or the fallback while no model is ready); always feasible."""
+        spec = self.solvers[solver_name]
+        serving = self.serving if self.ready else None
+        if spec.needs_model and serving is None:
+            spec = self.fallback_solver()
+            self.metrics.fallbacks.labels("model_not_ready").inc()
+        solution, problems = self._timed(spec, scenario, serving)
+        if problems or solution is None:
+            log.error("solver %s returned an infeasible allocation (%s); answering with %s", spec.name,
+                      "; ".join(problems[:3]), self.fallback_solver().name)
+            self.metrics.fallbacks.labels("infeasible").inc()
+            solution, problems = self._timed(self.fallback_solver(), scenario, serving)
+            if solution is None:
+                raise RuntimeError(f"the fallback solver's allocation does not fit the scenario: {problems[0]}")
+        return solution
+
+    def _timed(self, spec: SolverSpec, scenario: Scenario,
+               serving: Serving | None) -> tuple[Solution | None, list[str]]:
+        context = SolverContext(model=serving.model if serving else None,
+                                time_budget_s=self.settings.solver_time_budgets.get(spec.name))
+        started = time.perf_counter()
+        allocation = spec.solve(scenario, context)
+        elapsed = time.perf_counter() - started
+        self.metrics.inference_time.labels(spec.name).observe(elapsed)
+        exact = Allocation(*(t.detach().to("cpu", torch.float64) for t in
+                             (allocation.offload, allocation.power, allocation.cpu_share)))
+        report, problems = checked_report(scenario, exact)
+        if report is None:
+            return None, problems
+        version = serving.version if serving and spec.needs_model else self.model_version
+        return Solution(spec.name, version, exact, report, elapsed), problems
+
+    def remember(self, scenario: Scenario) -> None:
+        if self.recent_traffic.maxlen:
+            self.recent_traffic.append(scenario)
+
+    def shutdown(self) -> None:
+        self.jobs.shutdown()
+        self.executor.shutdown(wait=True, cancel_futures=True)

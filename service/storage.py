@@ -1,0 +1,85 @@
+"""The shell's files of models: the model store opened for LOGNN, one publish, training checkpoints.
+
+The core never touches files; everything that writes or reads a model file goes through here
+(or through :mod:`model_store`, which knows nothing of the model's class).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from model_store import ModelStore
+from model_store.files import atomic_write
+from service.core.evaluation import model_mean_delay
+from service.core.model import LOGNN
+from service.core.postprocess import DEFAULT_PIPELINE
+from service.core.problem import Scenario
+from service.core.training import Callback, TrainConfig, TrainingState
+
+
+def open_store(root: Path) -> ModelStore:
+    """The model store at ``root``, rebuilding LOGNNs from their checkpoints."""
+    return ModelStore(root, build=LOGNN.from_checkpoint)
+
+
+def publish_model(store: ModelStore, model: LOGNN, *, parent: str | None, held_out: Sequence[Scenario],
+                  training_data: dict, metrics: dict | None = None, held_out_mean_delay: float | None = None,
+                  activate: bool) -> str:
+    """Publish ``model`` as a new version with its held-out figures in the manifest.
+
+    ``held_out_mean_delay`` is computed on ``held_out`` with the default pipeline unless the
+    caller already has it (a fine-tune job's validation).
+    """
+    if held_out_mean_delay is None:
+        held_out_mean_delay = model_mean_delay(model, held_out, DEFAULT_PIPELINE)
+    figures = {"held_out_mean_delay": held_out_mean_delay, "held_out_pipeline": DEFAULT_PIPELINE,
+               "held_out_scenarios": len(held_out), **(metrics or {})}
+    model.eval()
+    return store.publish(model.config.to_dict(), model.state_dict(), parent=parent, training_data=training_data,
+                         metrics=figures, activate=activate)
+
+
+def save_checkpoint(payload: dict, path: Path) -> None:
+    """``torch.save`` of ``payload``, written atomically."""
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    atomic_write(path, buffer.getvalue())
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A checkpoint written by :func:`save_checkpoint`, read without unpickling arbitrary objects."""
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def model_from_checkpoint(path: Path) -> LOGNN:
+    """The LOGNN of a checkpoint file, rebuilt from the checkpoint's own config."""
+    checkpoint = load_checkpoint(path)
+    return LOGNN.from_checkpoint(checkpoint["config"], checkpoint["state_dict"])
+
+
+class Checkpointing(Callback):
+    """After every evaluation, saves the full training state to ``directory/checkpoint.pt``
+    (resumable) and the best model to ``directory/best.pt``; both load with weights_only=True."""
+
+    def __init__(self, directory: Path, config: TrainConfig) -> None:
+        self.directory = Path(directory)
+        self.config = config
+        self.state: TrainingState | None = None
+
+    def on_start(self, state: TrainingState) -> None:
+        self.state = state
+        self.directory.mkdir(parents=True, exist_ok=True)
+
+    def on_evaluate(self, step: int, metrics: dict[str, float]) -> None:
+        if self.state is None:
+            raise RuntimeError("Checkpointing.on_evaluate called before on_start")
+        save_checkpoint(self.state.to_checkpoint(self.config), self.directory / "checkpoint.pt")
+        best = {"config": self.state.model.config.to_dict(), "state_dict": self.state.best_state,
+                "metrics": self.state.best_metrics}
+        save_checkpoint(best, self.directory / "best.pt")
+        atomic_write(self.directory / "history.json", json.dumps(self.state.history, indent=1).encode())

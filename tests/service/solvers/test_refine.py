@@ -1,0 +1,78 @@
+import pytest
+import torch
+
+from service.core.postprocess import allocate
+from service.bench.solvers import benchmark_refine
+from service.solvers.refine import refine
+from service.core.model import LOGNN, LOGNNConfig
+from service.core.problem import Scenario, evaluate, feasibility_violations
+from service.solvers import SolverContext, get_solver
+
+
+def random_scenario(users: int, servers: int, seed: int) -> Scenario:
+    generator = torch.Generator().manual_seed(seed)
+    return Scenario(torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
+                    torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
+                    torch.rand(users, servers, generator=generator, dtype=torch.float64))
+
+
+@pytest.fixture(scope="module")
+def model() -> LOGNN:
+    torch.manual_seed(0)
+    return LOGNN(LOGNNConfig()).eval()
+
+
+def network_delay(model: LOGNN, scenario: Scenario) -> float:
+    batch = scenario.as_batch()
+    return evaluate(scenario, allocate(model, batch).scenario(batch, 0)).mean
+
+
+@pytest.mark.parametrize("budget", [None, 0.0, 0.02])
+@pytest.mark.parametrize("users, servers, seed", [(6, 2, 0), (12, 4, 1), (20, 5, 2)])
+def test_never_worse_than_the_network_alone(model, users, servers, seed, budget):
+    scenario = random_scenario(users, servers, seed)
+    allocation = refine(model, scenario, time_budget_s=budget)
+    assert feasibility_violations(scenario, allocation) == []
+    assert evaluate(scenario, allocation).mean <= network_delay(model, scenario)
+
+
+def test_the_search_improves_an_untrained_network(model):
+    # An untrained network piles users onto few servers; the search spreads them out.
+    scenario = random_scenario(12, 4, 3)
+    assert evaluate(scenario, refine(model, scenario, time_budget_s=None)).mean < network_delay(model, scenario)
+
+
+def test_absent_links_stay_zero(model):
+    links = [(0, 0, 0.9), (1, 0, 0.4), (1, 1, 0.7), (2, 1, 0.2), (3, 2, 0.5), (3, 0, 0.1), (4, 2, 0.8)]
+    scenario = Scenario.from_links([0.5, 0.9, 0.3, 0.7, 0.2], [0.6, 0.4, 0.8], links)
+    allocation = refine(model, scenario, time_budget_s=None)
+    assert feasibility_violations(scenario, allocation) == []
+    absent = scenario.gain == 0
+    for tensor in (allocation.offload, allocation.power, allocation.cpu_share):
+        assert bool((tensor[absent] == 0).all())
+
+
+def test_same_input_same_answer(model):
+    scenario = random_scenario(15, 5, 4)
+    first = refine(model, scenario, time_budget_s=None, seed=1)
+    second = refine(model, scenario, time_budget_s=None, seed=1)
+    assert torch.equal(first.offload, second.offload) and torch.equal(first.power, second.power)
+
+
+def test_registered_as_a_solver_that_needs_the_model(model):
+    spec = get_solver("lognn-refine")
+    assert spec.needs_model
+    scenario = random_scenario(9, 3, 5)
+    allocation = spec.solve(scenario, SolverContext(model=model, time_budget_s=None))
+    assert feasibility_violations(scenario, allocation) == []
+    with pytest.raises(RuntimeError):
+        spec.solve(scenario, SolverContext())
+
+
+def test_benchmark_rows_are_consistent(model):
+    rows = benchmark_refine(model, ms=(3,), ratios=(2,), instances=2)
+    assert len(rows) == 1
+    row = rows[0]
+    assert (row["servers"], row["users"], row["instances"]) == (3, 6, 2)
+    assert row["lognn_refine_mean_delay"] <= row["lognn_mean_delay"]
+    assert row["lognn_refine_ratio"] == pytest.approx(row["lognn_refine_mean_delay"] / row["local_search_mean_delay"])
