@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # machines that have no local CPU wheel (see README, "Installing torch").
 TORCH_PIP_FLAGS ?=
 
-.PHONY: serve test install bench-quality bench-http bench-paper clean
+.PHONY: serve test lint install bench-quality bench-http bench-paper clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,11 @@ serve: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 
 bench-quality: $(STAMP)
 	$(BIN)/lognn bench quality

@@ -13,9 +13,10 @@ import email.utils
 import inspect
 import math
 import time
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
-from typing import Any, Awaitable, Callable, Generic, Mapping, TypeVar
+from datetime import UTC, datetime
+from typing import Any, Generic, TypeVar
 from urllib.parse import quote
 
 import httpx
@@ -56,8 +57,9 @@ def _json(response: httpx.Response) -> Any:
     try:
         return response.json()
     except ValueError as exc:
-        raise ResponseFormatError(f"{response.request.method} {response.request.url.path}: "
-                                  f"answer is not JSON: {response.text[:200]!r}") from exc
+        raise ResponseFormatError(
+            f"{response.request.method} {response.request.url.path}: answer is not JSON: {response.text[:200]!r}"
+        ) from exc
 
 
 def _model(model: type[pydantic.BaseModel]) -> Callable[[httpx.Response], Any]:
@@ -66,6 +68,7 @@ def _model(model: type[pydantic.BaseModel]) -> Callable[[httpx.Response], Any]:
             return model.model_validate(_json(response))
         except pydantic.ValidationError as exc:
             raise ResponseFormatError(f"{response.request.url.path}: unexpected {model.__name__} body: {exc}") from exc
+
     return parse
 
 
@@ -80,9 +83,13 @@ def _health(response: httpx.Response) -> Health:
     if isinstance(body.get("error"), dict):
         body = {"status": body["error"].get("code"), "detail": body["error"].get("message")}
     status, version, detail = body.get("status"), body.get("model_version"), body.get("detail")
-    return Health(ok=response.is_success, status_code=response.status_code, status=str(status or ""),
-                  model_version=None if version is None else str(version),
-                  detail=None if detail is None else str(detail))
+    return Health(
+        ok=response.is_success,
+        status_code=response.status_code,
+        status=str(status or ""),
+        model_version=None if version is None else str(version),
+        detail=None if detail is None else str(detail),
+    )
 
 
 def retry_after_seconds(value: str | None) -> float | None:
@@ -96,7 +103,7 @@ def retry_after_seconds(value: str | None) -> float | None:
             when = email.utils.parsedate_to_datetime(value)
         except (TypeError, ValueError):
             return None
-        seconds = (when - datetime.now(timezone.utc)).total_seconds()
+        seconds = (when - datetime.now(UTC)).total_seconds()
     return max(seconds, 0.0) if math.isfinite(seconds) else None
 
 
@@ -116,8 +123,12 @@ def error_from_response(response: httpx.Response) -> ApiError:
     elif isinstance(body, dict) and "detail" in body:
         message = str(body["detail"])
     return error_class(response.status_code)(
-        response.status_code, code, message, details if isinstance(details, list) else [details],
-        retry_after=retry_after_seconds(response.headers.get("Retry-After")))
+        response.status_code,
+        code,
+        message,
+        details if isinstance(details, list) else [details],
+        retry_after=retry_after_seconds(response.headers.get("Retry-After")),
+    )
 
 
 @dataclass(frozen=True)
@@ -150,7 +161,7 @@ class _Policy:
         """Seconds to wait before retry number ``attempt + 1``, or None to give up."""
         if not (call.retry and isinstance(error, Overloaded) and attempt < self.retries):
             return None
-        wait = error.retry_after if error.retry_after is not None else self.backoff * 2 ** attempt
+        wait = error.retry_after if error.retry_after is not None else self.backoff * 2**attempt
         return min(wait, self.max_backoff)
 
 
@@ -198,8 +209,17 @@ def _metrics() -> _Call[str]:
 
 
 class _Base:
-    def __init__(self, *, base_url: str | None, token: str | None, admin_token: str | None,
-                 retries: int, backoff: float, max_backoff: float, injected: bool) -> None:
+    def __init__(
+        self,
+        *,
+        base_url: str | None,
+        token: str | None,
+        admin_token: str | None,
+        retries: int,
+        backoff: float,
+        max_backoff: float,
+        injected: bool,
+    ) -> None:
         if retries < 0:
             raise ValueError("retries must be >= 0")
         # An injected client keeps its own base_url unless the caller gives one.
@@ -217,16 +237,31 @@ class LognnClient(_Base):
     ``base_url`` is not given, its own base URL.
     """
 
-    def __init__(self, *, base_url: str | None = None, token: str | None = None,
-                 admin_token: str | None = None, timeout: float = 30.0, retries: int = 3,
-                 backoff: float = 0.5, max_backoff: float = 10.0,
-                 http_client: httpx.Client | None = None) -> None:
-        super().__init__(base_url=base_url, token=token, admin_token=admin_token, retries=retries,
-                         backoff=backoff, max_backoff=max_backoff, injected=http_client is not None)
+    def __init__(
+        self,
+        *,
+        base_url: str | None = None,
+        token: str | None = None,
+        admin_token: str | None = None,
+        timeout: float = 30.0,
+        retries: int = 3,
+        backoff: float = 0.5,
+        max_backoff: float = 10.0,
+        http_client: httpx.Client | None = None,
+    ) -> None:
+        super().__init__(
+            base_url=base_url,
+            token=token,
+            admin_token=admin_token,
+            retries=retries,
+            backoff=backoff,
+            max_backoff=max_backoff,
+            injected=http_client is not None,
+        )
         self._owns_http = http_client is None
         self._http = http_client or httpx.Client(timeout=timeout)
 
-    def __enter__(self) -> "LognnClient":
+    def __enter__(self) -> LognnClient:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -243,8 +278,9 @@ class LognnClient(_Base):
         attempt = 0
         while True:
             try:
-                response = self._http.request(call.method, self._policy.url(call.path), json=call.json,
-                                              headers=self._policy.headers(call))
+                response = self._http.request(
+                    call.method, self._policy.url(call.path), json=call.json, headers=self._policy.headers(call)
+                )
             except httpx.TransportError as exc:
                 raise TransportError(f"{call.method} {call.path}: {exc!r}") from exc
             try:
@@ -270,8 +306,14 @@ class LognnClient(_Base):
     def cancel_job(self, job_id: str) -> Job:
         return self._send(_cancel_job(job_id))
 
-    def wait_for_job(self, job_id: str, *, poll_interval: float = 0.5, timeout: float = 600.0,
-                     progress: ProgressCallback | None = None) -> Job:
+    def wait_for_job(
+        self,
+        job_id: str,
+        *,
+        poll_interval: float = 0.5,
+        timeout: float = 600.0,
+        progress: ProgressCallback | None = None,
+    ) -> Job:
         """Poll until the job finishes; ``progress(job)`` sees every polled state.
 
         Raises :class:`WaitTimeout` (carrying the last state) after ``timeout`` seconds.
@@ -316,16 +358,31 @@ class AsyncLognnClient(_Base):
     ``wait_for_job``'s ``progress`` may be a plain function or a coroutine function.
     """
 
-    def __init__(self, *, base_url: str | None = None, token: str | None = None,
-                 admin_token: str | None = None, timeout: float = 30.0, retries: int = 3,
-                 backoff: float = 0.5, max_backoff: float = 10.0,
-                 http_client: httpx.AsyncClient | None = None) -> None:
-        super().__init__(base_url=base_url, token=token, admin_token=admin_token, retries=retries,
-                         backoff=backoff, max_backoff=max_backoff, injected=http_client is not None)
+    def __init__(
+        self,
+        *,
+        base_url: str | None = None,
+        token: str | None = None,
+        admin_token: str | None = None,
+        timeout: float = 30.0,
+        retries: int = 3,
+        backoff: float = 0.5,
+        max_backoff: float = 10.0,
+        http_client: httpx.AsyncClient | None = None,
+    ) -> None:
+        super().__init__(
+            base_url=base_url,
+            token=token,
+            admin_token=admin_token,
+            retries=retries,
+            backoff=backoff,
+            max_backoff=max_backoff,
+            injected=http_client is not None,
+        )
         self._owns_http = http_client is None
         self._http = http_client or httpx.AsyncClient(timeout=timeout)
 
-    async def __aenter__(self) -> "AsyncLognnClient":
+    async def __aenter__(self) -> AsyncLognnClient:
         return self
 
     async def __aexit__(self, *exc_info: object) -> None:
@@ -342,8 +399,9 @@ class AsyncLognnClient(_Base):
         attempt = 0
         while True:
             try:
-                response = await self._http.request(call.method, self._policy.url(call.path), json=call.json,
-                                                    headers=self._policy.headers(call))
+                response = await self._http.request(
+                    call.method, self._policy.url(call.path), json=call.json, headers=self._policy.headers(call)
+                )
             except httpx.TransportError as exc:
                 raise TransportError(f"{call.method} {call.path}: {exc!r}") from exc
             try:
@@ -355,8 +413,9 @@ class AsyncLognnClient(_Base):
             await self._sleep(delay)
             attempt += 1
 
-    async def allocate(self, request: AllocateRequest | Mapping[str, Any], *,
-                       solver: str | None = None) -> AllocateResponse:
+    async def allocate(
+        self, request: AllocateRequest | Mapping[str, Any], *, solver: str | None = None
+    ) -> AllocateResponse:
         return await self._send(_allocate(request, solver))
 
     async def finetune(self, request: FinetuneRequest | Mapping[str, Any] | None = None) -> FinetuneAccepted:
@@ -368,8 +427,14 @@ class AsyncLognnClient(_Base):
     async def cancel_job(self, job_id: str) -> Job:
         return await self._send(_cancel_job(job_id))
 
-    async def wait_for_job(self, job_id: str, *, poll_interval: float = 0.5, timeout: float = 600.0,
-                           progress: Callable[[Job], Any | Awaitable[Any]] | None = None) -> Job:
+    async def wait_for_job(
+        self,
+        job_id: str,
+        *,
+        poll_interval: float = 0.5,
+        timeout: float = 600.0,
+        progress: Callable[[Job], Any | Awaitable[Any]] | None = None,
+    ) -> Job:
         deadline = time.monotonic() + timeout
         while True:
             job = await self.get_job(job_id)

@@ -48,8 +48,9 @@ class WaitTimeout(LognnError):
 class ApiError(LognnError):
     """An HTTP error answer from the service."""
 
-    def __init__(self, status: int, code: str, message: str, details: list[Any] | None = None,
-                 retry_after: float | None = None) -> None:
+    def __init__(
+        self, status: int, code: str, message: str, details: list[Any] | None = None, retry_after: float | None = None
+    ) -> None:
         super().__init__(f"HTTP {status} {code}: {message}")
         self.status = status
         self.code = code

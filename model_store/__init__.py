@@ -2,10 +2,16 @@
 
 from pathlib import Path
 
-from model_store.store import (CorruptVersion, LoadedVersion, ModelStore, NoGoodVersion, StoreError,
-                               UnknownVersion)
+from model_store.store import CorruptVersion, LoadedVersion, ModelStore, NoGoodVersion, StoreError, UnknownVersion
 
 DEFAULT_ROOT = Path(__file__).resolve().parent
 
-__all__ = ["DEFAULT_ROOT", "CorruptVersion", "LoadedVersion", "ModelStore", "NoGoodVersion", "StoreError",
-           "UnknownVersion"]
+__all__ = [
+    "DEFAULT_ROOT",
+    "CorruptVersion",
+    "LoadedVersion",
+    "ModelStore",
+    "NoGoodVersion",
+    "StoreError",
+    "UnknownVersion",
+]

@@ -21,10 +21,10 @@ import os
 import shutil
 import tempfile
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Callable
 
 import torch
 
@@ -108,16 +108,17 @@ class ModelStore:
             raise CorruptVersion(f"model version {version} is partial: {WEIGHTS_FILE} is missing")
         actual = sha256_of(weights)
         if actual != manifest["sha256"]:
-            raise CorruptVersion(f"model version {version} is corrupt: {WEIGHTS_FILE} has sha256 "
-                                 f"{actual[:12]}..., manifest says {str(manifest['sha256'])[:12]}...")
+            raise CorruptVersion(
+                f"model version {version} is corrupt: {WEIGHTS_FILE} has sha256 "
+                f"{actual[:12]}..., manifest says {str(manifest['sha256'])[:12]}..."
+            )
         return manifest
 
     def load(self, version: str) -> LoadedVersion:
         """Rebuild the version's model on the CPU, in eval mode; raises :class:`CorruptVersion`."""
         manifest = self.manifest(version)
         try:
-            checkpoint = torch.load(self._directory(version) / WEIGHTS_FILE, map_location="cpu",
-                                    weights_only=True)
+            checkpoint = torch.load(self._directory(version) / WEIGHTS_FILE, map_location="cpu", weights_only=True)
             model = self.build(checkpoint["config"], checkpoint["state_dict"])
         except Exception as error:  # any failure to rebuild means the version is unusable
             raise CorruptVersion(f"model version {version} does not rebuild: {error}") from None
@@ -139,8 +140,9 @@ class ModelStore:
             try:
                 return self.load(pointer)
             except StoreError as error:
-                log.error("active model version %s refused (%s); falling back to the newest good version",
-                          pointer, error)
+                log.error(
+                    "active model version %s refused (%s); falling back to the newest good version", pointer, error
+                )
         for version in reversed(self.version_ids()):
             if version == pointer:
                 continue
@@ -175,8 +177,16 @@ class ModelStore:
 
     # -- writing -------------------------------------------------------------------------
 
-    def publish(self, config: dict, state_dict: dict, *, parent: str | None, training_data: dict, metrics: dict,
-                activate: bool = True) -> str:
+    def publish(
+        self,
+        config: dict,
+        state_dict: dict,
+        *,
+        parent: str | None,
+        training_data: dict,
+        metrics: dict,
+        activate: bool = True,
+    ) -> str:
         """Write a model (its ``config`` and ``state_dict``) as a new version, with the id one above
         the highest, and return that id."""
         self.versions_dir.mkdir(parents=True, exist_ok=True)
@@ -194,7 +204,7 @@ class ModelStore:
                 "parent": parent,
                 "training_data": training_data,
                 "metrics": metrics,
-                "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
             }
             with self._lock:
                 version = self._rename_into_place(staging, manifest)

@@ -15,9 +15,10 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable, TypeVar
+from typing import Any, TypeVar
 
 import torch
 
@@ -81,10 +82,17 @@ class Service:
         self.recent_traffic: deque[Scenario] = deque(maxlen=settings.recent_traffic)
         self.allocate_in_flight = 0
         self._activation = threading.Lock()
-        self.executor = ThreadPoolExecutor(settings.solver_workers, thread_name_prefix="solver",
-                                           initializer=torch.set_num_threads, initargs=(settings.torch_threads,))
-        self.jobs = JobRunner(settings.jobs_dir, on_candidate=self._activate_candidate,
-                              on_finished=lambda status: self.metrics.finetune_jobs.labels(status).inc())
+        self.executor = ThreadPoolExecutor(
+            settings.solver_workers,
+            thread_name_prefix="solver",
+            initializer=torch.set_num_threads,
+            initargs=(settings.torch_threads,),
+        )
+        self.jobs = JobRunner(
+            settings.jobs_dir,
+            on_candidate=self._activate_candidate,
+            on_finished=lambda status: self.metrics.finetune_jobs.labels(status).inc(),
+        )
 
     @property
     def model_version(self) -> str | None:
@@ -112,8 +120,12 @@ class Service:
         self._warm_up(loaded.model)
         self.ready = True
         self.metrics.ready.set(1)
-        log.info("model version %s loaded and warmed up in %.2f s", loaded.version,
-                 time.perf_counter() - started, extra={"model_version": loaded.version})
+        log.info(
+            "model version %s loaded and warmed up in %.2f s",
+            loaded.version,
+            time.perf_counter() - started,
+            extra={"model_version": loaded.version},
+        )
 
     def _warm_up(self, model: LOGNN) -> None:
         generator = torch.Generator().manual_seed(0)
@@ -147,8 +159,10 @@ class Service:
 
     def _activate_candidate(self, version: str, base_version: str) -> str | None:
         if self.model_version != base_version:
-            note = (f"published as version {version} but not activated: the serving version changed from "
-                    f"{base_version} to {self.model_version} while the job ran")
+            note = (
+                f"published as version {version} but not activated: the serving version changed from "
+                f"{base_version} to {self.model_version} while the job ran"
+            )
             log.warning(note)
             return note
         self.activate(version)
@@ -168,24 +182,31 @@ class Service:
             self.metrics.fallbacks.labels("model_not_ready").inc()
         solution, problems = self._timed(spec, scenario, serving)
         if problems or solution is None:
-            log.error("solver %s returned an infeasible allocation (%s); answering with %s", spec.name,
-                      "; ".join(problems[:3]), self.fallback_solver().name)
+            log.error(
+                "solver %s returned an infeasible allocation (%s); answering with %s",
+                spec.name,
+                "; ".join(problems[:3]),
+                self.fallback_solver().name,
+            )
             self.metrics.fallbacks.labels("infeasible").inc()
             solution, problems = self._timed(self.fallback_solver(), scenario, serving)
             if solution is None:
                 raise RuntimeError(f"the fallback solver's allocation does not fit the scenario: {problems[0]}")
         return solution
 
-    def _timed(self, spec: SolverSpec, scenario: Scenario,
-               serving: Serving | None) -> tuple[Solution | None, list[str]]:
-        context = SolverContext(model=serving.model if serving else None,
-                                time_budget_s=self.settings.solver_time_budgets.get(spec.name))
+    def _timed(
+        self, spec: SolverSpec, scenario: Scenario, serving: Serving | None
+    ) -> tuple[Solution | None, list[str]]:
+        context = SolverContext(
+            model=serving.model if serving else None, time_budget_s=self.settings.solver_time_budgets.get(spec.name)
+        )
         started = time.perf_counter()
         allocation = spec.solve(scenario, context)
         elapsed = time.perf_counter() - started
         self.metrics.inference_time.labels(spec.name).observe(elapsed)
-        exact = Allocation(*(t.detach().to("cpu", torch.float64) for t in
-                             (allocation.offload, allocation.power, allocation.cpu_share)))
+        exact = Allocation(
+            *(t.detach().to("cpu", torch.float64) for t in (allocation.offload, allocation.power, allocation.cpu_share))
+        )
         report, problems = checked_report(scenario, exact)
         if report is None:
             return None, problems

@@ -29,8 +29,9 @@ class Settings(BaseSettings):
     torch_threads: int = Field(1, ge=1, description="torch intra-op threads per /allocate solver thread")
     solver_workers: int = Field(2, ge=1, description="threads that run solvers off the event loop")
     finetune_threads: int = Field(1, ge=1, description="torch threads of the fine-tune process")
-    finetune_niceness: int = Field(19, ge=0, le=19, description="scheduling niceness of the fine-tune process; "
-                                   "19 yields the CPU to /allocate")
+    finetune_niceness: int = Field(
+        19, ge=0, le=19, description="scheduling niceness of the fine-tune process; 19 yields the CPU to /allocate"
+    )
 
     max_users: int = Field(1000, ge=1)
     max_servers: int = Field(200, ge=1)
@@ -48,8 +49,10 @@ class Settings(BaseSettings):
     finetune_holdout_fraction: float = Field(0.25, gt=0, lt=1)
 
     solver_time_budgets: dict[str, float] = Field(
-        {"ga": 10.0}, description="wall-time budget in seconds per solver name; a solver not listed uses its own "
-        "default (local-search 0.3 s, lognn-refine 0.02 s; the GA would otherwise run all 500 generations)")
+        {"ga": 10.0},
+        description="wall-time budget in seconds per solver name; a solver not listed uses its own "
+        "default (local-search 0.3 s, lognn-refine 0.02 s; the GA would otherwise run all 500 generations)",
+    )
 
     warmup_sizes: list[tuple[int, int]] = [(6, 2), (30, 10), (90, 30)]
     log_level: str = "info"
@@ -62,4 +65,3 @@ class Settings(BaseSettings):
     @property
     def jobs_dir(self) -> Path:
         return self.model_store / "jobs"
-

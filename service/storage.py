@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import torch
 
@@ -27,9 +27,17 @@ def open_store(root: Path) -> ModelStore:
     return ModelStore(root, build=LOGNN.from_checkpoint)
 
 
-def publish_model(store: ModelStore, model: LOGNN, *, parent: str | None, held_out: Sequence[Scenario],
-                  training_data: dict, metrics: dict | None = None, held_out_mean_delay: float | None = None,
-                  activate: bool) -> str:
+def publish_model(
+    store: ModelStore,
+    model: LOGNN,
+    *,
+    parent: str | None,
+    held_out: Sequence[Scenario],
+    training_data: dict,
+    metrics: dict | None = None,
+    held_out_mean_delay: float | None = None,
+    activate: bool,
+) -> str:
     """Publish ``model`` as a new version with its held-out figures in the manifest.
 
     ``held_out_mean_delay`` is computed on ``held_out`` with the default pipeline unless the
@@ -37,11 +45,21 @@ def publish_model(store: ModelStore, model: LOGNN, *, parent: str | None, held_o
     """
     if held_out_mean_delay is None:
         held_out_mean_delay = model_mean_delay(model, held_out, DEFAULT_PIPELINE)
-    figures = {"held_out_mean_delay": held_out_mean_delay, "held_out_pipeline": DEFAULT_PIPELINE,
-               "held_out_scenarios": len(held_out), **(metrics or {})}
+    figures = {
+        "held_out_mean_delay": held_out_mean_delay,
+        "held_out_pipeline": DEFAULT_PIPELINE,
+        "held_out_scenarios": len(held_out),
+        **(metrics or {}),
+    }
     model.eval()
-    return store.publish(model.config.to_dict(), model.state_dict(), parent=parent, training_data=training_data,
-                         metrics=figures, activate=activate)
+    return store.publish(
+        model.config.to_dict(),
+        model.state_dict(),
+        parent=parent,
+        training_data=training_data,
+        metrics=figures,
+        activate=activate,
+    )
 
 
 def save_checkpoint(payload: dict, path: Path) -> None:
@@ -79,7 +97,10 @@ class Checkpointing(Callback):
         if self.state is None:
             raise RuntimeError("Checkpointing.on_evaluate called before on_start")
         save_checkpoint(self.state.to_checkpoint(self.config), self.directory / "checkpoint.pt")
-        best = {"config": self.state.model.config.to_dict(), "state_dict": self.state.best_state,
-                "metrics": self.state.best_metrics}
+        best = {
+            "config": self.state.model.config.to_dict(),
+            "state_dict": self.state.best_state,
+            "metrics": self.state.best_metrics,
+        }
         save_checkpoint(best, self.directory / "best.pt")
         atomic_write(self.directory / "history.json", json.dumps(self.state.history, indent=1).encode())

@@ -22,20 +22,33 @@ import pytest
 import torch
 
 from model_store import DEFAULT_ROOT, ModelStore
-from service.storage import open_store
 from service.core.model import LOGNN, LOGNNConfig
+from service.storage import open_store
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 # Small warm-up sizes keep server start-up short in tests.
 TEST_SETTINGS = {"LOGNN_WARMUP_SIZES": "[[6, 2]]", "LOGNN_TORCH_THREADS": "1", "LOGNN_FINETUNE_THREADS": "1"}
 
 
-def publish_fresh(store: ModelStore, *, parent: str | None, training_data: dict, metrics: dict,
-                  activate: bool = True, config: LOGNNConfig = LOGNNConfig()) -> str:
+def publish_fresh(
+    store: ModelStore,
+    *,
+    parent: str | None,
+    training_data: dict,
+    metrics: dict,
+    activate: bool = True,
+    config: LOGNNConfig = LOGNNConfig(),
+) -> str:
     """Publish a freshly initialised LOGNN (seed it first for a fixed one)."""
     model = LOGNN(config)
-    return store.publish(model.config.to_dict(), model.state_dict(), parent=parent, training_data=training_data,
-                         metrics=metrics, activate=activate)
+    return store.publish(
+        model.config.to_dict(),
+        model.state_dict(),
+        parent=parent,
+        training_data=training_data,
+        metrics=metrics,
+        activate=activate,
+    )
 
 
 def fill_store(root: Path) -> ModelStore:
@@ -43,13 +56,11 @@ def fill_store(root: Path) -> ModelStore:
     shipped = open_store(DEFAULT_ROOT)
     store = open_store(root)
     if shipped.version_ids():
-        shutil.copytree(shipped.versions_dir, store.versions_dir,
-                        ignore=shutil.ignore_patterns(".tmp-*"))
+        shutil.copytree(shipped.versions_dir, store.versions_dir, ignore=shutil.ignore_patterns(".tmp-*"))
         store.activate(shipped.active_version() or shipped.version_ids()[-1])
     else:
         torch.manual_seed(0)
-        publish_fresh(store, parent=None, training_data={"source": "seeded random init"},
-                      metrics={})
+        publish_fresh(store, parent=None, training_data={"source": "seeded random init"}, metrics={})
     return store
 
 
@@ -108,12 +119,23 @@ def start_service(tmp_path):
     def start(store_root: Path, wait: bool = True, **env: str) -> LiveService:
         port = free_port()
         log_path = tmp_path / f"server-{len(started)}.log"
-        environment = {**os.environ, **TEST_SETTINGS, "LOGNN_MODEL_STORE": str(store_root),
-                       "LOGNN_HOST": "127.0.0.1", "LOGNN_PORT": str(port), **env,
-                       "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")]))}
+        environment = {
+            **os.environ,
+            **TEST_SETTINGS,
+            "LOGNN_MODEL_STORE": str(store_root),
+            "LOGNN_HOST": "127.0.0.1",
+            "LOGNN_PORT": str(port),
+            **env,
+            "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])),
+        }
         with log_path.open("wb") as log_file:
-            process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=REPO_ROOT,
-                                       env=environment, stdout=log_file, stderr=subprocess.STDOUT)
+            process = subprocess.Popen(
+                [sys.executable, "-m", "service.cli", "serve"],
+                cwd=REPO_ROOT,
+                env=environment,
+                stdout=log_file,
+                stderr=subprocess.STDOUT,
+            )
         service = LiveService(f"http://127.0.0.1:{port}", process, log_path)
         started.append(service)
         if wait:

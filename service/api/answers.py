@@ -16,13 +16,23 @@ def response_body(parsed: ParsedScenario, solution: Solution) -> dict:
     report = solution.report
     carries = (allocation.offload != 0) | (allocation.power != 0) | (allocation.cpu_share != 0)
     rows, columns = torch.nonzero(carries, as_tuple=True)
-    offload, power, cpu = (t[rows, columns].tolist() for t in
-                           (allocation.offload, allocation.power, allocation.cpu_share))
-    links = [{"user": parsed.user_ids[i], "server": parsed.server_ids[j], "offload": x, "power": p, "cpu": f}
-             for i, j, x, p, f in zip(rows.tolist(), columns.tolist(), offload, power, cpu, strict=True)]
+    offload, power, cpu = (
+        t[rows, columns].tolist() for t in (allocation.offload, allocation.power, allocation.cpu_share)
+    )
+    links = [
+        {"user": parsed.user_ids[i], "server": parsed.server_ids[j], "offload": x, "power": p, "cpu": f}
+        for i, j, x, p, f in zip(rows.tolist(), columns.tolist(), offload, power, cpu, strict=True)
+    ]
     transmission, computing = report.transmission.tolist(), report.computing.tolist()
-    users = [{"id": uid, "delay": t + c, "transmission_delay": t, "computing_delay": c}
-             for uid, t, c in zip(parsed.user_ids, transmission, computing, strict=True)]
-    return {"model_version": solution.model_version, "solver": solution.solver, "allocations": links,
-            "users": users, "predicted_delay": {"mean": report.mean, "total": report.total, "max": report.max},
-            "inference_ms": solution.inference_s * 1000.0}
+    users = [
+        {"id": uid, "delay": t + c, "transmission_delay": t, "computing_delay": c}
+        for uid, t, c in zip(parsed.user_ids, transmission, computing, strict=True)
+    ]
+    return {
+        "model_version": solution.model_version,
+        "solver": solution.solver,
+        "allocations": links,
+        "users": users,
+        "predicted_delay": {"mean": report.mean, "total": report.total, "max": report.max},
+        "inference_ms": solution.inference_s * 1000.0,
+    }

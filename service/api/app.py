@@ -7,9 +7,8 @@ background; nothing is loaded at import.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
-from typing import Callable
 
 import torch
 from fastapi import FastAPI
@@ -29,10 +28,10 @@ BODY_MODELS = (AllocateRequest, FinetuneRequest)
 
 def _openapi(app: FastAPI) -> Callable[[], dict]:
     """OpenAPI with the request bodies the routes parse themselves (strictly) registered."""
+
     def build() -> dict:
         if app.openapi_schema is None:
-            schema = get_openapi(title=app.title, version=app.version, description=app.description,
-                                 routes=app.routes)
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
             components = schema.setdefault("components", {}).setdefault("schemas", {})
             for model in BODY_MODELS:
                 body = model.model_json_schema(ref_template="#/components/schemas/{model}")
@@ -40,6 +39,7 @@ def _openapi(app: FastAPI) -> Callable[[], dict]:
                 components[model.__name__] = body
             app.openapi_schema = schema
         return app.openapi_schema
+
     return build
 
 
@@ -60,15 +60,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await asyncio.gather(loading, return_exceptions=True)
             await asyncio.get_running_loop().run_in_executor(None, service.shutdown)
 
-    app = FastAPI(title="LOGNN allocation service", version="1.0.0", lifespan=lifespan,
-                  description="Mobile-edge-computing resource allocation with a link-output GNN. "
-                              "See docs/API.md.")
+    app = FastAPI(
+        title="LOGNN allocation service",
+        version="1.0.0",
+        lifespan=lifespan,
+        description="Mobile-edge-computing resource allocation with a link-output GNN. See docs/API.md.",
+    )
     app.state.settings = settings
     install_handlers(app)
     app.include_router(router)
     app.openapi = _openapi(app)  # type: ignore[method-assign]
-    app.add_middleware(ServiceMiddleware, metrics=metrics,
-                       model_version=lambda: _serving_version(app))
+    app.add_middleware(ServiceMiddleware, metrics=metrics, model_version=lambda: _serving_version(app))
     return app
 
 

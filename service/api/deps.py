@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import hmac
-from typing import Annotated, Callable
+from collections.abc import Callable
+from typing import Annotated
 
 from fastapi import Depends, Request
 
@@ -34,10 +35,14 @@ def _bearer_guard(kind: str) -> Callable[[Request, Settings], None]:
             return
         scheme, _, token = request.headers.get("authorization", "").partition(" ")
         if scheme.lower() != "bearer" or not token.strip():
-            raise ApiError(401, f"this endpoint needs 'Authorization: Bearer <{kind} token>'",
-                           headers={"WWW-Authenticate": "Bearer"})
+            raise ApiError(
+                401,
+                f"this endpoint needs 'Authorization: Bearer <{kind} token>'",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
         if not hmac.compare_digest(token.strip().encode(), expected.get_secret_value().encode()):
             raise ApiError(403, f"the bearer token is not the {kind} token")
+
     return check
 
 

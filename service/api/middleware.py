@@ -11,7 +11,7 @@ import logging
 import re
 import time
 import uuid
-from typing import Callable
+from collections.abc import Callable
 
 from service.api.logs import request_id_var
 from service.metrics import Metrics
@@ -66,9 +66,20 @@ class ServiceMiddleware:
         route_path = getattr(route, "path", None) or "unmatched"
         solver = (scope.get("state") or {}).get("solver", "")
         self.metrics.request_latency.labels(route_path, scope["method"], solver, str(status)).observe(elapsed)
-        log.info("%s %s %d", scope["method"], scope["path"], status,
-                 extra={"method": scope["method"], "path": scope["path"], "route": route_path, "status": status,
-                        "solver": solver or None, "duration_ms": round(elapsed * 1000, 3)})
+        log.info(
+            "%s %s %d",
+            scope["method"],
+            scope["path"],
+            status,
+            extra={
+                "method": scope["method"],
+                "path": scope["path"],
+                "route": route_path,
+                "status": status,
+                "solver": solver or None,
+                "duration_ms": round(elapsed * 1000, 3),
+            },
+        )
 
 
 def _incoming_request_id(scope) -> str | None:
@@ -80,8 +91,20 @@ def _incoming_request_id(scope) -> str | None:
 
 
 async def _send_internal_error(send) -> None:
-    body = json.dumps({"error": {"code": "internal_error", "message": "internal server error; see the "
-                                 "service log for this request id", "details": []}}).encode()
-    await send({"type": "http.response.start", "status": 500,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    body = json.dumps(
+        {
+            "error": {
+                "code": "internal_error",
+                "message": "internal server error; see the service log for this request id",
+                "details": [],
+            }
+        }
+    ).encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": 500,
+            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+        }
+    )
     await send({"type": "http.response.body", "body": body})

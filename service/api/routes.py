@@ -55,8 +55,10 @@ async def read_raw_body(request: Request, settings: Settings) -> bytes:
     content_type = request.headers.get("content-type", "")
     media_type = content_type.split(";")[0].strip().lower()
     if (size or content_type) and media_type != "application/json":
-        raise bad_request(f"the body must be JSON with 'Content-Type: application/json', got "
-                          f"{content_type or 'no content type'!r}", status=415)
+        raise bad_request(
+            f"the body must be JSON with 'Content-Type: application/json', got {content_type or 'no content type'!r}",
+            status=415,
+        )
     return b"".join(chunks)
 
 
@@ -73,18 +75,29 @@ def parse_body(raw: bytes, model: type[Body], allow_empty: bool = False) -> Body
 # -- /allocate -----------------------------------------------------------------------------
 
 
-@router.post("/allocate", response_model=AllocateResponse, tags=["allocate"],
-             responses={**ERRORS, 200: {"description": "a feasible allocation and its predicted delay"}},
-             openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
-                 "schema": {"$ref": "#/components/schemas/AllocateRequest"}}}}},
-             dependencies=[Depends(require_api_token)])
+@router.post(
+    "/allocate",
+    response_model=AllocateResponse,
+    tags=["allocate"],
+    responses={**ERRORS, 200: {"description": "a feasible allocation and its predicted delay"}},
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/AllocateRequest"}}},
+        }
+    },
+    dependencies=[Depends(require_api_token)],
+)
 async def allocate(request: Request, service: ServiceDep) -> Response:
     """Allocate offload, power and CPU for one cell with the chosen solver."""
     settings = service.settings
     if service.allocate_in_flight >= settings.max_concurrent_requests:
-        raise ApiError(429, f"{service.allocate_in_flight} /allocate requests are in flight, the limit is "
-                       f"{settings.max_concurrent_requests}; retry later",
-                       headers={"Retry-After": str(settings.retry_after_s)})
+        raise ApiError(
+            429,
+            f"{service.allocate_in_flight} /allocate requests are in flight, the limit is "
+            f"{settings.max_concurrent_requests}; retry later",
+            headers={"Retry-After": str(settings.retry_after_s)},
+        )
     service.allocate_in_flight += 1
     try:
         raw = await read_raw_body(request, settings)
@@ -107,12 +120,24 @@ def _allocate(service: Service, raw: bytes) -> tuple[ParsedScenario, dict]:
 # -- /finetune -----------------------------------------------------------------------------
 
 
-@router.post("/finetune", status_code=202, response_model=FinetuneAccepted, tags=["finetune"],
-             responses={**ERRORS, 409: {"model": ErrorResponse, "description": "a job is already running"},
-                        503: {"model": ErrorResponse, "description": "no model is loaded"}},
-             openapi_extra={"requestBody": {"required": False, "content": {"application/json": {
-                 "schema": {"$ref": "#/components/schemas/FinetuneRequest"}}}}},
-             dependencies=[Depends(require_admin_token)])
+@router.post(
+    "/finetune",
+    status_code=202,
+    response_model=FinetuneAccepted,
+    tags=["finetune"],
+    responses={
+        **ERRORS,
+        409: {"model": ErrorResponse, "description": "a job is already running"},
+        503: {"model": ErrorResponse, "description": "no model is loaded"},
+    },
+    openapi_extra={
+        "requestBody": {
+            "required": False,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/FinetuneRequest"}}},
+        }
+    },
+    dependencies=[Depends(require_admin_token)],
+)
 async def start_finetune(request: Request, service: ServiceDep) -> Response:
     """Fine-tune a copy of the serving model in the background; publish it only if no worse."""
     raw = await read_raw_body(request, service.settings)
@@ -134,32 +159,71 @@ def _job_spec(service: Service, raw: bytes) -> JobSpec:
     if body.steps > settings.finetune_max_steps:
         raise invalid([("steps", f"steps {body.steps} exceeds the limit {settings.finetune_max_steps}")])
     if len(body.scenarios) > settings.finetune_max_scenarios:
-        raise invalid([("scenarios", f"scenarios has {len(body.scenarios)} entries, the limit is "
-                        f"{settings.finetune_max_scenarios}")], status=413)
+        raise invalid(
+            [
+                (
+                    "scenarios",
+                    f"scenarios has {len(body.scenarios)} entries, the limit is {settings.finetune_max_scenarios}",
+                )
+            ],
+            status=413,
+        )
     serving = service.serving
     if serving is None or not service.ready:
-        raise ApiError(503, f"no model to fine-tune: {service.not_ready_reason}",
-                       headers={"Retry-After": str(settings.retry_after_s)})
+        raise ApiError(
+            503,
+            f"no model to fine-tune: {service.not_ready_reason}",
+            headers={"Retry-After": str(settings.retry_after_s)},
+        )
     from_body = [read_scenario(s, settings, prefix=f"scenarios[{k}].").scenario for k, s in enumerate(body.scenarios)]
     from_traffic = list(service.recent_traffic) if body.use_recent_traffic else []
-    scenarios = (from_body + from_traffic)[:settings.finetune_max_scenarios]
+    scenarios = (from_body + from_traffic)[: settings.finetune_max_scenarios]
     if len(scenarios) < 2:
-        raise invalid([("scenarios", f"fine-tuning needs at least 2 scenarios, got {len(scenarios)} "
-                        f"({len(from_body)} in the body, {len(from_traffic)} from recent traffic)")])
+        raise invalid(
+            [
+                (
+                    "scenarios",
+                    f"fine-tuning needs at least 2 scenarios, got {len(scenarios)} "
+                    f"({len(from_body)} in the body, {len(from_traffic)} from recent traffic)",
+                )
+            ]
+        )
     train, held_out = split_held_out(scenarios, settings.finetune_holdout_fraction, body.seed)
-    data = {"from_body": len(from_body), "from_recent_traffic": len(from_traffic), "train": len(train),
-            "held_out": len(held_out)}
-    return JobSpec(str(settings.model_store), serving.version, train, held_out, body.steps, body.learning_rate,
-                   body.seed, settings.finetune_threads, data, settings.finetune_niceness)
+    data = {
+        "from_body": len(from_body),
+        "from_recent_traffic": len(from_traffic),
+        "train": len(train),
+        "held_out": len(held_out),
+    }
+    return JobSpec(
+        str(settings.model_store),
+        serving.version,
+        train,
+        held_out,
+        body.steps,
+        body.learning_rate,
+        body.seed,
+        settings.finetune_threads,
+        data,
+        settings.finetune_niceness,
+    )
 
 
 def _conflict() -> ApiError:
-    return ApiError(409, "a fine-tune job is already queued or running; one job runs at a time, retry when it "
-                    "has finished", headers={"Retry-After": "5"})
+    return ApiError(
+        409,
+        "a fine-tune job is already queued or running; one job runs at a time, retry when it has finished",
+        headers={"Retry-After": "5"},
+    )
 
 
-@router.get("/finetune/{job_id}", response_model=JobRecord, tags=["finetune"],
-            responses={404: {"model": ErrorResponse}}, dependencies=[Depends(require_admin_token)])
+@router.get(
+    "/finetune/{job_id}",
+    response_model=JobRecord,
+    tags=["finetune"],
+    responses={404: {"model": ErrorResponse}},
+    dependencies=[Depends(require_admin_token)],
+)
 async def finetune_status(job_id: str, service: ServiceDep) -> JobRecord:
     """Status, progress, loss per step and held-out validation of one job."""
     try:
@@ -168,9 +232,13 @@ async def finetune_status(job_id: str, service: ServiceDep) -> JobRecord:
         raise ApiError(404, str(error)) from None
 
 
-@router.delete("/finetune/{job_id}", response_model=JobRecord, tags=["finetune"],
-               responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
-               dependencies=[Depends(require_admin_token)])
+@router.delete(
+    "/finetune/{job_id}",
+    response_model=JobRecord,
+    tags=["finetune"],
+    responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
+    dependencies=[Depends(require_admin_token)],
+)
 async def cancel_finetune(job_id: str, service: ServiceDep) -> JobRecord:
     """Ask a queued or running job to stop; it ends ``cancelled`` and publishes nothing."""
     try:
@@ -193,26 +261,37 @@ async def list_models(service: ServiceDep) -> dict:
     """Every version in the store with its metrics, lineage and health."""
     entries = await service.run(service.store.versions)
     serving = service.model_version
-    return {"active": service.store.active_version(), "serving": serving,
-            "versions": [_model_out(entry, serving) for entry in entries]}
+    return {
+        "active": service.store.active_version(),
+        "serving": serving,
+        "versions": [_model_out(entry, serving) for entry in entries],
+    }
 
 
-@router.get("/models/active", response_model=ModelOut, tags=["models"],
-            responses={503: {"model": ErrorResponse}})
+@router.get("/models/active", response_model=ModelOut, tags=["models"], responses={503: {"model": ErrorResponse}})
 async def active_model(service: ServiceDep) -> dict:
     """The version answering /allocate (the store's pointer, or its fallback when that is corrupt)."""
     serving = service.model_version
     if serving is None:
         raise ApiError(503, f"no model is being served: {service.not_ready_reason}")
     entries = await service.run(service.store.versions)
-    gone = {"version": serving, "active": False, "good": False, "lineage": [serving],
-            "error": "the serving version is no longer in the store"}
+    gone = {
+        "version": serving,
+        "active": False,
+        "good": False,
+        "lineage": [serving],
+        "error": "the serving version is no longer in the store",
+    }
     return _model_out(next((entry for entry in entries if entry["version"] == serving), gone), serving)
 
 
-@router.post("/models/{version}/activate", response_model=ModelOut, tags=["models"],
-             responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
-             dependencies=[Depends(require_admin_token)])
+@router.post(
+    "/models/{version}/activate",
+    response_model=ModelOut,
+    tags=["models"],
+    responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
+    dependencies=[Depends(require_admin_token)],
+)
 async def activate_model(version: str, service: ServiceDep) -> dict:
     """Roll back or forward to a stored version (no upload: only versions already in the store)."""
     try:

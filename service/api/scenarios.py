@@ -48,19 +48,27 @@ def read_scenario(body: AllocateRequest, settings: Settings, prefix: str = "") -
         scenario = Scenario.from_links(task, cpu, triples, params)
     unlinked = torch.nonzero(~(scenario.gain > 0).any(-1)).flatten().tolist()
     if unlinked:
-        raise invalid([(f"{prefix}users[{i}]", f"user {user_ids[i]!r} ({prefix}users[{i}]) has no link "
-                        "with positive gain") for i in unlinked])
+        raise invalid(
+            [
+                (f"{prefix}users[{i}]", f"user {user_ids[i]!r} ({prefix}users[{i}]) has no link with positive gain")
+                for i in unlinked
+            ]
+        )
     return ParsedScenario(scenario, user_ids, server_ids)
 
 
 def _check_limits(body: AllocateRequest, settings: Settings, prefix: str) -> None:
-    link_entries = (len(body.users) * len(body.servers) if body.channel_gains is not None
-                    else len(body.links or ()))
-    limits = [("users", len(body.users), settings.max_users),
-              ("servers", len(body.servers), settings.max_servers),
-              ("channel_gains" if body.channel_gains is not None else "links", link_entries, settings.max_links)]
-    problems = [(f"{prefix}{name}", f"{prefix}{name} has {count} entries, the limit is {limit}")
-                for name, count, limit in limits if count > limit]
+    link_entries = len(body.users) * len(body.servers) if body.channel_gains is not None else len(body.links or ())
+    limits = [
+        ("users", len(body.users), settings.max_users),
+        ("servers", len(body.servers), settings.max_servers),
+        ("channel_gains" if body.channel_gains is not None else "links", link_entries, settings.max_links),
+    ]
+    problems = [
+        (f"{prefix}{name}", f"{prefix}{name} has {count} entries, the limit is {limit}")
+        for name, count, limit in limits
+        if count > limit
+    ]
     if problems:
         raise invalid(problems, status=413)
 
@@ -69,8 +77,9 @@ def _link_form_problems(body: AllocateRequest, prefix: str) -> list[tuple[str | 
     if body.channel_gains is not None and body.links is not None:
         return [(f"{prefix}links", f"give exactly one of {prefix}channel_gains and {prefix}links, not both")]
     if body.channel_gains is None and body.links is None:
-        return [(f"{prefix}channel_gains", f"one of {prefix}channel_gains (dense) or {prefix}links (sparse) "
-                 "is required")]
+        return [
+            (f"{prefix}channel_gains", f"one of {prefix}channel_gains (dense) or {prefix}links (sparse) is required")
+        ]
     return []
 
 
@@ -79,24 +88,31 @@ def _duplicate_ids(items, field: str) -> list[tuple[str, str]]:
     problems = []
     for index, item in enumerate(items):
         if item.id in first_seen:
-            problems.append((f"{field}[{index}].id", f"{field}[{index}].id {item.id!r} repeats "
-                             f"{field}[{first_seen[item.id]}].id; ids must be unique"))
+            problems.append(
+                (
+                    f"{field}[{index}].id",
+                    f"{field}[{index}].id {item.id!r} repeats {field}[{first_seen[item.id]}].id; ids must be unique",
+                )
+            )
         else:
             first_seen[item.id] = index
     return problems
 
 
-def _dense_shape_problems(gains: list[list[float]], users: int, servers: int,
-                          prefix: str) -> list[tuple[str, str]]:
+def _dense_shape_problems(gains: list[list[float]], users: int, servers: int, prefix: str) -> list[tuple[str, str]]:
     field = f"{prefix}channel_gains"
     if len(gains) != users:
         return [(field, f"{field} has {len(gains)} rows, expected {users} (one per user)")]
-    return [(f"{field}[{i}]", f"{field} row {i} has {len(row)} values, expected {servers} (one per server)")
-            for i, row in enumerate(gains) if len(row) != servers]
+    return [
+        (f"{field}[{i}]", f"{field} row {i} has {len(row)} values, expected {servers} (one per server)")
+        for i, row in enumerate(gains)
+        if len(row) != servers
+    ]
 
 
-def _sparse_links(body: AllocateRequest, user_ids: list[str], server_ids: list[str],
-                  prefix: str) -> tuple[list[tuple[int, int, float]], list[tuple[str, str]]]:
+def _sparse_links(
+    body: AllocateRequest, user_ids: list[str], server_ids: list[str], prefix: str
+) -> tuple[list[tuple[int, int, float]], list[tuple[str, str]]]:
     user_index = {uid: i for i, uid in enumerate(user_ids)}
     server_index = {sid: j for j, sid in enumerate(server_ids)}
     seen: dict[tuple[int, int], int] = {}
@@ -111,8 +127,9 @@ def _sparse_links(body: AllocateRequest, user_ids: list[str], server_ids: list[s
         if i is None or j is None:
             continue
         if (i, j) in seen:
-            problems.append((field, f"{field} repeats the pair ({link.user!r}, {link.server!r}) of "
-                             f"{prefix}links[{seen[i, j]}]"))
+            problems.append(
+                (field, f"{field} repeats the pair ({link.user!r}, {link.server!r}) of {prefix}links[{seen[i, j]}]")
+            )
             continue
         seen[i, j] = k
         triples.append((i, j, link.gain))

@@ -10,6 +10,8 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.core.problem import Params
+
 Identifier = Annotated[str, Field(min_length=1, max_length=128)]
 Positive = Annotated[float, Field(gt=0)]
 Gain = Annotated[float, Field(ge=0)]
@@ -35,11 +37,15 @@ class LinkIn(RequestModel):
     gain: Gain
 
 
+# The physical defaults are the core's (the paper's), defined once in service.core.problem.Params.
+_DEFAULTS = Params()
+
+
 class ParamsIn(RequestModel):
-    bandwidth: Positive = 1.0
-    noise_power: Positive = 1e-9
-    cycles_per_bit: Positive = 1.0
-    p_max: Positive = 1.0
+    bandwidth: Positive = _DEFAULTS.bandwidth
+    noise_power: Positive = _DEFAULTS.noise_power
+    cycles_per_bit: Positive = _DEFAULTS.cycles_per_bit
+    p_max: Positive = _DEFAULTS.p_max
 
 
 class AllocateRequest(RequestModel):
@@ -52,13 +58,19 @@ class AllocateRequest(RequestModel):
     params: ParamsIn | None = None
     solver: str = "lognn"
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "users": [{"id": "u1", "task_size": 0.42}, {"id": "u2", "task_size": 0.7}],
-        "servers": [{"id": "s1", "cpu": 0.8}],
-        "channel_gains": [[0.31], [0.12]],
-        "params": {"bandwidth": 1.0, "noise_power": 1e-9, "cycles_per_bit": 1.0, "p_max": 1.0},
-        "solver": "lognn",
-    }]})
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "users": [{"id": "u1", "task_size": 0.42}, {"id": "u2", "task_size": 0.7}],
+                    "servers": [{"id": "s1", "cpu": 0.8}],
+                    "channel_gains": [[0.31], [0.12]],
+                    "params": {"bandwidth": 1.0, "noise_power": 1e-9, "cycles_per_bit": 1.0, "p_max": 1.0},
+                    "solver": "lognn",
+                }
+            ]
+        }
+    )
 
 
 class AllocationOut(BaseModel):

@@ -8,8 +8,8 @@ with wall and CPU seconds per instance.
 from __future__ import annotations
 
 import statistics
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import torch
 
@@ -75,7 +75,7 @@ class Entry:
     def mean_delay_plus_time(self) -> float:
         return statistics.fmean(d + s + self.fixed_seconds for d, s in zip(self.delays, self.seconds))
 
-    def ratios_to(self, reference: "Entry") -> list[float]:
+    def ratios_to(self, reference: Entry) -> list[float]:
         """Per-instance delay ratios to ``reference`` (the same instances, in order)."""
         return [d / r for d, r in zip(self.delays, reference.delays, strict=True)]
 

@@ -64,8 +64,9 @@ def baseline_app():
 
 
 def register(kinds) -> None:
-    parser = kinds.add_parser("http", help="/allocate latency vs a minimal FastAPI endpoint, idle and while "
-                              "fine-tuning")
+    parser = kinds.add_parser(
+        "http", help="/allocate latency vs a minimal FastAPI endpoint, idle and while fine-tuning"
+    )
     parser.add_argument("--users", type=int, default=90)
     parser.add_argument("--servers", type=int, default=30)
     parser.add_argument("--requests", type=int, default=400, help="measured requests per server (bounded)")
@@ -86,8 +87,7 @@ def _free_port() -> int:
 def _server(command: list[str], port: int, env: dict[str, str], ready_path: str):
     import httpx
 
-    process = subprocess.Popen(command, env={**os.environ, **env}, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(command, env={**os.environ, **env}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=2) as client:
@@ -114,9 +114,13 @@ def _payload(users: int, servers: int) -> bytes:
     from service.core.data import paper_scenario
 
     scenario = paper_scenario(users, servers, torch.Generator().manual_seed(1234))
-    return json.dumps({"users": [{"id": f"u{i}", "task_size": d} for i, d in enumerate(scenario.task_size.tolist())],
-                       "servers": [{"id": f"s{j}", "cpu": f} for j, f in enumerate(scenario.cpu.tolist())],
-                       "channel_gains": scenario.gain.tolist()}).encode()
+    return json.dumps(
+        {
+            "users": [{"id": f"u{i}", "task_size": d} for i, d in enumerate(scenario.task_size.tolist())],
+            "servers": [{"id": f"s{j}", "cpu": f} for j, f in enumerate(scenario.cpu.tolist())],
+            "channel_gains": scenario.gain.tolist(),
+        }
+    ).encode()
 
 
 def _timed_posts(client, body: bytes, count: int, inference: list[float] | None = None) -> list[float]:
@@ -135,9 +139,12 @@ def _timed_posts(client, body: bytes, count: int, inference: list[float] | None 
 
 def _summary(times: list[float]) -> dict:
     ordered = sorted(times)
-    return {"n": len(ordered), "p50_ms": statistics.median(ordered) * 1000,
-            "p99_ms": ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))] * 1000,
-            "mean_ms": statistics.fmean(ordered) * 1000}
+    return {
+        "n": len(ordered),
+        "p50_ms": statistics.median(ordered) * 1000,
+        "p99_ms": ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))] * 1000,
+        "mean_ms": statistics.fmean(ordered) * 1000,
+    }
 
 
 def _store_copy(source: Path | None) -> Path:
@@ -171,8 +178,12 @@ def _during_finetune(client, body: bytes, count: int, scenarios: list[dict]) -> 
     if record["status"] != "running":
         raise RuntimeError(f"the fine-tune job stopped during the measurement: {record['status']}")
     steps = record["progress"]["step"] - first_step
-    return times, {"training_steps_during": steps, "seconds": elapsed, "steps_per_s": steps / elapsed,
-                   "steps_per_s_without_traffic": alone}
+    return times, {
+        "training_steps_during": steps,
+        "seconds": elapsed,
+        "steps_per_s": steps / elapsed,
+        "steps_per_s_without_traffic": alone,
+    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -184,24 +195,46 @@ def run(args: argparse.Namespace) -> int:
     body = _payload(args.users, args.servers)
     store = _store_copy(args.model_store)
     ours_port, base_port = _free_port(), _free_port()
-    env = {"LOGNN_MODEL_STORE": str(store), "LOGNN_PORT": str(ours_port), "LOGNN_HOST": "127.0.0.1",
-           "LOGNN_LOG_LEVEL": "warning"}
+    env = {
+        "LOGNN_MODEL_STORE": str(store),
+        "LOGNN_PORT": str(ours_port),
+        "LOGNN_HOST": "127.0.0.1",
+        "LOGNN_LOG_LEVEL": "warning",
+    }
     ours_cmd = [sys.executable, "-m", "service.cli", "serve"]
-    base_cmd = [sys.executable, "-m", "uvicorn", "--factory", "service.bench.http:baseline_app", "--host",
-                "127.0.0.1", "--port", str(base_port), "--no-access-log", "--log-level", "warning"]
+    base_cmd = [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "--factory",
+        "service.bench.http:baseline_app",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(base_port),
+        "--no-access-log",
+        "--log-level",
+        "warning",
+    ]
     per_round = max(1, args.requests // args.rounds)
     generator = torch.Generator().manual_seed(99)
     scenarios = []
     for _ in range(8):
         scenario = paper_scenario(args.users, args.servers, generator)
-        scenarios.append({"users": [{"id": f"u{i}", "task_size": d} for i, d in enumerate(scenario.task_size.tolist())],
-                          "servers": [{"id": f"s{j}", "cpu": f} for j, f in enumerate(scenario.cpu.tolist())],
-                          "channel_gains": scenario.gain.tolist()})
+        scenarios.append(
+            {
+                "users": [{"id": f"u{i}", "task_size": d} for i, d in enumerate(scenario.task_size.tolist())],
+                "servers": [{"id": f"s{j}", "cpu": f} for j, f in enumerate(scenario.cpu.tolist())],
+                "channel_gains": scenario.gain.tolist(),
+            }
+        )
     try:
-        with _server(ours_cmd, ours_port, env, "/readyz") as ours_url, \
-                _server(base_cmd, base_port, {}, "/healthz") as base_url, \
-                httpx.Client(base_url=ours_url, timeout=60) as ours, \
-                httpx.Client(base_url=base_url, timeout=60) as base:
+        with (
+            _server(ours_cmd, ours_port, env, "/readyz") as ours_url,
+            _server(base_cmd, base_port, {}, "/healthz") as base_url,
+            httpx.Client(base_url=ours_url, timeout=60) as ours,
+            httpx.Client(base_url=base_url, timeout=60) as base,
+        ):
             _timed_posts(ours, body, 30)
             _timed_posts(base, body, 30)
             ours_times, base_times, inference = [], [], []
@@ -214,17 +247,19 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(store, ignore_errors=True)
     results = {
         "payload": {"users": args.users, "servers": args.servers, "bytes": len(body)},
-        "baseline": _summary(base_times), "allocate": _summary(ours_times),
-
+        "baseline": _summary(base_times),
+        "allocate": _summary(ours_times),
         "allocate_inference_ms_p50": statistics.median(inference),
         "allocate_during_finetune": {**_summary(tuning_times), **tuning},
         "allocate_idle_after_finetune": _summary(idle_after),
-        "torch": torch.__version__, "cpus": os.cpu_count(),
+        "torch": torch.__version__,
+        "cpus": os.cpu_count(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
     results["ratio_p50_vs_baseline"] = results["allocate"]["p50_ms"] / results["baseline"]["p50_ms"]
-    results["ratio_p50_finetune_vs_idle"] = (results["allocate_during_finetune"]["p50_ms"]
-                                             / results["allocate"]["p50_ms"])
+    results["ratio_p50_finetune_vs_idle"] = (
+        results["allocate_during_finetune"]["p50_ms"] / results["allocate"]["p50_ms"]
+    )
     _print(results)
     if args.json_out is not None:
         args.json_out.write_text(json.dumps(results, indent=2))
@@ -232,20 +267,24 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _print(results: dict) -> None:
-    rows = [("minimal FastAPI endpoint (parse only)", results["baseline"]),
-            ("POST /allocate, idle", results["allocate"]),
-
-            ("POST /allocate, during a fine-tune", results["allocate_during_finetune"]),
-            ("POST /allocate, idle again", results["allocate_idle_after_finetune"])]
+    rows = [
+        ("minimal FastAPI endpoint (parse only)", results["baseline"]),
+        ("POST /allocate, idle", results["allocate"]),
+        ("POST /allocate, during a fine-tune", results["allocate_during_finetune"]),
+        ("POST /allocate, idle again", results["allocate_idle_after_finetune"]),
+    ]
     payload = results["payload"]
-    print(f"dense POST at N={payload['users']}, M={payload['servers']} ({payload['bytes']} bytes), "
-          "one client, loopback")
+    print(
+        f"dense POST at N={payload['users']}, M={payload['servers']} ({payload['bytes']} bytes), one client, loopback"
+    )
     print(f"{'endpoint':<40} {'n':>5} {'p50 ms':>8} {'p99 ms':>8} {'mean ms':>8}")
     for name, row in rows:
         print(f"{name:<40} {row['n']:>5} {row['p50_ms']:>8.2f} {row['p99_ms']:>8.2f} {row['mean_ms']:>8.2f}")
     print(f"/allocate solver time (inference_ms) p50: {results['allocate_inference_ms_p50']:.2f} ms")
     print(f"p50 ratio /allocate : baseline = {results['ratio_p50_vs_baseline']:.2f} (target <= 1.5)")
     tuning = results["allocate_during_finetune"]
-    print(f"the fine-tune ran {tuning['training_steps_during']} steps ({tuning['steps_per_s']:.2f}/s) during "
-          f"that measurement, {tuning['steps_per_s_without_traffic']:.2f}/s without traffic")
+    print(
+        f"the fine-tune ran {tuning['training_steps_during']} steps ({tuning['steps_per_s']:.2f}/s) during "
+        f"that measurement, {tuning['steps_per_s_without_traffic']:.2f}/s without traffic"
+    )
     print(f"p50 ratio during fine-tune : idle = {results['ratio_p50_finetune_vs_idle']:.2f} (target <= 1.2)")

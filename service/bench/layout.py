@@ -10,20 +10,25 @@ from __future__ import annotations
 
 import statistics
 import time
+from functools import partial
 
 import torch
 
 from service.core.model import BipartiteAttention
 
 
-def edge_list_attention(layer: BipartiteAttention, target: torch.Tensor, source: torch.Tensor,
-                        link: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+def edge_list_attention(
+    layer: BipartiteAttention, target: torch.Tensor, source: torch.Tensor, link: torch.Tensor, edges: torch.Tensor
+) -> torch.Tensor:
     """The same update as ``layer`` for one scenario: ``target`` [T, H], ``source`` [S, H],
     ``link`` [E, H] (the present links' states) and ``edges`` [2, E] (target, source)."""
     to, source_index = edges
     message = layer.activation(layer.message_source(source)[source_index] + layer.message_link(link))
-    score = layer.activation(layer.attend_target(target)[to, 0] + layer.attend_source(source)[source_index, 0]
-                             + layer.attend_link(link)[:, 0])
+    score = layer.activation(
+        layer.attend_target(target)[to, 0]
+        + layer.attend_source(source)[source_index, 0]
+        + layer.attend_link(link)[:, 0]
+    )
     peak = torch.full((target.shape[0],), -torch.inf).scatter_reduce(0, to, score, "amax")
     weight = torch.exp(score - peak[to])
     total = torch.zeros(target.shape[0]).index_add_(0, to, weight)
@@ -41,8 +46,9 @@ def _median_ms(fn, repeats: int) -> float:
     return 1e3 * statistics.median(times)
 
 
-def layout_rows(cases=((90, 30, 1.0), (500, 100, 1.0), (500, 100, 0.05)), hidden: int = 64,
-                repeats: int = 20) -> list[dict]:
+def layout_rows(
+    cases=((90, 30, 1.0), (500, 100, 1.0), (500, 100, 0.05)), hidden: int = 64, repeats: int = 20
+) -> list[dict]:
     """Median CPU ms of one user-side layer per layout, single-threaded, per (N, M, link density)."""
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -63,22 +69,34 @@ def layout_rows(cases=((90, 30, 1.0), (500, 100, 1.0), (500, 100, 0.05)), hidden
                 sparse = edge_list_attention(layer, target, source, sparse_link, edges)
                 if not torch.allclose(dense, sparse, atol=1e-4):
                     raise AssertionError("the edge-list layer disagrees with the dense one")
-                rows.append({
-                    "users": users, "servers": servers, "links": int(mask.sum()),
-                    "dense_ms": _median_ms(lambda: layer(target[None], source[None], dense_link[None], mask[None]),
-                                           repeats),
-                    "edge_list_ms": _median_ms(lambda: edge_list_attention(layer, target, source, sparse_link,
-                                                                           edges), repeats),
-                })
+                rows.append(
+                    {
+                        "users": users,
+                        "servers": servers,
+                        "links": int(mask.sum()),
+                        "dense_ms": _median_ms(
+                            partial(layer, target[None], source[None], dense_link[None], mask[None]), repeats
+                        ),
+                        "edge_list_ms": _median_ms(
+                            partial(edge_list_attention, layer, target, source, sparse_link, edges), repeats
+                        ),
+                    }
+                )
     finally:
         torch.set_num_threads(previous)
     return rows
 
 
 def layout_markdown(rows: list[dict]) -> str:
-    lines = ["### One attention layer: dense padded vs edge list (median CPU ms, 1 thread)", "",
-             "| N | M | links | dense | edge list | edge list / dense |", "|---|---|---|---|---|---|"]
+    lines = [
+        "### One attention layer: dense padded vs edge list (median CPU ms, 1 thread)",
+        "",
+        "| N | M | links | dense | edge list | edge list / dense |",
+        "|---|---|---|---|---|---|",
+    ]
     for row in rows:
-        lines.append(f"| {row['users']} | {row['servers']} | {row['links']} | {row['dense_ms']:.3f} | "
-                     f"{row['edge_list_ms']:.3f} | {row['edge_list_ms'] / row['dense_ms']:.2f} |")
+        lines.append(
+            f"| {row['users']} | {row['servers']} | {row['links']} | {row['dense_ms']:.3f} | "
+            f"{row['edge_list_ms']:.3f} | {row['edge_list_ms'] / row['dense_ms']:.2f} |"
+        )
     return "\n".join(lines) + "\n"

@@ -21,56 +21,33 @@ import json
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable
 
 import torch
 
 from model_store import DEFAULT_ROOT, StoreError
 from service.bench.harness import Entry, SeededSolve, run_entry
-from service.core.postprocess import allocate
-from service.paper.ga import GAConfig, ga_allocation
-from service.paper.mlp import AllocationMLP, MLPConfig, mlp_allocation, mlp_di_allocation
-from service.paper.training_methods import (MethodConfig, TrainingRun, lognn_policy, mlp_policy,
-                                                train, train_mlp)
+from service.bench.paper_figures import PAPER_M, PAPER_TABLE_III, PAPER_TABLE_IV, PAPER_TABLE_V, TABLE_III_COLUMNS
 from service.core.data import paper_instances
 from service.core.model import LOGNN, LOGNNConfig
+from service.core.postprocess import allocate
 from service.core.problem import Allocation, Scenario
-from service.solvers import SolverContext, get_solver
 from service.core.training import TrainConfig, fit
+from service.paper.ga import GAConfig, ga_allocation
+from service.paper.mlp import AllocationMLP, MLPConfig, mlp_allocation, mlp_di_allocation
+from service.paper.training_methods import MethodConfig, TrainingRun, lognn_policy, mlp_policy, train, train_mlp
+from service.solvers import SolverContext, get_solver
 from service.storage import open_store
 
-PAPER_M = (2, 3, 4, 5, 6, 7, 15, 16, 17, 18, 19, 20, 25, 26, 27, 28, 29, 30)
-# The paper's Tables IV and V (mean delay per user, N = 2M per its text), for comparison.
-PAPER_TABLE_IV = {
-    "LOGNN": (6.48, 7.80, 6.08, 6.39, 7.13, 6.08, 5.15, 5.32, 5.50, 5.59, 5.27, 5.15, 5.01, 5.23, 5.29, 5.01,
-              5.11, 5.17),
-    "MLP(DI)": (21.52, 71.19, 164.15, 230.58, 432.30, 348.60, 230.64, 236.89, 101.10, 123.28, 263.58, 389.97,
-                340.43, 5162.02, 4108.91, 4912.52, 5396.26, 5444.65),
-    "MLP(TR)": (10.24, 12.34, 8.85, 10.76, 10.98, 8.52, 10.10, 7.59, 7.17, 7.21, 7.96, 6.17, 6.95, 6.95, 6.94,
-                5.57, 7.47, 6.19),
-    "GA": (5.68, 7.07, 11.51, 16.53, 20.72, 25.45, 96.13, 110.38, 116.72, 119.81, 135.23, 138.57, 196.73,
-           228.13, 248.36, 226.52, 277.60, 279.42),
+ROWS = ("LOGNN", "LOGNN (paper heads)", "lognn-refine", "local-search", "GA", "MLP(TR)", "MLP(DI)", "equal-split")
+REGISTRY_ROWS = {
+    "LOGNN": "lognn",
+    "lognn-refine": "lognn-refine",
+    "local-search": "local-search",
+    "equal-split": "equal-split",
 }
-PAPER_TABLE_V = {
-    "LOGNN": (6.48, 7.80, 6.09, 6.39, 7.14, 6.08, 5.16, 5.34, 5.51, 5.62, 5.28, 5.17, 5.03, 5.25, 5.30, 5.03,
-              5.12, 5.18),
-    "MLP(DI)": (21.52, 71.19, 164.15, 230.58, 432.30, 348.60, 230.64, 236.90, 101.10, 123.29, 263.58, 389.97,
-                340.43, 5163, 4109, 4913, 5397, 5445),
-    "MLP(TR)": (13.30, 15.38, 11.89, 13.57, 13.78, 11.29, 12.42, 9.88, 9.47, 9.59, 15.40, 8.24, 9.83, 10.31,
-                9.83, 13.73, 10.57, 9.48),
-    "GA": (31.97, 50.91, 38.54, 31.38, 31.47, 36.07, 106.01, 119.01, 125.34, 128.41, 145.08, 145.63, 219.68,
-           255.79, 272.93, 237.48, 283.04, 284.96),
-}
-# Table III: training seconds per epoch, A100, in the order of TABLE_III_COLUMNS.
-PAPER_TABLE_III = (0.9308, 0.7775, 218.7574, 218.6094, 1.1656, 0.8952)
-TABLE_III_COLUMNS = (("LOGNN", "unsupervised"), ("MLP", "unsupervised"), ("LOGNN", "supervised"),
-                     ("MLP", "supervised"), ("LOGNN", "actor-critic"), ("MLP", "actor-critic"))
-ROWS = ("LOGNN", "LOGNN (paper heads)", "lognn-refine", "local-search", "GA", "MLP(TR)", "MLP(DI)",
-        "equal-split")
-REGISTRY_ROWS = {"LOGNN": "lognn", "lognn-refine": "lognn-refine", "local-search": "local-search",
-                 "equal-split": "equal-split"}
 MODEL_ROWS = {"LOGNN", "LOGNN (paper heads)", "lognn-refine"}
 
 
@@ -99,11 +76,19 @@ class PaperBenchConfig:
 
 
 QUICK = PaperBenchConfig(
-    servers=(2, 5, 10), instances=3, ga=GAConfig(population=100, generations=100),
-    mlp_samples=256, mlp=MethodConfig(epochs=10, learning_rate=1e-2),
-    mlp_di_samples=512, mlp_di=MethodConfig(epochs=20, learning_rate=1e-2),
-    comparison_servers=3, comparison_train=128, comparison_test=32,
-    comparison=MethodConfig(epochs=10, label_ga=GAConfig(population=50, generations=30)), fallback_steps=100)
+    servers=(2, 5, 10),
+    instances=3,
+    ga=GAConfig(population=100, generations=100),
+    mlp_samples=256,
+    mlp=MethodConfig(epochs=10, learning_rate=1e-2),
+    mlp_di_samples=512,
+    mlp_di=MethodConfig(epochs=20, learning_rate=1e-2),
+    comparison_servers=3,
+    comparison_train=128,
+    comparison_test=32,
+    comparison=MethodConfig(epochs=10, label_ga=GAConfig(population=50, generations=30)),
+    fallback_steps=100,
+)
 
 
 @dataclass
@@ -117,6 +102,7 @@ class PaperResults:
 
 # -- the rows --------------------------------------------------------------------------------
 
+
 def _registry_row(name: str, model: LOGNN) -> SeededSolve:
     spec = get_solver(name)
     return lambda scenario, seed: spec.solve(scenario, SolverContext(model=model, seed=seed))
@@ -126,6 +112,7 @@ def _paper_heads_row(model: LOGNN) -> SeededSolve:
     def solve(scenario: Scenario, seed: int) -> Allocation:
         batch = scenario.as_batch()
         return allocate(model, batch, "paper").scenario(batch, 0)
+
     return solve
 
 
@@ -135,6 +122,7 @@ def _mlp_row(model: AllocationMLP, distribution_free: bool) -> SeededSolve:
         with torch.no_grad():
             allocation = mlp_di_allocation(model, batch, seed) if distribution_free else mlp_allocation(model, batch)
         return allocation.scenario(batch, 0)
+
     return solve
 
 
@@ -145,30 +133,44 @@ def load_lognn(config: PaperBenchConfig, log: Callable[[str], None]) -> tuple[LO
         loaded = open_store(root).active()
         return loaded.model, f"shipped checkpoint, version {loaded.version} from {root}"
     except (StoreError, OSError) as error:
-        log(f"note: no usable checkpoint under {root} ({error}); training a stand-in LOGNN "
-            f"for {config.fallback_steps} steps")
+        log(
+            f"note: no usable checkpoint under {root} ({error}); training a stand-in LOGNN "
+            f"for {config.fallback_steps} steps"
+        )
     started = time.perf_counter()
-    train_config = TrainConfig(steps=config.fallback_steps, learning_rate=1e-3, eval_every=config.fallback_steps,
-                               min_servers=min(config.servers), max_servers=max(config.servers),
-                               real_units_fraction=0.0, sparse_fraction=0.0)
+    train_config = TrainConfig(
+        steps=config.fallback_steps,
+        learning_rate=1e-3,
+        eval_every=config.fallback_steps,
+        min_servers=min(config.servers),
+        max_servers=max(config.servers),
+        real_units_fraction=0.0,
+        sparse_fraction=0.0,
+    )
     model = LOGNN(LOGNNConfig())
     result = fit(model, train_config.distribution(), train_config)
     model.load_state_dict(result.best_state)
     model.eval()
-    return model, (f"STAND-IN trained by this run ({config.fallback_steps} steps, "
-                   f"{time.perf_counter() - started:.0f} s): no shipped checkpoint was found")
+    return model, (
+        f"STAND-IN trained by this run ({config.fallback_steps} steps, "
+        f"{time.perf_counter() - started:.0f} s): no shipped checkpoint was found"
+    )
 
 
 def run_paper_bench(config: PaperBenchConfig, log: Callable[[str], None] = print) -> PaperResults:
     started = time.perf_counter()
-    model, source = (load_lognn(config, log) if set(config.rows) & MODEL_ROWS else (None, "not run"))
+    model, source = load_lognn(config, log) if set(config.rows) & MODEL_ROWS else (None, "not run")
     results = PaperResults(config, source)
     smallest = min(config.servers)
     for ratio in config.ratios:
         di_model = None
         if "MLP(DI)" in config.rows:
-            di_model, _ = train_mlp(ratio * smallest, smallest, paper_instances(
-                ratio * smallest, smallest, config.mlp_di_samples, config.seed + 7_000 + ratio), config.mlp_di)
+            di_model, _ = train_mlp(
+                ratio * smallest,
+                smallest,
+                paper_instances(ratio * smallest, smallest, config.mlp_di_samples, config.seed + 7_000 + ratio),
+                config.mlp_di,
+            )
         rows: dict[str, dict[int, Entry]] = {name: {} for name in config.rows}
         for servers in config.servers:
             users = ratio * servers
@@ -183,8 +185,9 @@ def run_paper_bench(config: PaperBenchConfig, log: Callable[[str], None] = print
     return results
 
 
-def _row_entry(name: str, scenarios: list[Scenario], config: PaperBenchConfig, model: LOGNN | None,
-              di_model: AllocationMLP | None) -> Entry:
+def _row_entry(
+    name: str, scenarios: list[Scenario], config: PaperBenchConfig, model: LOGNN | None, di_model: AllocationMLP | None
+) -> Entry:
     """Solve every scenario with the row ``name`` (MLP(TR) is trained here, for this size)."""
     if name in REGISTRY_ROWS:
         return run_entry(_registry_row(REGISTRY_ROWS[name], model), scenarios, config.seed, warm_up=True)
@@ -195,8 +198,12 @@ def _row_entry(name: str, scenarios: list[Scenario], config: PaperBenchConfig, m
     if name == "MLP(DI)":
         return run_entry(_mlp_row(di_model, True), scenarios, config.seed, warm_up=True)
     users, servers = scenarios[0].num_users, scenarios[0].num_servers
-    tr_model, tr_run = train_mlp(users, servers, paper_instances(
-        users, servers, config.mlp_samples, config.seed + 5_000 + 1_000 * servers + users), config.mlp)
+    tr_model, tr_run = train_mlp(
+        users,
+        servers,
+        paper_instances(users, servers, config.mlp_samples, config.seed + 5_000 + 1_000 * servers + users),
+        config.mlp,
+    )
     entry = run_entry(_mlp_row(tr_model, False), scenarios, config.seed, warm_up=True)
     entry.fixed_seconds = tr_run.training_seconds
     return entry
@@ -212,13 +219,17 @@ def run_comparison(config: PaperBenchConfig, log: Callable[[str], None] = print)
     for network, method in TABLE_III_COLUMNS:
         log(f"training {network} ({method}) at N={users} M={servers}")
         torch.manual_seed(config.comparison.seed)
-        policy = (lognn_policy(LOGNN(LOGNNConfig())) if network == "LOGNN"
-                  else mlp_policy(AllocationMLP(MLPConfig(users, servers))))
+        policy = (
+            lognn_policy(LOGNN(LOGNNConfig()))
+            if network == "LOGNN"
+            else mlp_policy(AllocationMLP(MLPConfig(users, servers)))
+        )
         runs.append(train(policy, method, train_set, test_set, config.comparison))
     return runs
 
 
 # -- tables ------------------------------------------------------------------------------------
+
 
 def _number(value: float) -> str:
     if value != value:
@@ -250,28 +261,43 @@ def delay_tables(results: PaperResults) -> str:
         table_v = [[name] + [_number(rows[name][m].mean_delay_plus_time) for m in servers] for name in names]
         table_v += [_paper_row(PAPER_TABLE_V, name, servers) for name in PAPER_TABLE_V]
         seconds = [[name] + [f"{rows[name][m].median_seconds:.3g}" for m in servers] for name in names]
-        parts += [f"### N = {ratio}M: mean delay per user (Table IV)\n", _table(header, table_iv),
-                  f"\n### N = {ratio}M: mean delay + inference seconds (Table V)\n", _table(header, table_v),
-                  f"\n### N = {ratio}M: median wall seconds per cell (MLP(TR) includes its training)\n",
-                  _table(header, seconds)]
+        parts += [
+            f"### N = {ratio}M: mean delay per user (Table IV)\n",
+            _table(header, table_iv),
+            f"\n### N = {ratio}M: mean delay + inference seconds (Table V)\n",
+            _table(header, table_v),
+            f"\n### N = {ratio}M: median wall seconds per cell (MLP(TR) includes its training)\n",
+            _table(header, seconds),
+        ]
         if "local-search" in rows:
-            parts += [f"\n### N = {ratio}M: median per-cell delay ratio to local-search\n",
-                      _table(header, _ratio_rows(rows, rows["local-search"], servers))]
+            parts += [
+                f"\n### N = {ratio}M: median per-cell delay ratio to local-search\n",
+                _table(header, _ratio_rows(rows, rows["local-search"], servers)),
+            ]
         infeasible = sum(entry.infeasible for row in rows.values() for entry in row.values())
         parts.append(f"\nInfeasible allocations: {infeasible} (every delay above is of a checked allocation).\n")
     return "\n".join(parts)
 
 
-def _ratio_rows(rows: dict[str, dict[int, Entry]], reference: dict[int, Entry], servers: tuple[int, ...]
-                ) -> list[list[str]]:
-    return [[name] + [_number(statistics.median(d / r for d, r in zip(row[m].delays, reference[m].delays)))
-                      for m in servers] for name, row in rows.items()]
+def _ratio_rows(
+    rows: dict[str, dict[int, Entry]], reference: dict[int, Entry], servers: tuple[int, ...]
+) -> list[list[str]]:
+    return [
+        [name]
+        + [_number(statistics.median(d / r for d, r in zip(row[m].delays, reference[m].delays))) for m in servers]
+        for name, row in rows.items()
+    ]
 
 
 def training_table(runs: list[TrainingRun]) -> str:
     by_key = {(run.policy, run.method): run for run in runs}
-    header = ["", *(f"{p}" if m == "unsupervised" else f"{p}({'Sup' if m == 'supervised' else 'AC'})"
-                    for p, m in TABLE_III_COLUMNS)]
+    header = [
+        "",
+        *(
+            f"{p}" if m == "unsupervised" else f"{p}({'Sup' if m == 'supervised' else 'AC'})"
+            for p, m in TABLE_III_COLUMNS
+        ),
+    ]
     chosen = [by_key[key] for key in TABLE_III_COLUMNS if key in by_key]
     rows = [
         ["ours: s/epoch (updates)"] + [f"{run.seconds_per_epoch:.3g}" for run in chosen],
@@ -286,18 +312,24 @@ def training_table(runs: list[TrainingRun]) -> str:
 
 def report(results: PaperResults) -> str:
     config = results.config
-    return "\n".join([
-        f"LOGNN: {results.lognn_source}",
-        f"{config.instances} instances per size; GA population {config.ga.population}, "
-        f"{config.ga.generations} generations; MLP(TR) {config.mlp_samples} samples x {config.mlp.epochs} epochs; "
-        f"MLP(DI) trained at M={min(config.servers)}; wall {results.wall_seconds:.0f} s.\n",
-        delay_tables(results), training_table(results.training) if results.training else ""])
+    return "\n".join(
+        [
+            f"LOGNN: {results.lognn_source}",
+            f"{config.instances} instances per size; GA population {config.ga.population}, "
+            f"{config.ga.generations} generations; MLP(TR) {config.mlp_samples} samples x {config.mlp.epochs} epochs; "
+            f"MLP(DI) trained at M={min(config.servers)}; wall {results.wall_seconds:.0f} s.\n",
+            delay_tables(results),
+            training_table(results.training) if results.training else "",
+        ]
+    )
 
 
 # -- plots ------------------------------------------------------------------------------------
 
+
 def write_plots(results: PaperResults, out: Path) -> list[Path]:
     import matplotlib
+
     matplotlib.use("Agg")
     from matplotlib import pyplot
 
@@ -305,9 +337,14 @@ def write_plots(results: PaperResults, out: Path) -> list[Path]:
     servers = results.config.servers
     written = []
     for filename, value, paper, title in (
-            ("paper_delay_vs_m.png", lambda c: c.mean_delay, PAPER_TABLE_IV, "mean delay per user"),
-            ("paper_delay_inference_vs_m.png", lambda c: c.mean_delay_plus_time, PAPER_TABLE_V,
-             "mean delay + inference seconds")):
+        ("paper_delay_vs_m.png", lambda c: c.mean_delay, PAPER_TABLE_IV, "mean delay per user"),
+        (
+            "paper_delay_inference_vs_m.png",
+            lambda c: c.mean_delay_plus_time,
+            PAPER_TABLE_V,
+            "mean delay + inference seconds",
+        ),
+    ):
         figure, axes = pyplot.subplots(1, len(results.entries), figsize=(6 * len(results.entries), 5), squeeze=False)
         for axis, (ratio, rows) in zip(axes[0], results.entries.items()):
             for name, row in rows.items():
@@ -315,8 +352,14 @@ def write_plots(results: PaperResults, out: Path) -> list[Path]:
             for name, figures in paper.items():
                 published = dict(zip(PAPER_M, figures))
                 shown = [m for m in servers if m in published]
-                axis.plot(shown, [published[m] for m in shown], linestyle="--", marker="x",
-                          label=f"paper {name} (N=2M)", color=_colour(name))
+                axis.plot(
+                    shown,
+                    [published[m] for m in shown],
+                    linestyle="--",
+                    marker="x",
+                    label=f"paper {name} (N=2M)",
+                    color=_colour(name),
+                )
             axis.set(title=f"{title}, N = {ratio}M", xlabel="M (servers)", yscale="log")
         _legend_below(figure, axes[0][0])
         written.append(_save(figure, out / filename))
@@ -332,6 +375,7 @@ def _colour(row: str) -> str:
 
 def _convergence_plot(runs: list[TrainingRun], path: Path) -> Path:
     from matplotlib import pyplot
+
     figure, axes = pyplot.subplots(1, 2, figsize=(12, 5))
     for run in runs:
         epochs = [record.epoch for record in run.epochs]
@@ -352,6 +396,7 @@ def _legend_below(figure, axis) -> None:
 
 def _save(figure, path: Path) -> Path:
     from matplotlib import pyplot
+
     figure.savefig(path, dpi=110)
     pyplot.close(figure)
     return path
@@ -362,20 +407,31 @@ def results_json(results: PaperResults) -> dict:
         "config": json.loads(json.dumps(asdict(results.config), default=str)),
         "lognn": results.lognn_source,
         "wall_seconds": results.wall_seconds,
-        "entries": {str(ratio): {name: {str(m): asdict(entry) for m, entry in row.items()} for name, row in rows.items()}
-                  for ratio, rows in results.entries.items()},
-        "training": [{"policy": run.policy, "method": run.method, "label_seconds": run.label_seconds,
-                      "epochs": [asdict(record) for record in run.epochs]} for run in results.training],
+        "entries": {
+            str(ratio): {name: {str(m): asdict(entry) for m, entry in row.items()} for name, row in rows.items()}
+            for ratio, rows in results.entries.items()
+        },
+        "training": [
+            {
+                "policy": run.policy,
+                "method": run.method,
+                "label_seconds": run.label_seconds,
+                "epochs": [asdict(record) for record in run.epochs],
+            }
+            for run in results.training
+        ],
     }
 
 
 # -- command ----------------------------------------------------------------------------------
 
+
 def register(kinds) -> None:
     parser = kinds.add_parser("paper", help="regenerate the paper's Tables III-V and plots (docs/PAPER.md)")
     parser.add_argument("--quick", action="store_true", help="reduced run for CI; plots go to a temp dir")
-    parser.add_argument("--out", type=Path,
-                        help="directory for the PNG plots (default: docs/, or a temp dir with --quick)")
+    parser.add_argument(
+        "--out", type=Path, help="directory for the PNG plots (default: docs/, or a temp dir with --quick)"
+    )
     parser.add_argument("--json", type=Path, help="also write every number as JSON to this file")
     parser.add_argument("--servers", type=int, nargs="+", help="the M values")
     parser.add_argument("--ratios", type=int, nargs="+", help="N / M ratios (default 3 2)")
@@ -394,8 +450,9 @@ def register(kinds) -> None:
     parser.add_argument("--label-generations", type=int, help="GA generations per supervised label")
     parser.add_argument("--fallback-steps", type=int, help="training steps of the stand-in LOGNN if no checkpoint")
     parser.add_argument("--model-store", type=Path, help="model store root (default: the shipped store)")
-    parser.add_argument("--rows", nargs="+", choices=ROWS, metavar="ROW",
-                        help=f"only these rows (default all: {', '.join(ROWS)})")
+    parser.add_argument(
+        "--rows", nargs="+", choices=ROWS, metavar="ROW", help=f"only these rows (default all: {', '.join(ROWS)})"
+    )
     parser.add_argument("--no-comparison", action="store_true", help="skip the training-method comparison")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
@@ -404,23 +461,41 @@ def register(kinds) -> None:
 
 def config_from_args(args: argparse.Namespace) -> PaperBenchConfig:
     config = QUICK if args.quick else PaperBenchConfig()
-    simple = {"servers": tuple(args.servers) if args.servers else None,
-              "ratios": tuple(args.ratios) if args.ratios else None,
-              "instances": args.instances, "mlp_samples": args.mlp_samples, "mlp_di_samples": args.mlp_di_samples,
-              "comparison_servers": args.comparison_servers, "comparison_train": args.comparison_train,
-              "comparison_test": args.comparison_test, "fallback_steps": args.fallback_steps,
-              "model_store": args.model_store, "seed": args.seed,
-              "rows": tuple(args.rows) if args.rows else None,
-              "comparison_runs": False if args.no_comparison else None}
+    simple = {
+        "servers": tuple(args.servers) if args.servers else None,
+        "ratios": tuple(args.ratios) if args.ratios else None,
+        "instances": args.instances,
+        "mlp_samples": args.mlp_samples,
+        "mlp_di_samples": args.mlp_di_samples,
+        "comparison_servers": args.comparison_servers,
+        "comparison_train": args.comparison_train,
+        "comparison_test": args.comparison_test,
+        "fallback_steps": args.fallback_steps,
+        "model_store": args.model_store,
+        "seed": args.seed,
+        "rows": tuple(args.rows) if args.rows else None,
+        "comparison_runs": False if args.no_comparison else None,
+    }
     config = replace(config, **{k: v for k, v in simple.items() if v is not None})
-    ga = replace(config.ga, **{k: v for k, v in (("population", args.ga_population),
-                                                 ("generations", args.ga_generations)) if v is not None})
+    ga = replace(
+        config.ga,
+        **{
+            k: v for k, v in (("population", args.ga_population), ("generations", args.ga_generations)) if v is not None
+        },
+    )
     mlp = replace(config.mlp, epochs=args.mlp_epochs or config.mlp.epochs)
     mlp_di = replace(config.mlp_di, epochs=args.mlp_di_epochs or config.mlp_di.epochs)
-    label_ga = replace(config.comparison.label_ga, **({"population": args.ga_population} if args.ga_population else {}),
-                       generations=args.label_generations or config.comparison.label_ga.generations)
-    comparison = replace(config.comparison, epochs=args.comparison_epochs or config.comparison.epochs,
-                         learning_rate=args.comparison_lr or config.comparison.learning_rate, label_ga=label_ga)
+    label_ga = replace(
+        config.comparison.label_ga,
+        **({"population": args.ga_population} if args.ga_population else {}),
+        generations=args.label_generations or config.comparison.label_ga.generations,
+    )
+    comparison = replace(
+        config.comparison,
+        epochs=args.comparison_epochs or config.comparison.epochs,
+        learning_rate=args.comparison_lr or config.comparison.learning_rate,
+        label_ga=label_ga,
+    )
     return replace(config, ga=ga, mlp=mlp, mlp_di=mlp_di, comparison=comparison)
 
 

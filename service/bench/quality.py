@@ -13,20 +13,20 @@ import argparse
 import os
 import statistics
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import torch
 
-from service.core.postprocess import DEFAULT_PIPELINE, PIPELINES, allocate
-from service.core.data import paper_instances
 from model_store import DEFAULT_ROOT
-from service.core.model import LOGNN
-from service.core.problem import Scenario, collate, evaluate
-from service.storage import model_from_checkpoint, open_store
 from service.bench.harness import run_entry
+from service.core.data import paper_instances
+from service.core.model import LOGNN
+from service.core.postprocess import DEFAULT_PIPELINE, PIPELINES, allocate
+from service.core.problem import Scenario, collate, evaluate
 from service.solvers.equal_split import equal_split_allocation
 from service.solvers.local_search import local_search
+from service.storage import model_from_checkpoint, open_store
 
 # Paper Table IV, LOGNN row: mean delay per user by M (SPEC section 2).
 PAPER_LOGNN = {2: 6.48, 3: 7.80, 4: 6.08, 5: 6.39, 6: 7.13, 7: 6.08, 15: 5.15, 20: 5.15, 25: 5.01, 30: 5.17}
@@ -52,16 +52,18 @@ def reference_delays(scenarios: Sequence[Scenario], local_search_budget_s: float
     equal = run_entry(lambda scenario, seed: equal_split_allocation(scenario), scenarios)
     rows = {"equal-split": statistics.mean(equal.delays)}
     if local_search_budget_s is not None:
-        search = run_entry(lambda scenario, seed: local_search(scenario, time_budget_s=local_search_budget_s, seed=0),
-                           scenarios)
+        search = run_entry(
+            lambda scenario, seed: local_search(scenario, time_budget_s=local_search_budget_s, seed=0), scenarios
+        )
         rows["local-search"] = statistics.mean(search.delays)
         rows["local_search_ms"] = 1e3 * statistics.median(search.seconds)
         rows["local_search_cpu_ms"] = 1e3 * search.median_cpu_seconds
     return rows
 
 
-def size_row(model: LOGNN, users: int, servers: int, count: int, seed: int,
-             local_search_budget_s: float | None) -> dict:
+def size_row(
+    model: LOGNN, users: int, servers: int, count: int, seed: int, local_search_budget_s: float | None
+) -> dict:
     scenarios = paper_instances(users, servers, count, seed * 1_000_003 + users * 1_000 + servers)
     row = {"users": users, "servers": servers, "instances": count, "paper_lognn": PAPER_LOGNN.get(servers)}
     row.update(pipeline_delays(model, scenarios))
@@ -99,13 +101,15 @@ def timing_rows(model: LOGNN, repeats: int, default_threads: int) -> list[dict]:
     for pipeline in PIPELINES:
         wall_1, cpu_1 = median_ms(model, scenario, pipeline, 1, repeats)
         wall_default, _ = median_ms(model, scenario, pipeline, default_threads, repeats)
-        rows.append({"pipeline": pipeline, "ms_1_thread": wall_1, "cpu_ms_1_thread": cpu_1,
-                     "ms_default_threads": wall_default})
+        rows.append(
+            {"pipeline": pipeline, "ms_1_thread": wall_1, "cpu_ms_1_thread": cpu_1, "ms_default_threads": wall_default}
+        )
     return rows
 
 
-def run(model: LOGNN, quick: bool, local_search_budget_s: float | None, seed: int = BENCH_SEED,
-        progress: bool = True) -> dict:
+def run(
+    model: LOGNN, quick: bool, local_search_budget_s: float | None, seed: int = BENCH_SEED, progress: bool = True
+) -> dict:
     servers_list = QUICK_SERVERS if quick else FULL_SERVERS
     count = 5 if quick else 30
     model.eval()
@@ -121,9 +125,14 @@ def run(model: LOGNN, quick: bool, local_search_budget_s: float | None, seed: in
     tables["generalisation"] = [size_row(model, users, servers, 3 if quick else 10, seed, local_search_budget_s)]
     default_threads = torch.get_num_threads()
     timing = timing_rows(model, 10 if quick else 50, default_threads)
-    return {"tables": tables, "timing": timing, "default_threads": default_threads, "quick": quick,
-            "local_search_budget_s": local_search_budget_s,
-            "load_average": " ".join(f"{value:.2f}" for value in os.getloadavg())}
+    return {
+        "tables": tables,
+        "timing": timing,
+        "default_threads": default_threads,
+        "quick": quick,
+        "local_search_budget_s": local_search_budget_s,
+        "load_average": " ".join(f"{value:.2f}" for value in os.getloadavg()),
+    }
 
 
 def quality_summary(model: LOGNN, quick: bool = True, local_search_budget_s: float | None = 0.3) -> dict:
@@ -166,40 +175,57 @@ def markdown(result: dict) -> str:
         for row in rows:
             cells = [_format(row.get(name)) for name in columns]
             if has_reference:
-                cells += [f"{row[DEFAULT_PIPELINE] / row['local-search']:.3f}",
-                          f"{row['local_search_ms']:.1f} / {row['local_search_cpu_ms']:.1f}"]
+                cells += [
+                    f"{row[DEFAULT_PIPELINE] / row['local-search']:.3f}",
+                    f"{row['local_search_ms']:.1f} / {row['local_search_cpu_ms']:.1f}",
+                ]
             lines.append("| " + " | ".join(cells) + " |")
         if has_reference:
             ratios = [row[DEFAULT_PIPELINE] / row["local-search"] for row in rows]
-            lines += ["", f"{DEFAULT_PIPELINE} / local-search: mean {statistics.mean(ratios):.3f}, "
-                      f"worst {max(ratios):.3f}"]
+            lines += [
+                "",
+                f"{DEFAULT_PIPELINE} / local-search: mean {statistics.mean(ratios):.3f}, worst {max(ratios):.3f}",
+            ]
         lines.append("")
     users, servers = TIMING_SIZE
     threads = result["default_threads"]
-    lines += [f"### Median time of one scenario (normalise + forward + feasible output), N={users}, M={servers}", "",
-              f"| pipeline | wall ms, 1 thread | CPU ms, 1 thread | wall ms, {threads} threads |", "|---|---|---|---|"]
+    lines += [
+        f"### Median time of one scenario (normalise + forward + feasible output), N={users}, M={servers}",
+        "",
+        f"| pipeline | wall ms, 1 thread | CPU ms, 1 thread | wall ms, {threads} threads |",
+        "|---|---|---|---|",
+    ]
     for row in result["timing"]:
-        lines.append(f"| {row['pipeline']} | {row['ms_1_thread']:.2f} | {row['cpu_ms_1_thread']:.2f} | "
-                     f"{row['ms_default_threads']:.2f} |")
+        lines.append(
+            f"| {row['pipeline']} | {row['ms_1_thread']:.2f} | {row['cpu_ms_1_thread']:.2f} | "
+            f"{row['ms_default_threads']:.2f} |"
+        )
     lines += ["", f"load average while timing: {result['load_average']}"]
     return "\n".join(lines) + "\n"
 
 
 def register(kinds) -> None:
-    parser = kinds.add_parser("quality",
-                              help="delay of the learned allocator per size, beside the paper and local search")
-    parser.add_argument("--quick", action="store_true",
-                        help="5 instances at M in {2, 5, 15, 30} instead of 30 at 18 sizes")
+    parser = kinds.add_parser(
+        "quality", help="delay of the learned allocator per size, beside the paper and local search"
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="5 instances at M in {2, 5, 15, 30} instead of 30 at 18 sizes"
+    )
     parser.add_argument("--model-store", type=Path, help="model store directory (default: the shipped one)")
     parser.add_argument("--version", help="model version (default: the active one)")
     parser.add_argument("--checkpoint", type=Path, help="a training run's best.pt instead of a store version")
-    parser.add_argument("--local-search-budget", type=float, default=0.3,
-                        help="time budget per instance of the local-search reference, in seconds")
+    parser.add_argument(
+        "--local-search-budget",
+        type=float,
+        default=0.3,
+        help="time budget per instance of the local-search reference, in seconds",
+    )
     parser.add_argument("--no-local-search", action="store_true", help="skip the local-search reference")
     parser.add_argument("--seed", type=int, default=BENCH_SEED)
     parser.add_argument("--out", type=Path, help="also write the markdown tables to this file")
-    parser.add_argument("--layout", action="store_true",
-                        help="also time one attention layer in the dense and the edge-list layout")
+    parser.add_argument(
+        "--layout", action="store_true", help="also time one attention layer in the dense and the edge-list layout"
+    )
     parser.set_defaults(handler=run_quality)
 
 
@@ -220,11 +246,15 @@ def run_quality(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     load_before = " ".join(f"{value:.2f}" for value in os.getloadavg())
     result = run(model, args.quick, budget, args.seed)
-    text = (f"## lognn bench quality{' --quick' if args.quick else ''} ({source}, "
-            f"default pipeline {DEFAULT_PIPELINE}, local-search budget {budget} s)\n\n" + markdown(result)
-            + f"\nwall time {time.perf_counter() - started:.0f} s; load average at the start {load_before}\n")
+    text = (
+        f"## lognn bench quality{' --quick' if args.quick else ''} ({source}, "
+        f"default pipeline {DEFAULT_PIPELINE}, local-search budget {budget} s)\n\n"
+        + markdown(result)
+        + f"\nwall time {time.perf_counter() - started:.0f} s; load average at the start {load_before}\n"
+    )
     if args.layout:
         from service.bench.layout import layout_markdown, layout_rows
+
         text += "\n" + layout_markdown(layout_rows())
     print(text)
     if args.out is not None:

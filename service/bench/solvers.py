@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import torch
 
@@ -24,29 +24,47 @@ from service.solvers.refine import DEFAULT_TIME_BUDGET_S as REFINE_BUDGET_S
 from service.solvers.refine import refine
 
 
-def benchmark_local_search(ms: Sequence[int] = (5, 15, 30), ratios: Sequence[int] = (3, 2), instances: int = 4,
-                           seed: int = 0, time_budget_s: float = SEARCH_BUDGET_S, restarts: int = 8) -> list[dict]:
+def benchmark_local_search(
+    ms: Sequence[int] = (5, 15, 30),
+    ratios: Sequence[int] = (3, 2),
+    instances: int = 4,
+    seed: int = 0,
+    time_budget_s: float = SEARCH_BUDGET_S,
+    restarts: int = 8,
+) -> list[dict]:
     """Per (N, M): mean delay of ``local-search`` and of its multi-start reference run
     (``restarts`` runs, 10x the budget), their ratio (mean and worst over instances) and median times."""
     rows = []
     for group in paper_groups(ms, ratios, instances, seed):
         single = run_entry(lambda cell, _: local_search(cell, time_budget_s=time_budget_s, seed=seed), group.scenarios)
-        reference = run_entry(lambda cell, _: multi_start(cell, restarts=restarts, time_budget_s=10 * time_budget_s,
-                                                          seed=seed), group.scenarios)
-        rows.append({
-            "servers": group.servers, "users": group.users, "instances": len(group.scenarios),
-            "local_search_mean_delay": statistics.mean(single.delays),
-            "multi_start_mean_delay": statistics.mean(reference.delays),
-            "ratio": statistics.mean(single.delays) / statistics.mean(reference.delays),
-            "worst_ratio": max(single.ratios_to(reference)),
-            "local_search_median_s": statistics.median(single.seconds),
-            "multi_start_median_s": statistics.median(reference.seconds),
-        })
+        reference = run_entry(
+            lambda cell, _: multi_start(cell, restarts=restarts, time_budget_s=10 * time_budget_s, seed=seed),
+            group.scenarios,
+        )
+        rows.append(
+            {
+                "servers": group.servers,
+                "users": group.users,
+                "instances": len(group.scenarios),
+                "local_search_mean_delay": statistics.mean(single.delays),
+                "multi_start_mean_delay": statistics.mean(reference.delays),
+                "ratio": statistics.mean(single.delays) / statistics.mean(reference.delays),
+                "worst_ratio": max(single.ratios_to(reference)),
+                "local_search_median_s": statistics.median(single.seconds),
+                "multi_start_median_s": statistics.median(reference.seconds),
+            }
+        )
     return rows
 
 
-def benchmark_refine(model: LOGNN, ms: Sequence[int] = (5, 15, 30), ratios: Sequence[int] = (3, 2),
-                     instances: int = 4, seed: int = 0, time_budget_s: float = REFINE_BUDGET_S) -> list[dict]:
+def benchmark_refine(
+    model: LOGNN,
+    ms: Sequence[int] = (5, 15, 30),
+    ratios: Sequence[int] = (3, 2),
+    instances: int = 4,
+    seed: int = 0,
+    time_budget_s: float = REFINE_BUDGET_S,
+) -> list[dict]:
     """Per (N, M): mean delay and median time of ``lognn``, ``lognn-refine`` and ``local-search``
     (default budgets), and the ratios of lognn and lognn-refine to local-search."""
     network = model_allocator(model)
@@ -91,8 +109,9 @@ def register(kinds: argparse._SubParsersAction) -> None:
 
 def run_local_search_bench(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
-    rows = benchmark_local_search(ms=args.servers, ratios=args.ratios, instances=args.instances, seed=args.seed,
-                                  restarts=args.restarts)
+    rows = benchmark_local_search(
+        ms=args.servers, ratios=args.ratios, instances=args.instances, seed=args.seed, restarts=args.restarts
+    )
     print(json.dumps(rows, indent=1))
     return 0
 

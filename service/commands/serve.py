@@ -18,13 +18,23 @@ def register(subparsers) -> None:
 def serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from service.api.logs import configure_logging
     from service.api.app import create_app
+    from service.api.logs import configure_logging
 
-    overrides = {name: value for name, value in
-                 (("host", args.host), ("port", args.port), ("model_store", args.model_store)) if value is not None}
+    overrides = {
+        name: value
+        for name, value in (("host", args.host), ("port", args.port), ("model_store", args.model_store))
+        if value is not None
+    }
     settings = Settings(**overrides)
     configure_logging(settings.log_level)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
-                access_log=False, log_level=settings.log_level, timeout_graceful_shutdown=15)
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_config=None,
+        access_log=False,
+        log_level=settings.log_level,
+        timeout_graceful_shutdown=15,
+    )
     return 0

@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, fields
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
@@ -17,8 +18,7 @@ from service.core.problem import Scenario
 from service.core.training import SAMPLES_PER_EPOCH, Callback, FitResult, TimeLimit, TrainConfig, TrainingState, fit
 from service.storage import Checkpointing, load_checkpoint, model_from_checkpoint, open_store, publish_model
 
-QUICK = {"steps": 30, "batch_size": 8, "eval_every": 15, "max_servers": 6, "held_out": 8,
-         "learning_rate": 1e-3}
+QUICK = {"steps": 30, "batch_size": 8, "eval_every": 15, "max_servers": 6, "held_out": 8, "learning_rate": 1e-3}
 
 
 class ProgressBar(Callback):
@@ -31,6 +31,7 @@ class ProgressBar(Callback):
     def on_step(self, step: int, total: int, loss: float) -> None:
         if self.bar is None:
             from tqdm import tqdm
+
             self.bar = tqdm(total=total, initial=step - 1, desc=self.description, unit="step")
         self.bar.update(1)
         self.bar.set_postfix(loss=f"{loss:.4f}")
@@ -59,12 +60,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--time-limit", type=float, help="stop after this many seconds of wall time")
     parser.add_argument("--out", type=Path, default=Path("runs/train"), help="run directory (checkpoints, history)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
-    parser.add_argument("--init", type=Path, help="start from this checkpoint's model, architecture included "
-                        "(fine-tuning)")
-    parser.add_argument("--publish", type=Path, metavar="STORE_DIR",
-                        help="publish the best model into this model store")
-    parser.add_argument("--bench-quick", action="store_true",
-                        help="with --publish: add the quick quality benchmark's summary to the manifest metrics")
+    parser.add_argument(
+        "--init", type=Path, help="start from this checkpoint's model, architecture included (fine-tuning)"
+    )
+    parser.add_argument(
+        "--publish", type=Path, metavar="STORE_DIR", help="publish the best model into this model store"
+    )
+    parser.add_argument(
+        "--bench-quick",
+        action="store_true",
+        help="with --publish: add the quick quality benchmark's summary to the manifest metrics",
+    )
     parser.set_defaults(handler=run_train)
 
 
@@ -116,19 +122,42 @@ def run_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def publish(model: LOGNN, store_dir: Path, config: TrainConfig, result: FitResult,
-            validation: Sequence[Scenario], bench_quick: bool) -> str:
+def publish(
+    model: LOGNN,
+    store_dir: Path,
+    config: TrainConfig,
+    result: FitResult,
+    validation: Sequence[Scenario],
+    bench_quick: bool,
+) -> str:
     """Publish ``model`` (the best one of ``result``) as a new active version of the store."""
     last = result.history[-1] if result.history else {}
-    metrics: dict = {"held_out_loss": result.best_metrics.get("loss"), "best_step": result.best_metrics.get("step"),
-                     "selection_pipeline": config.eval_pipeline}
+    metrics: dict = {
+        "held_out_loss": result.best_metrics.get("loss"),
+        "best_step": result.best_metrics.get("step"),
+        "selection_pipeline": config.eval_pipeline,
+    }
     if bench_quick:
         from service.bench.quality import quality_summary
+
         metrics["bench_quality_quick"] = quality_summary(model, quick=True)
-    training_data = {"distribution": "paper U(0,1)", "servers": [config.min_servers, config.max_servers],
-                     "users_per_server": [config.min_ratio, config.max_ratio],
-                     "real_units_fraction": config.real_units_fraction,
-                     "sparse_fraction": config.sparse_fraction, "steps_run": last.get("step", 0),
-                     "wall_s": last.get("elapsed_s"), "seed": config.seed, "train_config": asdict(config)}
-    return publish_model(open_store(store_dir), model, parent=None, held_out=validation,
-                         training_data=training_data, metrics=metrics, activate=True)
+    training_data = {
+        "distribution": "paper U(0,1)",
+        "servers": [config.min_servers, config.max_servers],
+        "users_per_server": [config.min_ratio, config.max_ratio],
+        "real_units_fraction": config.real_units_fraction,
+        "sparse_fraction": config.sparse_fraction,
+        "steps_run": last.get("step", 0),
+        "wall_s": last.get("elapsed_s"),
+        "seed": config.seed,
+        "train_config": asdict(config),
+    }
+    return publish_model(
+        open_store(store_dir),
+        model,
+        parent=None,
+        held_out=validation,
+        training_data=training_data,
+        metrics=metrics,
+        activate=True,
+    )

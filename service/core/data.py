@@ -23,8 +23,7 @@ HELD_OUT_SEED = 20240917
 REFERENCE_LINKS = 300
 
 
-def paper_scenario(num_users: int, num_servers: int, generator: torch.Generator,
-                   link_density: float = 1.0) -> Scenario:
+def paper_scenario(num_users: int, num_servers: int, generator: torch.Generator, link_density: float = 1.0) -> Scenario:
     """One cell of the paper's distribution; with ``link_density`` < 1 each link exists
     with that probability (every user keeps at least its strongest link)."""
     task = _uniform_positive(num_users, generator)
@@ -119,8 +118,9 @@ class PaperDistribution:
         return cell
 
 
-def held_out_set(count: int = 64, seed: int = HELD_OUT_SEED,
-                 distribution: PaperDistribution = PaperDistribution()) -> list[Scenario]:
+def held_out_set(
+    count: int = 64, seed: int = HELD_OUT_SEED, distribution: PaperDistribution = PaperDistribution()
+) -> list[Scenario]:
     """A fixed validation set: ``count`` cells, each of its own size, from ``distribution``."""
     generator = torch.Generator().manual_seed(seed)
     cells = []

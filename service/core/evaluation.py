@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import statistics
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import torch
 
@@ -63,10 +63,12 @@ def mean_of_means(measurements: Sequence[Measurement]) -> float:
 
 def model_allocator(model: LOGNN, pipeline: str = DEFAULT_PIPELINE) -> Allocator:
     """The model's feasible allocation of one scenario, in the scenario's own units."""
+
     def solve(scenario: Scenario) -> Allocation:
         batch = scenario.as_batch()
         with torch.no_grad():
             return allocate(model, batch, pipeline).scenario(batch, 0)
+
     return solve
 
 

@@ -43,7 +43,7 @@ class LOGNNConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict) -> "LOGNNConfig":
+    def from_dict(cls, values: dict) -> LOGNNConfig:
         known = {name: values[name] for name in cls.__dataclass_fields__ if name in values}
         return cls(**known)
 
@@ -81,16 +81,21 @@ class BipartiteAttention(nn.Module):
         self.attend_target = nn.Linear(hidden, 1)
         self.attend_source = nn.Linear(hidden, 1, bias=False)
         self.attend_link = nn.Linear(hidden, 1, bias=False)
-        self.update = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.LeakyReLU(negative_slope),
-                                    nn.Linear(hidden, hidden))
+        self.update = nn.Sequential(
+            nn.Linear(2 * hidden, hidden), nn.LeakyReLU(negative_slope), nn.Linear(hidden, hidden)
+        )
         self.activation = nn.LeakyReLU(negative_slope)
         self.norm = nn.LayerNorm(hidden)
 
-    def forward(self, target: torch.Tensor, source: torch.Tensor, link: torch.Tensor,
-                mask: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, target: torch.Tensor, source: torch.Tensor, link: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
         message = self.activation(self.message_source(source).unsqueeze(-3) + self.message_link(link))
-        score = (self.attend_target(target) + self.attend_source(source).transpose(-1, -2)
-                 + self.attend_link(link).squeeze(-1))
+        score = (
+            self.attend_target(target)
+            + self.attend_source(source).transpose(-1, -2)
+            + self.attend_link(link).squeeze(-1)
+        )
         weight = masked_softmax(self.activation(score), mask, dim=-1)
         pooled = torch.einsum("bts,btsh->bth", weight, message)
         return self.norm(target + self.update(torch.cat([target, pooled], dim=-1)))
@@ -128,15 +133,16 @@ class LOGNN(nn.Module):
         hidden, slope = config.hidden, config.negative_slope
         self.embed_user = nn.Linear(1, hidden)
         self.embed_server = nn.Linear(1, hidden)
-        self.embed_link = nn.Sequential(nn.Linear(config.edge_dim, hidden), nn.LeakyReLU(slope),
-                                        nn.Linear(hidden, hidden))
+        self.embed_link = nn.Sequential(
+            nn.Linear(config.edge_dim, hidden), nn.LeakyReLU(slope), nn.Linear(hidden, hidden)
+        )
         self.user_layers = nn.ModuleList(BipartiteAttention(hidden, slope) for _ in range(config.layers))
         self.server_layers = nn.ModuleList(BipartiteAttention(hidden, slope) for _ in range(config.layers))
         self.user_head = LinkHead(hidden, 2, slope, config.head_uses_link)
         self.server_head = LinkHead(hidden, 1, slope, config.head_uses_link)
 
     @classmethod
-    def from_checkpoint(cls, config: dict, state_dict: dict) -> "LOGNN":
+    def from_checkpoint(cls, config: dict, state_dict: dict) -> LOGNN:
         """Rebuild a model from a checkpoint's own config and load its weights strictly."""
         model = cls(LOGNNConfig.from_dict(config))
         model.load_state_dict(state_dict)
@@ -150,16 +156,21 @@ class LOGNN(nn.Module):
             features.append(torch.log10(1.0 + snr) / 10.0)
         return torch.stack(features, dim=-1)
 
-    def forward(self, task_size: torch.Tensor, cpu: torch.Tensor, gain: torch.Tensor,
-                noise_power: torch.Tensor, link_mask: torch.Tensor) -> LinkOutputs:
+    def forward(
+        self,
+        task_size: torch.Tensor,
+        cpu: torch.Tensor,
+        gain: torch.Tensor,
+        noise_power: torch.Tensor,
+        link_mask: torch.Tensor,
+    ) -> LinkOutputs:
         user = self.embed_user(task_size.unsqueeze(-1))
         server = self.embed_server(cpu.unsqueeze(-1))
         link = self.embed_link(self.edge_features(gain, noise_power))
         link_t = link.transpose(1, 2)
         mask_t = link_mask.transpose(1, 2)
         for user_layer, server_layer in zip(self.user_layers, self.server_layers):
-            user, server = (user_layer(user, server, link, link_mask),
-                            server_layer(server, user, link_t, mask_t))
+            user, server = (user_layer(user, server, link, link_mask), server_layer(server, user, link_t, mask_t))
         user_scores = self.user_head(user, server, link)
         cpu_scores = self.server_head(server, user, link_t).squeeze(-1).transpose(1, 2)
         return LinkOutputs(user_scores[..., 0], user_scores[..., 1], cpu_scores)

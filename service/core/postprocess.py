@@ -19,8 +19,18 @@ import math
 import torch
 
 from service.core.model import LOGNN, LinkOutputs, masked_softmax
-from service.core.problem import (Allocation, Batch, denormalise, fill_server_power, kkt_cpu_split, make_feasible,
-                             normalise, one_hot_association, server_power_control, single_move_deltas)
+from service.core.problem import (
+    Allocation,
+    Batch,
+    denormalise,
+    fill_server_power,
+    kkt_cpu_split,
+    make_feasible,
+    normalise,
+    one_hot_association,
+    server_power_control,
+    single_move_deltas,
+)
 
 PIPELINES = ("paper", "kkt", "associate", "full-power", "improve", "power-control")
 DEFAULT_PIPELINE = "improve"
@@ -111,8 +121,9 @@ def allocate(model: LOGNN, batch: Batch, pipeline: str = DEFAULT_PIPELINE) -> Al
     return denormalise(postprocess(canonical, scores, pipeline), scale)
 
 
-def server_grouped_power(canonical: Batch, association: torch.Tensor, initial: torch.Tensor,
-                         steps: int) -> torch.Tensor:
+def server_grouped_power(
+    canonical: Batch, association: torch.Tensor, initial: torch.Tensor, steps: int
+) -> torch.Tensor:
     """[B, N, M] powers from per-server power control of a one-hot association.
 
     Every (scenario, server) pair is one group for :func:`service.core.problem.server_power_control`,
@@ -132,8 +143,7 @@ def server_grouped_power(canonical: Batch, association: torch.Tensor, initial: t
     server_of = group % servers
     flat_gain = canonical.gain.reshape(size * users, servers)[user_index, server_of]
     snr = flat_gain * canonical.p_max[scenario_of] / canonical.noise_power[scenario_of]
-    fraction = (initial.reshape(size * users, servers)[user_index, server_of]
-                / canonical.p_max[scenario_of])
+    fraction = initial.reshape(size * users, servers)[user_index, server_of] / canonical.p_max[scenario_of]
     shape = (size * servers, width)
     members = torch.zeros(shape, dtype=torch.bool)
     members[group, slot] = True
@@ -149,36 +159,35 @@ def server_grouped_power(canonical: Batch, association: torch.Tensor, initial: t
     return power.reshape(size, users, servers)
 
 
-def improve_association(canonical: Batch, association: torch.Tensor, power: torch.Tensor,
-                        rounds: int) -> torch.Tensor:
+def improve_association(canonical: Batch, association: torch.Tensor, power: torch.Tensor, rounds: int) -> torch.Tensor:
     """[B, N] association after ``rounds`` of simultaneous improving single-user moves.
 
     Each round scores every (user, server) move exactly (:func:`service.core.problem.single_move_deltas`,
     at the network's link powers) and applies the best improving moves whose servers are
-    pairwise disjoint, largest gain first, so their gains add up: the total delay falls
+    pairwise disjoint, largest improvement first, so their changes add up: the total delay falls
     strictly with every applied move and never rises.
     """
     association = association.clone()
     for _ in range(rounds):
         delta = single_move_deltas(canonical, association, power)
-        gain, target = delta.min(-1)
+        change, target = delta.min(-1)
         moved = False
         for scenario in range(association.shape[0]):
-            moved |= _apply_disjoint_moves(association[scenario], gain[scenario], target[scenario])
+            moved |= _apply_disjoint_moves(association[scenario], change[scenario], target[scenario])
         if not moved:
             break
     return association
 
 
-def _apply_disjoint_moves(association: torch.Tensor, gain: torch.Tensor, target: torch.Tensor) -> bool:
-    order = torch.argsort(gain)
-    gains = gain[order].tolist()
+def _apply_disjoint_moves(association: torch.Tensor, change: torch.Tensor, target: torch.Tensor) -> bool:
+    order = torch.argsort(change)
+    changes = change[order].tolist()
     users = order.tolist()
     targets = target[order].tolist()
     homes = association[order].tolist()
     touched: set[int] = set()
     moved = False
-    for value, user, home, server in zip(gains, users, homes, targets):
+    for value, user, home, server in zip(changes, users, homes, targets):
         if not value < 0:
             break
         if home in touched or server in touched:

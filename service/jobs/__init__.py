@@ -5,5 +5,13 @@ from .child import JobSpec
 from .records import FINAL_STATUSES, JobRecord, JobStatus
 from .runner import JobConflict, JobFinished, JobRunner, UnknownJob
 
-__all__ = ["FINAL_STATUSES", "JobConflict", "JobFinished", "JobRecord", "JobRunner", "JobSpec", "JobStatus",
-           "UnknownJob"]
+__all__ = [
+    "FINAL_STATUSES",
+    "JobConflict",
+    "JobFinished",
+    "JobRecord",
+    "JobRunner",
+    "JobSpec",
+    "JobStatus",
+    "UnknownJob",
+]

@@ -64,8 +64,13 @@ def _fine_tune(spec: JobSpec, messages: Any, cancelled: Any, parent_pid: int) ->
     report = _Report(messages, cancelled, parent_pid)
     store = open_store(Path(spec.store_root))
     base = store.load(spec.base_version)
-    config = fine_tune_config(steps=spec.steps, learning_rate=spec.learning_rate, seed=spec.seed,
-                              threads=spec.threads, train_count=len(spec.train))
+    config = fine_tune_config(
+        steps=spec.steps,
+        learning_rate=spec.learning_rate,
+        seed=spec.seed,
+        threads=spec.threads,
+        train_count=len(spec.train),
+    )
     outcome = fine_tune(base.model, spec.train, spec.held_out, config, callbacks=[report])
     if report.should_stop():
         return {"kind": "done", "status": "cancelled"}
@@ -82,9 +87,21 @@ def _fine_tune(spec: JobSpec, messages: Any, cancelled: Any, parent_pid: int) ->
 
 
 def _publish(spec: JobSpec, outcome: FineTuneOutcome) -> str:
-    training_data = {**spec.data, "source": "fine-tune", "steps": spec.steps,
-                     "learning_rate": spec.learning_rate, "seed": spec.seed}
+    training_data = {
+        **spec.data,
+        "source": "fine-tune",
+        "steps": spec.steps,
+        "learning_rate": spec.learning_rate,
+        "seed": spec.seed,
+    }
     metrics = {"parent_held_out_mean_delay": outcome.validation["active"], "best_step": outcome.best_step}
-    return publish_model(open_store(Path(spec.store_root)), outcome.candidate, parent=spec.base_version,
-                         held_out=spec.held_out, training_data=training_data, metrics=metrics,
-                         held_out_mean_delay=outcome.validation["candidate"], activate=False)
+    return publish_model(
+        open_store(Path(spec.store_root)),
+        outcome.candidate,
+        parent=spec.base_version,
+        held_out=spec.held_out,
+        training_data=training_data,
+        metrics=metrics,
+        held_out_mean_delay=outcome.validation["candidate"],
+        activate=False,
+    )

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Literal
 
 from pydantic import BaseModel, Field
@@ -12,7 +12,7 @@ FINAL_STATUSES: tuple[JobStatus, ...] = ("succeeded", "rejected", "failed", "can
 
 
 def now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
 
 
 class Progress(BaseModel):
@@ -31,13 +31,16 @@ class JobRecord(BaseModel):
     job_id: str
     status: JobStatus
     progress: Progress
-    loss: list[float | None] = Field(description="training loss per step; null where the loss was not finite "
-                                                  "and the step was skipped")
+    loss: list[float | None] = Field(
+        description="training loss per step; null where the loss was not finite and the step was skipped"
+    )
     validation: Validation = Field(default_factory=Validation)
     model_version: str | None = Field(None, description="the published candidate, when the job succeeded")
     base_version: str
-    data: dict = Field(description="how many scenarios came from the body and from recent traffic, "
-                                    "and how many were trained on and held out")
+    data: dict = Field(
+        description="how many scenarios came from the body and from recent traffic, "
+        "and how many were trained on and held out"
+    )
     error: str | None = None
     created_at: str = Field(default_factory=now)
     started_at: str | None = None

@@ -22,8 +22,9 @@ import queue
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -64,8 +65,12 @@ class JobRunner:
     ``on_finished(status)`` is called once per finished job (metrics).
     """
 
-    def __init__(self, jobs_dir: Path, on_candidate: Callable[[str, str], str | None],
-                 on_finished: Callable[[str], None] = lambda status: None) -> None:
+    def __init__(
+        self,
+        jobs_dir: Path,
+        on_candidate: Callable[[str, str], str | None],
+        on_finished: Callable[[str], None] = lambda status: None,
+    ) -> None:
         self.jobs_dir = Path(jobs_dir)
         self.on_candidate = on_candidate
         self.on_finished = on_finished
@@ -79,11 +84,17 @@ class JobRunner:
     def submit(self, spec: JobSpec) -> JobRecord:
         with self._lock:
             if self._current is not None and not self._current.record.finished:
-                raise JobConflict(f"job {self._current.record.job_id} is "
-                                  f"{self._current.record.status}; one job runs at a time")
-            record = JobRecord(job_id=uuid.uuid4().hex[:16], status="queued",
-                               progress=Progress(step=0, total=spec.steps), loss=[],
-                               base_version=spec.base_version, data=spec.data)
+                raise JobConflict(
+                    f"job {self._current.record.job_id} is {self._current.record.status}; one job runs at a time"
+                )
+            record = JobRecord(
+                job_id=uuid.uuid4().hex[:16],
+                status="queued",
+                progress=Progress(step=0, total=spec.steps),
+                loss=[],
+                base_version=spec.base_version,
+                data=spec.data,
+            )
             self._records[record.job_id] = record
             self._persist(record)
             job = self._current = _RunningJob(self, record, spec)
@@ -142,9 +153,18 @@ class JobRunner:
 
     def finish(self, record: JobRecord, status: JobStatus, **changes: Any) -> None:
         self.update(record, status=status, finished_at=now(), **changes)
-        log.info("fine-tune job %s %s", record.job_id, status,
-                 extra={"job_id": record.job_id, "status": status, "validation": record.validation.model_dump(),
-                        "model_version": record.model_version, "error": record.error})
+        log.info(
+            "fine-tune job %s %s",
+            record.job_id,
+            status,
+            extra={
+                "job_id": record.job_id,
+                "status": status,
+                "validation": record.validation.model_dump(),
+                "model_version": record.model_version,
+                "error": record.error,
+            },
+        )
         self.on_finished(status)
 
     # -- persistence --------------------------------------------------------------------------
@@ -181,11 +201,13 @@ class _RunningJob:
         context = multiprocessing.get_context("spawn")
         self.messages = context.Queue()
         self.cancelled = context.Event()
-        self.process = context.Process(target=run_training_process,
-                                       args=(spec, self.messages, self.cancelled, os.getpid()),
-                                       name=f"finetune-{record.job_id}", daemon=True)
-        self.thread = threading.Thread(target=self._follow, name=f"finetune-follow-{record.job_id}",
-                                       daemon=True)
+        self.process = context.Process(
+            target=run_training_process,
+            args=(spec, self.messages, self.cancelled, os.getpid()),
+            name=f"finetune-{record.job_id}",
+            daemon=True,
+        )
+        self.thread = threading.Thread(target=self._follow, name=f"finetune-follow-{record.job_id}", daemon=True)
 
     def start(self) -> None:
         self.thread.start()
@@ -237,17 +259,19 @@ class _RunningJob:
                 now = time.monotonic()
                 persist = now - last_persist >= PERSIST_INTERVAL_S
                 last_persist = now if persist else last_persist
-                self.runner.update(self.record, persist=persist,
-                                   progress=Progress(step=message["step"], total=message["total"]),
-                                   loss=self.record.loss + [_finite_or_none(message["loss"])])
+                self.runner.update(
+                    self.record,
+                    persist=persist,
+                    progress=Progress(step=message["step"], total=message["total"]),
+                    loss=[*self.record.loss, _finite_or_none(message["loss"])],
+                )
             elif kind == "validation":
                 self.runner.update(self.record, validation=Validation(**message["validation"]))
 
     def _conclude(self, outcome: dict | None) -> None:
         record = self.record
         if outcome is None:
-            self.runner.finish(record, "failed",
-                               error=f"the training process exited with code {self.process.exitcode}")
+            self.runner.finish(record, "failed", error=f"the training process exited with code {self.process.exitcode}")
             return
         status = outcome["status"]
         if status == "succeeded":
@@ -255,8 +279,12 @@ class _RunningJob:
             try:
                 note = self.runner.on_candidate(version, self.spec.base_version)
             except Exception as error:
-                self.runner.finish(record, "failed", model_version=version,
-                                   error=f"candidate {version} was published but could not be activated: {error}")
+                self.runner.finish(
+                    record,
+                    "failed",
+                    model_version=version,
+                    error=f"candidate {version} was published but could not be activated: {error}",
+                )
                 return
             self.runner.finish(record, "succeeded", model_version=version, error=note)
         else:

@@ -78,12 +78,10 @@ def fitness(repeated: Batch, genes: torch.Tensor) -> torch.Tensor:
 
 def _repeat(batch: Batch, copies: int) -> Batch:
     """Each scenario repeated ``copies`` times in a row: [B] → [B * copies]."""
-    return replace(batch, **{f.name: getattr(batch, f.name).repeat_interleave(copies, dim=0)
-                             for f in fields(Batch)})
+    return replace(batch, **{f.name: getattr(batch, f.name).repeat_interleave(copies, dim=0) for f in fields(Batch)})
 
 
-def _non_uniform_step(genes: torch.Tensor, progress: float, shape: float,
-                      generator: torch.Generator) -> torch.Tensor:
+def _non_uniform_step(genes: torch.Tensor, progress: float, shape: float, generator: torch.Generator) -> torch.Tensor:
     """Michalewicz's non-uniform mutation of each gene towards 0 or 1 by a random amount
     y (1 - r^((1 - t/T)^b)), which shrinks to 0 as the run ends (``progress`` = t/T)."""
     r = torch.rand(genes.shape, generator=generator, dtype=genes.dtype)
@@ -93,14 +91,15 @@ def _non_uniform_step(genes: torch.Tensor, progress: float, shape: float,
     return torch.where(up, genes + step, genes - step).clamp(0.0, 1.0)
 
 
-def _next_generation(genes: torch.Tensor, delay: torch.Tensor, config: GAConfig, progress: float,
-                     generator: torch.Generator) -> torch.Tensor:
+def _next_generation(
+    genes: torch.Tensor, delay: torch.Tensor, config: GAConfig, progress: float, generator: torch.Generator
+) -> torch.Tensor:
     """Selection, mutation and crossover: population [B, P, L] with delays [B, P] → [B, P, L].
 
     Survivors come first in rank order, so index 0 is always the best individual so far.
     """
     scenarios, population, length = genes.shape
-    retained = max(2, int(round(config.retain * population)))
+    retained = max(2, round(config.retain * population))
     rank = delay.argsort(dim=1)
     # Survivors: the retained elite, plus lucky others; each scenario keeps its own pool.
     lucky = torch.rand(scenarios, population, generator=generator) < config.random_selection
@@ -129,8 +128,7 @@ def _next_generation(genes: torch.Tensor, delay: torch.Tensor, config: GAConfig,
     return torch.where(is_parent.unsqueeze(-1), parents, children)
 
 
-def run_ga(batch: Batch, config: GAConfig = GAConfig(), seed: int = 0,
-           time_budget_s: float | None = None) -> GAResult:
+def run_ga(batch: Batch, config: GAConfig = GAConfig(), seed: int = 0, time_budget_s: float | None = None) -> GAResult:
     """Evolve one population per scenario of ``batch``; deterministic per seed when no time
     budget cuts it short (a budget stops after the generation that crosses it)."""
     started = time.perf_counter()
@@ -138,8 +136,7 @@ def run_ga(batch: Batch, config: GAConfig = GAConfig(), seed: int = 0,
     scenarios, users, servers = batch.gain.shape
     shape = (scenarios, config.population, users, servers, GENES)
     repeated = _repeat(batch, config.population)
-    genes = torch.rand(scenarios, config.population, users * servers * GENES, generator=generator,
-                       dtype=torch.float64)
+    genes = torch.rand(scenarios, config.population, users * servers * GENES, generator=generator, dtype=torch.float64)
     delay = fitness(repeated, genes.reshape(shape))
     history = [delay.min(1).values]
     for generation in range(config.generations):
@@ -153,8 +150,9 @@ def run_ga(batch: Batch, config: GAConfig = GAConfig(), seed: int = 0,
     return GAResult(decode(batch, best_genes), best_delay, torch.stack(history))
 
 
-def ga_allocation(scenario: Scenario, config: GAConfig = GAConfig(), seed: int = 0,
-                  time_budget_s: float | None = None) -> Allocation:
+def ga_allocation(
+    scenario: Scenario, config: GAConfig = GAConfig(), seed: int = 0, time_budget_s: float | None = None
+) -> Allocation:
     """The GA's best allocation of one scenario, in the scenario's units ([N, M])."""
     batch = scenario.as_batch()
     result = run_ga(batch, config, seed, time_budget_s)

@@ -14,6 +14,7 @@ each server's links) and :func:`service.core.problem.make_feasible`.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import asdict, dataclass
 
 import torch
@@ -49,7 +50,7 @@ class AllocationMLP(nn.Module):
         self.config = config
         widths = [config.inputs] + [config.hidden] * (config.layers - 1)
         hidden_layers = []
-        for width_in, width_out in zip(widths[:-1], widths[1:]):
+        for width_in, width_out in itertools.pairwise(widths):
             hidden_layers += [nn.Linear(width_in, width_out), nn.ReLU()]
         self.body = nn.Sequential(*hidden_layers)
         self.out = nn.Linear(config.hidden, 3 * config.users * config.servers)
@@ -74,8 +75,9 @@ def mlp_scores(model: AllocationMLP, canonical: Batch) -> LinkOutputs:
     """Logits for a canonical batch of exactly the model's size."""
     expected = (model.config.users, model.config.servers)
     if tuple(canonical.gain.shape[1:]) != expected:
-        raise ValueError(f"this MLP takes {expected[0]} users x {expected[1]} servers, "
-                         f"got {tuple(canonical.gain.shape[1:])}")
+        raise ValueError(
+            f"this MLP takes {expected[0]} users x {expected[1]} servers, got {tuple(canonical.gain.shape[1:])}"
+        )
     dtype = next(model.parameters()).dtype
     view = canonical.to(dtype)
     return model(view.task_size, view.cpu, view.gain)
@@ -127,19 +129,27 @@ def _block(canonical: Batch, users: int, servers: int) -> Batch:
     size = canonical.size
 
     def fit(tensor: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
-        out = torch.zeros((size,) + shape, dtype=tensor.dtype)
+        out = torch.zeros((size, *shape), dtype=tensor.dtype)
         region = tuple(slice(0, min(a, b)) for a, b in zip(shape, tensor.shape[1:]))
-        out[(slice(None),) + region] = tensor[(slice(None),) + region]
+        out[(slice(None), *region)] = tensor[(slice(None), *region)]
         return out
 
-    return Batch(fit(canonical.task_size, (users,)), fit(canonical.cpu, (servers,)),
-                 fit(canonical.gain, (users, servers)), fit(canonical.user_mask, (users,)),
-                 fit(canonical.server_mask, (servers,)), canonical.bandwidth, canonical.noise_power,
-                 canonical.cycles_per_bit, canonical.p_max)
+    return Batch(
+        fit(canonical.task_size, (users,)),
+        fit(canonical.cpu, (servers,)),
+        fit(canonical.gain, (users, servers)),
+        fit(canonical.user_mask, (users,)),
+        fit(canonical.server_mask, (servers,)),
+        canonical.bandwidth,
+        canonical.noise_power,
+        canonical.cycles_per_bit,
+        canonical.p_max,
+    )
 
 
-def _blend(model_share: torch.Tensor, noise: torch.Tensor, seen: torch.Tensor, present: torch.Tensor,
-           dim: int) -> torch.Tensor:
+def _blend(
+    model_share: torch.Tensor, noise: torch.Tensor, seen: torch.Tensor, present: torch.Tensor, dim: int
+) -> torch.Tensor:
     """Proportions along ``dim`` that sum to 1 over present links: the seen links get their
     share of the count, split by ``model_share`` (which sums to 1 over them), the unseen
     ones the rest, split by ``noise``."""

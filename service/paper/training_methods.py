@@ -21,23 +21,32 @@ which gives the convergence curves.
 
 from __future__ import annotations
 
+import itertools
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, replace
-from typing import Callable, Sequence
 
 import torch
 from torch import nn
 
+from service.core.model import LOGNN, LinkOutputs
 from service.core.postprocess import link_scores
+from service.core.problem import (
+    Allocation,
+    Batch,
+    Scenario,
+    batch_mean_delay,
+    collate,
+    denormalise,
+    make_feasible,
+    normalise,
+)
+from service.core.training.loss import soft_allocation_loss
 from service.paper.ga import GAConfig, run_ga
 from service.paper.mlp import AllocationMLP, MLPConfig, mlp_scores, softmax_heads
-from service.core.model import LOGNN, LinkOutputs
-from service.core.problem import (Allocation, Batch, Scenario, batch_mean_delay, collate, computing_lower_bound,
-                             denormalise, make_feasible, normalise, user_delays)
 
 METHODS = ("unsupervised", "supervised", "actor-critic")
-RATE_FLOOR = 1e-9
 LABEL_CHUNK = 16  # scenarios per GA call when labelling: bounds memory at B x population x N x M
 
 
@@ -101,13 +110,6 @@ class TrainingRun:
         return sum(record.seconds for record in self.epochs) + self.label_seconds
 
 
-def relaxed_loss(canonical: Batch, soft: Allocation) -> torch.Tensor:
-    """[B] log(soft-allocation mean delay / computing lower bound): the unsupervised loss per
-    cell, and the critic's target."""
-    delays = user_delays(canonical, soft, rate_floor=RATE_FLOOR, cpu_floor=RATE_FLOOR).mean()
-    return torch.log(delays / computing_lower_bound(canonical))
-
-
 def feasible_mean_delay(policy: Policy, batch: Batch) -> torch.Tensor:
     """[B] exact mean delay of the policy's repaired softmax allocation, in the batch's units."""
     canonical, scale = normalise(batch)
@@ -124,8 +126,7 @@ def ga_labels(batch: Batch, config: GAConfig, seed: int) -> Allocation:
         chunk = _subset(batch, torch.arange(start, min(start + LABEL_CHUNK, batch.size)))
         parts.append(run_ga(chunk, config, seed + start).allocation)
     offload, power, cpu = (torch.cat(tensors) for tensors in zip(*((a.offload, a.power, a.cpu_share) for a in parts)))
-    return Allocation(offload, power / batch.p_max.reshape(-1, 1, 1),
-                      cpu / batch.cpu.unsqueeze(-2).clamp(min=1e-300))
+    return Allocation(offload, power / batch.p_max.reshape(-1, 1, 1), cpu / batch.cpu.unsqueeze(-2).clamp(min=1e-300))
 
 
 class Critic(nn.Module):
@@ -137,15 +138,18 @@ class Critic(nn.Module):
         inputs = users + servers + 4 * users * servers
         widths = [inputs] + [hidden] * (layers - 1)
         blocks = []
-        for width_in, width_out in zip(widths[:-1], widths[1:]):
+        for width_in, width_out in itertools.pairwise(widths):
             blocks += [nn.Linear(width_in, width_out), nn.ReLU()]
         self.body = nn.Sequential(*blocks, nn.Linear(hidden, 1))
 
     def forward(self, canonical: Batch, allocation: Allocation) -> torch.Tensor:
         power = allocation.power / canonical.p_max.reshape(-1, 1, 1)
         cpu = allocation.cpu_share / canonical.cpu.unsqueeze(-2).clamp(min=1e-30)
-        features = torch.cat([canonical.task_size, canonical.cpu] + [t.flatten(1) for t in
-                             (canonical.gain, allocation.offload, power, cpu)], dim=-1)
+        features = torch.cat(
+            [canonical.task_size, canonical.cpu]
+            + [t.flatten(1) for t in (canonical.gain, allocation.offload, power, cpu)],
+            dim=-1,
+        )
         return self.body(features.float()).squeeze(-1)
 
 
@@ -170,7 +174,9 @@ class _Method(ABC):
 
 class _Unsupervised(_Method):
     def step(self, canonical: Batch, index: torch.Tensor) -> float:
-        return self._descend(relaxed_loss(canonical, softmax_heads(canonical, self.policy.scores(canonical))).mean())
+        return self._descend(
+            soft_allocation_loss(canonical, softmax_heads(canonical, self.policy.scores(canonical))).mean()
+        )
 
 
 class _Supervised(_Method):
@@ -181,8 +187,11 @@ class _Supervised(_Method):
     def step(self, canonical: Batch, index: torch.Tensor) -> float:
         soft = softmax_heads(canonical, self.policy.scores(canonical))
         mask = canonical.link_mask
-        predicted = (soft.offload, soft.power / canonical.p_max.reshape(-1, 1, 1),
-                     soft.cpu_share / canonical.cpu.unsqueeze(-2).clamp(min=1e-30))
+        predicted = (
+            soft.offload,
+            soft.power / canonical.p_max.reshape(-1, 1, 1),
+            soft.cpu_share / canonical.cpu.unsqueeze(-2).clamp(min=1e-30),
+        )
         target = (self.labels.offload[index], self.labels.power[index], self.labels.cpu_share[index])
         loss = sum(((p - t).square() * mask).sum() for p, t in zip(predicted, target)) / mask.sum()
         return self._descend(loss)
@@ -201,17 +210,28 @@ class _ActorCritic(_Method):
         # The critic sees the actor's own allocation and noisy neighbours of it, so its
         # estimate (and gradient) is fitted where the actor is about to move.
         copies = self.critic_samples
-        repeated = replace(canonical, **{f.name: getattr(canonical, f.name).repeat(copies, *(
-            [1] * (getattr(canonical, f.name).dim() - 1))) for f in fields(Batch)})
+        repeated = replace(
+            canonical,
+            **{
+                f.name: getattr(canonical, f.name).repeat(copies, *([1] * (getattr(canonical, f.name).dim() - 1)))
+                for f in fields(Batch)
+            },
+        )
         with torch.no_grad():
             scores = self.policy.scores(canonical)
             scale = torch.full((copies, canonical.size, 1, 1), self.exploration)
             scale[0] = 0.0
-            noisy = LinkOutputs(*(
-                (s.repeat(copies, 1, 1).reshape(copies, *s.shape) + scale * torch.randn(
-                    (copies, *s.shape), generator=self.generator)).reshape(-1, *s.shape[1:]) for s in scores))
+            noisy = LinkOutputs(
+                *(
+                    (
+                        s.repeat(copies, 1, 1).reshape(copies, *s.shape)
+                        + scale * torch.randn((copies, *s.shape), generator=self.generator)
+                    ).reshape(-1, *s.shape[1:])
+                    for s in scores
+                )
+            )
             explored = softmax_heads(repeated, noisy)
-            reward = relaxed_loss(repeated, explored)
+            reward = soft_allocation_loss(repeated, explored)
         critic_loss = (self.critic(repeated, explored) - reward.float()).square().mean()
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -224,8 +244,14 @@ def _subset(batch: Batch, index: torch.Tensor) -> Batch:
     return replace(batch, **{f.name: getattr(batch, f.name)[index] for f in fields(Batch)})
 
 
-def train(policy: Policy, method: str, train_set: Sequence[Scenario], test_set: Sequence[Scenario],
-          config: MethodConfig = MethodConfig(), evaluate: bool = True) -> TrainingRun:
+def train(
+    policy: Policy,
+    method: str,
+    train_set: Sequence[Scenario],
+    test_set: Sequence[Scenario],
+    config: MethodConfig = MethodConfig(),
+    evaluate: bool = True,
+) -> TrainingRun:
     """Train ``policy`` in place with ``method`` on cells of one size; see the module docstring.
 
     With ``evaluate`` False only the loss is recorded (delays are NaN), so a timed training
@@ -247,8 +273,7 @@ def train(policy: Policy, method: str, train_set: Sequence[Scenario], test_set: 
         order = torch.randperm(train_batch.size, generator=generator)
         losses = [updater.step(_subset(canonical, index), index) for index in order.split(config.batch_size)]
         seconds = time.perf_counter() - started
-        run.epochs.append(_record(policy, epoch, seconds, sum(losses) / len(losses), train_batch, test_batch,
-                                  evaluate))
+        run.epochs.append(_record(policy, epoch, seconds, sum(losses) / len(losses), train_batch, test_batch, evaluate))
     policy.module.eval()
     return run
 
@@ -265,8 +290,15 @@ def _updater(policy: Policy, method: str, config: MethodConfig, train_batch: Bat
     return _ActorCritic(policy, config, users, servers)
 
 
-def _record(policy: Policy, epoch: int, seconds: float, loss: float, train_batch: Batch,
-            test_batch: Batch | None, evaluate: bool) -> EpochRecord:
+def _record(
+    policy: Policy,
+    epoch: int,
+    seconds: float,
+    loss: float,
+    train_batch: Batch,
+    test_batch: Batch | None,
+    evaluate: bool,
+) -> EpochRecord:
     if not evaluate:
         return EpochRecord(epoch, seconds, loss, float("nan"), float("nan"))
     policy.module.eval()
@@ -275,8 +307,12 @@ def _record(policy: Policy, epoch: int, seconds: float, loss: float, train_batch
     return EpochRecord(epoch, seconds, loss, train_delay, test_delay)
 
 
-def train_mlp(users: int, servers: int, train_set: Sequence[Scenario], config: MethodConfig = MethodConfig(),
-              ) -> tuple[AllocationMLP, TrainingRun]:
+def train_mlp(
+    users: int,
+    servers: int,
+    train_set: Sequence[Scenario],
+    config: MethodConfig = MethodConfig(),
+) -> tuple[AllocationMLP, TrainingRun]:
     """A fresh MLP for ``users`` x ``servers`` cells, trained unsupervised (MLP(TR) / MLP(DI))."""
     torch.manual_seed(config.seed)
     model = AllocationMLP(MLPConfig(users, servers))

@@ -9,8 +9,9 @@ from __future__ import annotations
 from . import equal_split, ga, local_search, lognn, refine
 from .base import SolveFn, SolverContext, SolverSpec
 
-SOLVERS: dict[str, SolverSpec] = {spec.name: spec for spec in (
-    lognn.SPEC, refine.SPEC, local_search.SPEC, ga.SPEC, equal_split.SPEC)}
+SOLVERS: dict[str, SolverSpec] = {
+    spec.name: spec for spec in (lognn.SPEC, refine.SPEC, local_search.SPEC, ga.SPEC, equal_split.SPEC)
+}
 
 
 def get_solver(name: str) -> SolverSpec:

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from service.core.model import LOGNN
 from service.core.problem import Allocation, Scenario

@@ -23,5 +23,9 @@ def _solve(scenario: Scenario, context: SolverContext) -> Allocation:
     return equal_split_allocation(scenario)
 
 
-SPEC = SolverSpec("equal-split", _solve, needs_model=False,
-                  description="equal offload, power and CPU over every link (a naive baseline)")
+SPEC = SolverSpec(
+    "equal-split",
+    _solve,
+    needs_model=False,
+    description="equal offload, power and CPU over every link (a naive baseline)",
+)

@@ -12,5 +12,6 @@ def _solve(scenario: Scenario, context: SolverContext) -> Allocation:
     return ga_allocation(scenario, seed=context.seed, time_budget_s=context.time_budget_s)
 
 
-SPEC = SolverSpec("ga", _solve, needs_model=False,
-                  description="the paper's genetic algorithm (population 200, 500 generations)")
+SPEC = SolverSpec(
+    "ga", _solve, needs_model=False, description="the paper's genetic algorithm (population 200, 500 generations)"
+)

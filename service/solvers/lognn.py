@@ -13,5 +13,4 @@ def _solve(scenario: Scenario, context: SolverContext) -> Allocation:
     return allocate(require_model(context, "lognn"), batch).scenario(batch, 0)
 
 
-SPEC = SolverSpec("lognn", _solve, needs_model=True,
-                  description="one LOGNN forward pass plus feasible post-processing")
+SPEC = SolverSpec("lognn", _solve, needs_model=True, description="one LOGNN forward pass plus feasible post-processing")

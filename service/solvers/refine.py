@@ -9,23 +9,23 @@ worse than the network alone.
 
 from __future__ import annotations
 
-import statistics
 import time
-from typing import Sequence
 
 import torch
 
-from service.core.postprocess import allocate
-from .local_search import local_search
 from service.core.model import LOGNN
+from service.core.postprocess import allocate
 from service.core.problem import Allocation, Scenario, evaluate
+
 from .base import SolverContext, SolverSpec, require_model
+from .local_search import local_search
 
 DEFAULT_TIME_BUDGET_S = 0.02
 
 
-def refine(model: LOGNN, scenario: Scenario, *, time_budget_s: float | None = DEFAULT_TIME_BUDGET_S,
-           seed: int = 0) -> Allocation:
+def refine(
+    model: LOGNN, scenario: Scenario, *, time_budget_s: float | None = DEFAULT_TIME_BUDGET_S, seed: int = 0
+) -> Allocation:
     """Exactly feasible allocation of ``scenario`` (its own units), never worse than
     ``allocate(model, ...)`` alone.
 
@@ -39,8 +39,7 @@ def refine(model: LOGNN, scenario: Scenario, *, time_budget_s: float | None = DE
     with torch.no_grad():
         network = allocate(model, batch).scenario(batch, 0)
     remaining = None if time_budget_s is None else max(0.0, time_budget_s - (time.perf_counter() - started))
-    refined = local_search(scenario, time_budget_s=remaining, seed=seed,
-                           initial_association=network.offload.argmax(-1))
+    refined = local_search(scenario, time_budget_s=remaining, seed=seed, initial_association=network.offload.argmax(-1))
     if evaluate(scenario, refined).mean < evaluate(scenario, network).mean:
         return refined
     return network
@@ -51,6 +50,9 @@ def _solve(scenario: Scenario, context: SolverContext) -> Allocation:
     return refine(require_model(context, "lognn-refine"), scenario, time_budget_s=budget, seed=context.seed)
 
 
-SPEC = SolverSpec("lognn-refine", _solve, needs_model=True,
-                  description="LOGNN output as the start of a time-bounded association local search; never worse "
-                  "than lognn")
+SPEC = SolverSpec(
+    "lognn-refine",
+    _solve,
+    needs_model=True,
+    description="LOGNN output as the start of a time-bounded association local search; never worse than lognn",
+)

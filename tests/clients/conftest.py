@@ -28,8 +28,14 @@ def make_store(root: Path, versions: int = 2) -> Path:
     for seed in range(versions):
         torch.manual_seed(seed)
         model = LOGNN(LOGNNConfig())
-        parent = store.publish(model.config.to_dict(), model.state_dict(), parent=parent, training_data={"kind": "untrained", "seed": seed},
-                               metrics={"seed": seed}, activate=seed == 0)
+        parent = store.publish(
+            model.config.to_dict(),
+            model.state_dict(),
+            parent=parent,
+            training_data={"kind": "untrained", "seed": seed},
+            metrics={"seed": seed},
+            activate=seed == 0,
+        )
     return root
 
 

@@ -8,24 +8,34 @@ import json
 import httpx
 import pytest
 
-from clients import LognnClient
-from clients import cli
+from clients import LognnClient, cli
 
 ANSWER = {
-    "model_version": "1", "solver": "lognn",
-    "allocations": [{"user": "u1", "server": "s1", "offload": 1.0, "power": 1.0, "cpu": 0.5},
-                    {"user": "u2", "server": "s1", "offload": 0.25, "power": 0.5, "cpu": 0.1},
-                    {"user": "u2", "server": "s2", "offload": 0.75, "power": 0.5, "cpu": 0.9}],
-    "users": [{"id": "u1", "delay": 2.5, "transmission_delay": 0.5, "computing_delay": 2.0},
-              {"id": "u2", "delay": 1.5, "transmission_delay": 0.5, "computing_delay": 1.0}],
-    "predicted_delay": {"mean": 2.0, "total": 4.0, "max": 2.5}, "inference_ms": 1.25,
+    "model_version": "1",
+    "solver": "lognn",
+    "allocations": [
+        {"user": "u1", "server": "s1", "offload": 1.0, "power": 1.0, "cpu": 0.5},
+        {"user": "u2", "server": "s1", "offload": 0.25, "power": 0.5, "cpu": 0.1},
+        {"user": "u2", "server": "s2", "offload": 0.75, "power": 0.5, "cpu": 0.9},
+    ],
+    "users": [
+        {"id": "u1", "delay": 2.5, "transmission_delay": 0.5, "computing_delay": 2.0},
+        {"id": "u2", "delay": 1.5, "transmission_delay": 0.5, "computing_delay": 1.0},
+    ],
+    "predicted_delay": {"mean": 2.0, "total": 4.0, "max": 2.5},
+    "inference_ms": 1.25,
 }
 
 
 def job(status: str, step: int) -> dict:
-    return {"job_id": "j7", "status": status, "progress": {"step": step, "total": 3}, "loss": [0.9, 0.8][:step],
-            "validation": {"active": 2.0, "candidate": 1.5} if step == 3 else {},
-            "model_version": "2" if status == "succeeded" else None}
+    return {
+        "job_id": "j7",
+        "status": status,
+        "progress": {"step": step, "total": 3},
+        "loss": [0.9, 0.8][:step],
+        "validation": {"active": 2.0, "candidate": 1.5} if step == 3 else {},
+        "model_version": "2" if status == "succeeded" else None,
+    }
 
 
 class Service:
@@ -40,9 +50,16 @@ class Service:
         if path == "/allocate":
             body = json.loads(request.content)
             if any(user["task_size"] <= 0 for user in body["users"]):
-                return httpx.Response(422, json={"error": {"code": "invalid_input", "message": "task_size must be > 0",
-                                                           "details": [{"field": "users[0].task_size",
-                                                                        "message": "must be > 0"}]}})
+                return httpx.Response(
+                    422,
+                    json={
+                        "error": {
+                            "code": "invalid_input",
+                            "message": "task_size must be > 0",
+                            "details": [{"field": "users[0].task_size", "message": "must be > 0"}],
+                        }
+                    },
+                )
             return httpx.Response(200, json=ANSWER)
         if path == "/finetune":
             return httpx.Response(202, json={"job_id": "j7", "status_url": "/finetune/j7"})
@@ -50,10 +67,31 @@ class Service:
             self.polls += 1
             return httpx.Response(200, json=job("running" if self.polls < 3 else self.outcome, min(self.polls, 3)))
         if path == "/models":
-            return httpx.Response(200, json={"active": "2", "serving": "2", "versions": [
-                {"version": "1", "active": False, "good": True, "lineage": ["1"], "metrics": {"mean_delay": 1.7}},
-                {"version": "2", "active": True, "good": True, "parent": "1", "lineage": ["1", "2"],
-                 "created_at": "2026-12-13T01:00:00Z", "metrics": {"mean_delay": 1.5}}]})
+            return httpx.Response(
+                200,
+                json={
+                    "active": "2",
+                    "serving": "2",
+                    "versions": [
+                        {
+                            "version": "1",
+                            "active": False,
+                            "good": True,
+                            "lineage": ["1"],
+                            "metrics": {"mean_delay": 1.7},
+                        },
+                        {
+                            "version": "2",
+                            "active": True,
+                            "good": True,
+                            "parent": "1",
+                            "lineage": ["1", "2"],
+                            "created_at": "2026-12-13T01:00:00Z",
+                            "metrics": {"mean_delay": 1.5},
+                        },
+                    ],
+                },
+            )
         if path == "/models/active":
             return httpx.Response(200, json={"version": "2" if self.polls >= 3 else "1", "active": True})
         if path == "/models/1/activate":
@@ -74,8 +112,11 @@ def service(monkeypatch) -> Service:
     fake = Service()
 
     def make_client(args: argparse.Namespace) -> LognnClient:
-        client = LognnClient(http_client=httpx.Client(transport=httpx.MockTransport(fake), base_url="http://fake"),
-                             token=args.token, admin_token=args.admin_token)
+        client = LognnClient(
+            http_client=httpx.Client(transport=httpx.MockTransport(fake), base_url="http://fake"),
+            token=args.token,
+            admin_token=args.admin_token,
+        )
         client._sleep = lambda seconds: None
         return client
 
@@ -119,8 +160,11 @@ def test_allocate_from_the_cell_uses_sparse_links(service):
 
 def test_allocate_reports_the_service_refusal(service, tmp_path, capsys):
     path = tmp_path / "bad.json"
-    path.write_text(json.dumps({"users": [{"id": "a", "task_size": -1.0}], "servers": [{"id": "b", "cpu": 1.0}],
-                                "channel_gains": [[0.5]]}))
+    path.write_text(
+        json.dumps(
+            {"users": [{"id": "a", "task_size": -1.0}], "servers": [{"id": "b", "cpu": 1.0}], "channel_gains": [[0.5]]}
+        )
+    )
     assert run("allocate", "--input", str(path)) == 1
     error = capsys.readouterr().err
     assert "HTTP 422 invalid_input: task_size must be > 0" in error and "users[0].task_size" in error
@@ -170,8 +214,26 @@ def test_health_exit_code_follows_readiness(service, capsys):
 
 
 def test_simulate_writes_csv_and_plot(service, tmp_path, capsys):
-    assert run("simulate", "--steps", "4", "--users", "6", "--servers", "2", "--compare-every", "0",
-               "--finetune-every", "2", "--final-wait", "5", "--out", str(tmp_path)) == 0
+    assert (
+        run(
+            "simulate",
+            "--steps",
+            "4",
+            "--users",
+            "6",
+            "--servers",
+            "2",
+            "--compare-every",
+            "0",
+            "--finetune-every",
+            "2",
+            "--final-wait",
+            "5",
+            "--out",
+            str(tmp_path),
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "finetune j7 started (schedule)" in out and "finetune j7 succeeded -> version 2" in out
     assert '"final_model_version": "2"' in out

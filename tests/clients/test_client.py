@@ -29,20 +29,31 @@ from clients import (
 )
 from clients.client import retry_after_seconds
 
-REQUEST = AllocateRequest(users=[{"id": "u1", "task_size": 0.42}], servers=[{"id": "s1", "cpu": 0.8}],
-                          channel_gains=[[0.31]])
+REQUEST = AllocateRequest(
+    users=[{"id": "u1", "task_size": 0.42}], servers=[{"id": "s1", "cpu": 0.8}], channel_gains=[[0.31]]
+)
 ANSWER = {
-    "model_version": "3", "solver": "lognn",
+    "model_version": "3",
+    "solver": "lognn",
     "allocations": [{"user": "u1", "server": "s1", "offload": 1.0, "power": 1.0, "cpu": 0.8}],
     "users": [{"id": "u1", "delay": 0.53, "transmission_delay": 0.01, "computing_delay": 0.52}],
-    "predicted_delay": {"mean": 0.53, "total": 0.53, "max": 0.53}, "inference_ms": 1.7,
+    "predicted_delay": {"mean": 0.53, "total": 0.53, "max": 0.53},
+    "inference_ms": 1.7,
 }
 
 
 def job_body(status: str, step: int = 0) -> dict:
-    return {"job_id": "j1", "status": status, "progress": {"step": step, "total": 4}, "loss": [1.0] * step,
-            "validation": {"active": 2.0, "candidate": 1.5}, "model_version": "4" if status == "succeeded" else None,
-            "base_version": "3", "data": {}, "created_at": "2026-12-13T01:00:00Z"}
+    return {
+        "job_id": "j1",
+        "status": status,
+        "progress": {"step": step, "total": 4},
+        "loss": [1.0] * step,
+        "validation": {"active": 2.0, "candidate": 1.5},
+        "model_version": "4" if status == "succeeded" else None,
+        "base_version": "3",
+        "data": {},
+        "created_at": "2026-12-13T01:00:00Z",
+    }
 
 
 def error_body(code: str, message: str, details: list | None = None) -> dict:
@@ -67,8 +78,12 @@ def test_allocate_sends_the_spec_body_and_parses_the_answer():
     answer = client_for(handler).allocate(REQUEST, solver="local-search")
     body = json.loads(seen[0].content)
     # Unset optional fields stay out, so the service applies its own defaults.
-    assert body == {"users": [{"id": "u1", "task_size": 0.42}], "servers": [{"id": "s1", "cpu": 0.8}],
-                    "channel_gains": [[0.31]], "solver": "local-search"}
+    assert body == {
+        "users": [{"id": "u1", "task_size": 0.42}],
+        "servers": [{"id": "s1", "cpu": 0.8}],
+        "channel_gains": [[0.31]],
+        "solver": "local-search",
+    }
     assert seen[0].method == "POST" and seen[0].url == "http://service/allocate"
     assert answer.predicted_delay.mean == 0.53 and answer.allocations[0].server == "s1"
     assert answer.model_version == "3"
@@ -102,11 +117,22 @@ def test_no_token_sends_no_authorization_header():
     assert "Authorization" not in seen[0].headers
 
 
-@pytest.mark.parametrize("status, error_type", [
-    (401, Unauthorized), (403, Forbidden), (404, NotFound), (409, Conflict), (413, PayloadTooLarge),
-    (422, ValidationError), (429, Overloaded), (503, Overloaded), (500, ServerError), (502, ServerError),
-    (400, ApiError),
-])
+@pytest.mark.parametrize(
+    "status, error_type",
+    [
+        (401, Unauthorized),
+        (403, Forbidden),
+        (404, NotFound),
+        (409, Conflict),
+        (413, PayloadTooLarge),
+        (422, ValidationError),
+        (429, Overloaded),
+        (503, Overloaded),
+        (500, ServerError),
+        (502, ServerError),
+        (400, ApiError),
+    ],
+)
 def test_every_error_status_maps_to_its_exception(status, error_type):
     details = [{"field": "users[0].task_size", "message": "users[0].task_size must be > 0"}]
 
@@ -128,17 +154,25 @@ def test_error_without_spec_body_still_maps():
 
 
 def test_overload_is_retried_honouring_retry_after():
-    answers = iter([httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "2"}),
-                    httpx.Response(503, json=error_body("not_ready", "loading"), headers={"Retry-After": "1"}),
-                    httpx.Response(200, json=ANSWER)])
+    answers = iter(
+        [
+            httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "2"}),
+            httpx.Response(503, json=error_body("not_ready", "loading"), headers={"Retry-After": "1"}),
+            httpx.Response(200, json=ANSWER),
+        ]
+    )
     client = client_for(lambda request: next(answers), retries=3)
     assert client.allocate(REQUEST).solver == "lognn"
     assert client.sleeps == [2.0, 1.0]
 
 
 def test_overload_without_retry_after_backs_off_exponentially_up_to_the_cap():
-    client = client_for(lambda request: httpx.Response(429, json=error_body("overloaded", "busy")),
-                        retries=4, backoff=0.5, max_backoff=1.5)
+    client = client_for(
+        lambda request: httpx.Response(429, json=error_body("overloaded", "busy")),
+        retries=4,
+        backoff=0.5,
+        max_backoff=1.5,
+    )
     with pytest.raises(Overloaded) as caught:
         client.allocate(REQUEST)
     assert client.sleeps == [0.5, 1.0, 1.5, 1.5]
@@ -160,8 +194,12 @@ def test_retries_are_bounded_and_the_last_error_carries_retry_after():
 
 
 def test_long_retry_after_is_capped_by_max_backoff():
-    answers = iter([httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "120"}),
-                    httpx.Response(200, json=ANSWER)])
+    answers = iter(
+        [
+            httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "120"}),
+            httpx.Response(200, json=ANSWER),
+        ]
+    )
     client = client_for(lambda request: next(answers), max_backoff=4.0)
     client.allocate(REQUEST)
     assert client.sleeps == [4.0]
@@ -201,8 +239,9 @@ def test_malformed_success_body_is_a_response_format_error():
 def test_readiness_503_is_an_answer_not_an_error():
     def handler(request: httpx.Request) -> httpx.Response:
         if request.url.path == "/readyz":
-            return httpx.Response(503, json=error_body("not_ready", "the model is warming up"),
-                                  headers={"Retry-After": "1"})
+            return httpx.Response(
+                503, json=error_body("not_ready", "the model is warming up"), headers={"Retry-After": "1"}
+            )
         return httpx.Response(200, json={"status": "ok"})
 
     client = client_for(handler)
@@ -215,8 +254,15 @@ def test_readiness_503_is_an_answer_not_an_error():
 
 def test_models_activate_cancel_and_metrics_routes():
     seen = []
-    version = {"version": "2", "active": True, "serving": True, "good": True, "parent": "1", "lineage": ["1", "2"],
-               "metrics": {"mean_delay": 1.2}}
+    version = {
+        "version": "2",
+        "active": True,
+        "serving": True,
+        "good": True,
+        "parent": "1",
+        "lineage": ["1", "2"],
+        "metrics": {"mean_delay": 1.2},
+    }
 
     def handler(request: httpx.Request) -> httpx.Response:
         seen.append((request.method, request.url.path))
@@ -235,8 +281,13 @@ def test_models_activate_cancel_and_metrics_routes():
     assert client.activate("2").parent == "1"
     assert client.cancel_job("j1").status == "cancelled"
     assert client.metrics().startswith("lognn_requests_total")
-    assert seen == [("GET", "/models"), ("GET", "/models/active"), ("POST", "/models/2/activate"),
-                    ("DELETE", "/finetune/j1"), ("GET", "/metrics")]
+    assert seen == [
+        ("GET", "/models"),
+        ("GET", "/models/active"),
+        ("POST", "/models/2/activate"),
+        ("DELETE", "/finetune/j1"),
+        ("GET", "/metrics"),
+    ]
 
 
 def test_wait_for_job_reports_progress_until_finished():
@@ -264,10 +315,14 @@ def test_base_url_without_injected_client_joins_paths():
 
 
 def test_async_client_retries_and_waits():
-    answers = iter([httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "1"}),
-                    httpx.Response(200, json=ANSWER),
-                    httpx.Response(200, json=job_body("running", 1)),
-                    httpx.Response(200, json=job_body("rejected", 4))])
+    answers = iter(
+        [
+            httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "1"}),
+            httpx.Response(200, json=ANSWER),
+            httpx.Response(200, json=job_body("running", 1)),
+            httpx.Response(200, json=job_body("rejected", 4)),
+        ]
+    )
 
     async def scenario():
         http = httpx.AsyncClient(transport=httpx.MockTransport(lambda request: next(answers)), base_url="http://s")
@@ -295,8 +350,12 @@ def test_async_client_retries_and_waits():
 
 def test_async_client_maps_errors():
     async def scenario():
-        http = httpx.AsyncClient(transport=httpx.MockTransport(
-            lambda request: httpx.Response(404, json=error_body("not_found", "no job j9"))), base_url="http://s")
+        http = httpx.AsyncClient(
+            transport=httpx.MockTransport(
+                lambda request: httpx.Response(404, json=error_body("not_found", "no job j9"))
+            ),
+            base_url="http://s",
+        )
         async with AsyncLognnClient(http_client=http) as client:
             await client.get_job("j9")
 
@@ -315,7 +374,9 @@ def test_the_client_package_never_imports_torch():
     import subprocess
     import sys
 
-    code = ("import sys, clients, clients.cli, clients.simulate, argparse; "
-            "clients.cli.register(argparse.ArgumentParser().add_subparsers()); "
-            "sys.exit('torch' in sys.modules)")
+    code = (
+        "import sys, clients, clients.cli, clients.simulate, argparse; "
+        "clients.cli.register(argparse.ArgumentParser().add_subparsers()); "
+        "sys.exit('torch' in sys.modules)"
+    )
     assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0

@@ -14,13 +14,15 @@ from clients import (
     Unauthorized,
     ValidationError,
 )
-from clients.simulate import MecCell, uniform_scenario
+from clients.mec_cell import MecCell, uniform_scenario
 
 
 def sparse_twin(dense: AllocateRequest) -> AllocateRequest:
-    links = [{"user": user.id, "server": server.id, "gain": gain}
-             for user, row in zip(dense.users, dense.channel_gains)
-             for server, gain in zip(dense.servers, row)]
+    links = [
+        {"user": user.id, "server": server.id, "gain": gain}
+        for user, row in zip(dense.users, dense.channel_gains)
+        for server, gain in zip(dense.servers, row)
+    ]
     return AllocateRequest(users=dense.users, servers=dense.servers, links=links)
 
 
@@ -45,8 +47,9 @@ def test_allocate_answer_honours_the_contract(app_client):
 
 def test_dense_and_sparse_requests_get_the_same_answer(app_client):
     dense = uniform_scenario(6, 2, seed=2)
-    assert (app_client.allocate(dense).predicted_delay.mean
-            == pytest.approx(app_client.allocate(sparse_twin(dense)).predicted_delay.mean, rel=1e-9))
+    assert app_client.allocate(dense).predicted_delay.mean == pytest.approx(
+        app_client.allocate(sparse_twin(dense)).predicted_delay.mean, rel=1e-9
+    )
 
 
 def test_solver_override_and_real_unit_cell(app_client):

@@ -12,18 +12,44 @@ import sys
 from pathlib import Path
 
 from clients import AsyncLognnClient
-from clients.simulate import uniform_scenario
+from clients.mec_cell import uniform_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_simulate_runs_slots_and_one_finetune_against_a_live_server(start_service, model_store_copy, tmp_path):
     live_server = start_service(model_store_copy.root).url
-    command = [sys.executable, "-m", "service.cli", "simulate", "--url", live_server, "--steps", "4",
-               "--users", "9", "--servers", "3", "--seed", "1", "--compare-every", "2", "--finetune-every", "2",
-               "--max-finetunes", "1", "--finetune-steps", "3", "--final-wait", "90", "--out", str(tmp_path)]
-    finished = subprocess.run(command, capture_output=True, text=True, timeout=150, cwd=ROOT,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    command = [
+        sys.executable,
+        "-m",
+        "service.cli",
+        "simulate",
+        "--url",
+        live_server,
+        "--steps",
+        "4",
+        "--users",
+        "9",
+        "--servers",
+        "3",
+        "--seed",
+        "1",
+        "--compare-every",
+        "2",
+        "--finetune-every",
+        "2",
+        "--max-finetunes",
+        "1",
+        "--finetune-steps",
+        "3",
+        "--final-wait",
+        "90",
+        "--out",
+        str(tmp_path),
+    ]
+    finished = subprocess.run(
+        command, capture_output=True, text=True, timeout=150, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}
+    )
     assert finished.returncode == 0, finished.stdout + finished.stderr
     rows = list(csv.DictReader((tmp_path / "simulation.csv").open()))
     assert [int(row["slot"]) for row in rows] == [0, 1, 2, 3]
@@ -41,8 +67,14 @@ def test_the_integration_example_and_the_async_client_work(start_service, model_
     live_server = start_service(model_store_copy.root).url
     text = (ROOT / "docs" / "INTEGRATION.md").read_text()
     example = re.search(r"```python\n(.*?)```", text, re.S).group(1)
-    finished = subprocess.run([sys.executable, "-c", example], capture_output=True, text=True, timeout=150,
-                              cwd=ROOT, env={**os.environ, "LOGNN_URL": live_server, "PYTHONPATH": str(ROOT)})
+    finished = subprocess.run(
+        [sys.executable, "-c", example],
+        capture_output=True,
+        text=True,
+        timeout=150,
+        cwd=ROOT,
+        env={**os.environ, "LOGNN_URL": live_server, "PYTHONPATH": str(ROOT)},
+    )
     assert finished.returncode == 0, finished.stdout + finished.stderr
     lines = finished.stdout.splitlines()
     assert sum(line.startswith("slot ") for line in lines) == 5

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from clients import LognnClient
-from clients.simulate import CellConfig, ControllerConfig, EdgeController, MecCell, path_gain, plot, uniform_scenario, write_csv
+from clients.mec_cell import CellConfig, MecCell, path_gain, uniform_scenario
+from clients.simulate import ControllerConfig, EdgeController, plot, write_csv
 
 
 def test_path_gain_follows_the_distance_law_without_shadowing():
@@ -59,7 +60,7 @@ def test_drones_come_and_go_but_one_always_stays():
     cell = MecCell(10, 3, config=config, seed=5)
     seen_counts, ids = set(), set(cell.server_ids)
     for _ in range(300):
-        arrived, departed = cell.churn_servers()
+        arrived, _ = cell.churn_servers()
         assert set(arrived).isdisjoint(ids)  # a new drone never reuses an id
         ids |= set(arrived)
         assert 1 <= cell.num_servers <= 4 and len(cell.server_cpu) == len(cell.server_pos) == cell.num_servers
@@ -86,7 +87,7 @@ def test_request_is_sparse_in_real_units_and_reproducible():
     body = first.request().body()
     assert body == second.request().body()
     assert "channel_gains" not in body and len(body["links"]) >= 12
-    assert body["params"]["bandwidth"] == 1e6 and body["params"]["noise_power"] == pytest.approx(10 ** -13.4)
+    assert body["params"]["bandwidth"] == 1e6 and body["params"]["noise_power"] == pytest.approx(10**-13.4)
     low, high = CellConfig().task_bits
     assert all(low <= user["task_size"] <= high for user in body["users"])
 
@@ -112,9 +113,17 @@ class FakeService:
             self.solvers.append(body["solver"])
             reference = sum(user["task_size"] for user in body["users"]) / 1e6
             delay = reference * (1 + self.gap) if body["solver"] == "lognn" else reference
-            return httpx.Response(200, json={
-                "model_version": self.version, "solver": body["solver"], "allocations": [], "users": [],
-                "predicted_delay": {"mean": delay, "total": delay, "max": delay}, "inference_ms": 2.0})
+            return httpx.Response(
+                200,
+                json={
+                    "model_version": self.version,
+                    "solver": body["solver"],
+                    "allocations": [],
+                    "users": [],
+                    "predicted_delay": {"mean": delay, "total": delay, "max": delay},
+                    "inference_ms": 2.0,
+                },
+            )
         if request.url.path == "/models/active":
             return httpx.Response(200, json={"version": self.version, "active": True})
         if request.url.path == "/finetune":
@@ -124,15 +133,32 @@ class FakeService:
         status = "running" if self.polls_left > 0 else self.outcome
         if status == "succeeded" and self.version == "1":
             self.version, self.gap = "2", 0.02
-        return httpx.Response(200, json={"job_id": "j1", "status": status, "progress": {"step": 1, "total": 2},
-                                         "loss": [1.0], "validation": {"active": 1.3, "candidate": 1.02},
-                                         "model_version": "2" if status == "succeeded" else None})
+        return httpx.Response(
+            200,
+            json={
+                "job_id": "j1",
+                "status": status,
+                "progress": {"step": 1, "total": 2},
+                "loss": [1.0],
+                "validation": {"active": 1.3, "candidate": 1.02},
+                "model_version": "2" if status == "succeeded" else None,
+            },
+        )
 
 
 def run_controller(service: FakeService, **options) -> tuple:
     client = LognnClient(http_client=httpx.Client(transport=httpx.MockTransport(service), base_url="http://fake"))
-    config = ControllerConfig(**{"steps": 12, "compare_every": 1, "gap_window": 2, "cooldown": 2,
-                                 "finetune_steps": 7, "poll_interval_s": 0.0, **options})
+    config = ControllerConfig(
+        **{
+            "steps": 12,
+            "compare_every": 1,
+            "gap_window": 2,
+            "cooldown": 2,
+            "finetune_steps": 7,
+            "poll_interval_s": 0.0,
+            **options,
+        }
+    )
     client._sleep = lambda seconds: None
     return EdgeController(client, MecCell(9, 3, seed=2), config).run(), client
 
@@ -174,12 +200,14 @@ def test_controller_turns_comparison_off_when_the_reference_solver_is_unknown():
 
     def refuse_local_search(request: httpx.Request) -> httpx.Response:
         if request.url.path == "/allocate" and json.loads(request.content)["solver"] == "local-search":
-            return httpx.Response(422, json={"error": {"code": "invalid_input", "message": "unknown solver",
-                                                       "details": []}})
+            return httpx.Response(
+                422, json={"error": {"code": "invalid_input", "message": "unknown solver", "details": []}}
+            )
         return service(request)
 
-    client = LognnClient(http_client=httpx.Client(transport=httpx.MockTransport(refuse_local_search),
-                                                  base_url="http://fake"))
+    client = LognnClient(
+        http_client=httpx.Client(transport=httpx.MockTransport(refuse_local_search), base_url="http://fake")
+    )
     result = EdgeController(client, MecCell(5, 2, seed=0), ControllerConfig(steps=4, compare_every=1)).run()
     assert all(math.isnan(r.gap) for r in result.records) and not result.finetunes
     assert "comparison off" in result.notes[0]
@@ -202,9 +230,13 @@ def test_csv_and_plot_are_written(tmp_path):
     assert (tmp_path / "run.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.parametrize("status, finetune_calls, note", [
-    (409, 2, "retrying after the cooldown"), (422, 1, "fine-tuning off"),
-])
+@pytest.mark.parametrize(
+    "status, finetune_calls, note",
+    [
+        (409, 2, "retrying after the cooldown"),
+        (422, 1, "fine-tuning off"),
+    ],
+)
 def test_controller_survives_a_refused_fine_tune(status, finetune_calls, note):
     service, refusals = FakeService(), []
 
@@ -214,8 +246,9 @@ def test_controller_survives_a_refused_fine_tune(status, finetune_calls, note):
             return httpx.Response(status, json={"error": {"code": "x", "message": "refused", "details": []}})
         return service(request)
 
-    client = LognnClient(http_client=httpx.Client(transport=httpx.MockTransport(refuse_finetune),
-                                                  base_url="http://fake"))
+    client = LognnClient(
+        http_client=httpx.Client(transport=httpx.MockTransport(refuse_finetune), base_url="http://fake")
+    )
     config = ControllerConfig(steps=8, compare_every=0, finetune_every=2, cooldown=2)
     result = EdgeController(client, MecCell(5, 2, seed=0), config).run()
     assert len(refusals) == finetune_calls and not result.finetunes and note in result.notes[0]

@@ -13,7 +13,6 @@ import time
 import torch
 
 from model_store.store import WEIGHTS_FILE
-from service.core.model import LOGNN, LOGNNConfig
 from tests.conftest import publish_fresh
 from tests.service.api.payloads import dense_body, sparse_from_dense
 
@@ -48,8 +47,7 @@ def start_job(client, **body) -> str:
 def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_service):
     store = model_store_copy
     torch.manual_seed(1)
-    untrained = publish_fresh(store, parent=None, training_data={"source": "random init"},
-                              metrics={}, activate=False)
+    untrained = publish_fresh(store, parent=None, training_data={"source": "random init"}, metrics={}, activate=False)
     assert untrained == "2"
     server = start_service(store.root, **SETTINGS)
     with server.client() as client:
@@ -59,8 +57,9 @@ def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_serv
         dense = dense_body(10, 3, seed=9)
         one = client.post("/allocate", json=dense, headers=API).json()
         two = client.post("/allocate", json=sparse_from_dense(dense), headers=API).json()
-        assert {k: v for k, v in one.items() if k != "inference_ms"} == \
-            {k: v for k, v in two.items() if k != "inference_ms"}
+        assert {k: v for k, v in one.items() if k != "inference_ms"} == {
+            k: v for k, v in two.items() if k != "inference_ms"
+        }
 
         # Diverging training from the good model 1: rejected, model 1 keeps answering.
         url = start_job(client, use_recent_traffic=False, steps=3, learning_rate=10.0)
@@ -68,7 +67,10 @@ def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_serv
         rejected, answers = follow_job(client, url)
         assert rejected["status"] == "rejected", rejected
         candidate = rejected["validation"]["candidate"]
-        assert candidate is None and "diverged" in rejected["error"] or candidate > rejected["validation"]["active"]
+        if candidate is None:
+            assert "diverged" in rejected["error"]
+        else:
+            assert candidate > rejected["validation"]["active"]
         assert rejected["model_version"] is None and rejected["data"]["from_recent_traffic"] == 0
         assert all(a.status_code == 200 and a.headers["X-Model-Version"] == "1" for a in answers)
         assert len(answers) >= 4 and store.version_ids() == ["1", "2"]
@@ -119,5 +121,7 @@ def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_serv
     server.stop()
     lines = [json.loads(line) for line in server.log().splitlines() if line.startswith("{")]
     assert any(line["level"] == "error" and "active model version 3 refused" in line["message"] for line in lines)
-    assert any(line["request_id"] == "e2e-trace" and line.get("path") == "/allocate" and line["status"] == 200
-               for line in lines)
+    assert any(
+        line["request_id"] == "e2e-trace" and line.get("path") == "/allocate" and line["status"] == 200
+        for line in lines
+    )

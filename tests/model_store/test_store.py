@@ -4,9 +4,16 @@ import logging
 import pytest
 import torch
 
-from service.core.model import LOGNN
-from model_store.store import (ACTIVE_FILE, MANIFEST_FILE, WEIGHTS_FILE, CorruptVersion, ModelStore,
-                               NoGoodVersion, UnknownVersion, sha256_of)
+from model_store.store import (
+    ACTIVE_FILE,
+    MANIFEST_FILE,
+    WEIGHTS_FILE,
+    CorruptVersion,
+    ModelStore,
+    NoGoodVersion,
+    UnknownVersion,
+    sha256_of,
+)
 from service.core.model import LOGNN, LOGNNConfig
 
 
@@ -27,14 +34,26 @@ def outputs(model: LOGNN) -> torch.Tensor:
 
 def publish(store: ModelStore, seed: int, parent: str | None = None, activate: bool = True) -> str:
     model = tiny_model(seed)
-    return store.publish(model.config.to_dict(), model.state_dict(), parent=parent, training_data={"scenarios": seed},
-                         metrics={"mean_delay": float(seed)}, activate=activate)
+    return store.publish(
+        model.config.to_dict(),
+        model.state_dict(),
+        parent=parent,
+        training_data={"scenarios": seed},
+        metrics={"mean_delay": float(seed)},
+        activate=activate,
+    )
 
 
 def test_round_trip_rebuilds_identical_outputs(tmp_path):
     store = ModelStore(tmp_path, build=LOGNN.from_checkpoint)
     model = tiny_model(1)
-    version = store.publish(model.config.to_dict(), model.state_dict(), parent=None, training_data={"scenarios": 8}, metrics={"mean_delay": 1.5})
+    version = store.publish(
+        model.config.to_dict(),
+        model.state_dict(),
+        parent=None,
+        training_data={"scenarios": 8},
+        metrics={"mean_delay": 1.5},
+    )
     loaded = store.load(version)
     assert version == "1"
     assert loaded.model.config == model.config

@@ -8,8 +8,14 @@ from service.settings import Settings
 
 
 def test_defaults(monkeypatch):
-    for name in ("LOGNN_HOST", "LOGNN_PORT", "LOGNN_MODEL_STORE", "LOGNN_API_TOKEN", "LOGNN_ADMIN_TOKEN",
-                 "LOGNN_DEVICE"):
+    for name in (
+        "LOGNN_HOST",
+        "LOGNN_PORT",
+        "LOGNN_MODEL_STORE",
+        "LOGNN_API_TOKEN",
+        "LOGNN_ADMIN_TOKEN",
+        "LOGNN_DEVICE",
+    ):
         monkeypatch.delenv(name, raising=False)
     settings = Settings()
     assert (settings.host, settings.port, settings.device) == ("127.0.0.1", 8000, "cpu")
@@ -30,7 +36,7 @@ def test_environment_variables(monkeypatch, tmp_path):
     monkeypatch.setenv("LOGNN_RECENT_TRAFFIC", "16")
     monkeypatch.setenv("LOGNN_MAX_USERS", "50")
     monkeypatch.setenv("LOGNN_WARMUP_SIZES", "[[3, 1], [9, 3]]")
-    monkeypatch.setenv("LOGNN_SOLVER_TIME_BUDGETS", "{\"ga\": 0.5}")
+    monkeypatch.setenv("LOGNN_SOLVER_TIME_BUDGETS", '{"ga": 0.5}')
     settings = Settings()
     assert (settings.host, settings.port, settings.model_store) == ("0.0.0.0", 9001, tmp_path)
     assert (settings.torch_threads, settings.finetune_threads, settings.device) == (2, 3, "auto")
@@ -42,8 +48,15 @@ def test_environment_variables(monkeypatch, tmp_path):
     assert settings.solver_time_budgets == {"ga": 0.5}
 
 
-@pytest.mark.parametrize("name, value", [("LOGNN_DEVICE", "tpu"), ("LOGNN_PORT", "http"),
-                                         ("LOGNN_TORCH_THREADS", "0"), ("LOGNN_MAX_CONCURRENT_REQUESTS", "-1")])
+@pytest.mark.parametrize(
+    "name, value",
+    [
+        ("LOGNN_DEVICE", "tpu"),
+        ("LOGNN_PORT", "http"),
+        ("LOGNN_TORCH_THREADS", "0"),
+        ("LOGNN_MAX_CONCURRENT_REQUESTS", "-1"),
+    ],
+)
 def test_invalid_values_are_refused(monkeypatch, name, value):
     monkeypatch.setenv(name, value)
     with pytest.raises(ValidationError):

@@ -16,21 +16,23 @@ def feasibility_violations(scenario: Scenario, allocation: Allocation, tol: floa
     return checked_report(scenario, allocation, tol)[1]
 
 
-def checked_report(scenario: Scenario, allocation: Allocation,
-                   tol: float = 1e-9) -> tuple[DelayReport | None, list[str]]:
+def checked_report(
+    scenario: Scenario, allocation: Allocation, tol: float = 1e-9
+) -> tuple[DelayReport | None, list[str]]:
     """The exact delay of ``allocation`` and every constraint it breaks, from one evaluation.
 
     The report is None only when the allocation's shapes do not match the scenario's.
     """
     shape = tuple(scenario.gain.shape)
-    for name, tensor in (("offload", allocation.offload), ("power", allocation.power),
-                         ("cpu", allocation.cpu_share)):
+    for name, tensor in (("offload", allocation.offload), ("power", allocation.power), ("cpu", allocation.cpu_share)):
         if tuple(tensor.shape) != shape:
             return None, [f"{name} has shape {tuple(tensor.shape)}, expected {shape}"]
     report = evaluate(scenario, allocation)
     problems = _constraint_violations(scenario, allocation, tol)
-    problems += [f"user {i} has infinite delay (offload on a link with zero rate or cpu)"
-                 for i in torch.nonzero(~torch.isfinite(report.per_user)).flatten().tolist()]
+    problems += [
+        f"user {i} has infinite delay (offload on a link with zero rate or cpu)"
+        for i in torch.nonzero(~torch.isfinite(report.per_user)).flatten().tolist()
+    ]
     return report, problems
 
 
@@ -57,8 +59,9 @@ def _constraint_violations(scenario: Scenario, allocation: Allocation, tol: floa
     return problems
 
 
-def make_feasible(batch: Batch, offload: torch.Tensor, power: torch.Tensor,
-                  cpu_share: torch.Tensor | None = None) -> Allocation:
+def make_feasible(
+    batch: Batch, offload: torch.Tensor, power: torch.Tensor, cpu_share: torch.Tensor | None = None
+) -> Allocation:
     """Turn any non-negative output into an exactly feasible allocation with finite delay.
 
     - offload: negatives, non-finite values and absent links are zeroed, links whose rate

@@ -40,8 +40,9 @@ def single_move_deltas(batch: Batch, association: torch.Tensor, link_power: torc
     same = (association.unsqueeze(-1) == association.unsqueeze(-2)) & users.unsqueeze(-1) & users.unsqueeze(-2)
     same &= ~torch.eye(association.shape[-1], dtype=torch.bool).unsqueeze(0)
     left = (home_total - own).unsqueeze(-2) - own.unsqueeze(-1)
-    after_leave = _delay_or_zero(task.unsqueeze(-2), own.unsqueeze(-2), left.clamp(min=0.0), noise.unsqueeze(-1),
-                                 scale.unsqueeze(-1), same)
+    after_leave = _delay_or_zero(
+        task.unsqueeze(-2), own.unsqueeze(-2), left.clamp(min=0.0), noise.unsqueeze(-1), scale.unsqueeze(-1), same
+    )
     home_load = load.gather(-1, association)
     home_cpu = cpu.gather(-1, association)
     leave_cost = after_leave.sum(-1) + cycles * (home_load - roots).clamp(min=0.0).square() / home_cpu
@@ -49,20 +50,29 @@ def single_move_deltas(batch: Batch, association: torch.Tensor, link_power: torc
     joining = received.gather(-1, association.unsqueeze(-2).expand(-1, association.shape[-1], -1))
     others = (home_total - own).unsqueeze(-2) + joining
     real = users.unsqueeze(-1) & users.unsqueeze(-2)
-    after_join = _delay_or_zero(task.unsqueeze(-2), own.unsqueeze(-2), others, noise.unsqueeze(-1),
-                                scale.unsqueeze(-1), real)
-    join_transmission = after_join @ chosen + _delay_or_zero(task.unsqueeze(-1), received, total.unsqueeze(-2),
-                                                             noise.unsqueeze(-1), scale.unsqueeze(-1), mask)
-    join_cost = join_transmission + cycles.unsqueeze(-1) * (load.unsqueeze(-2) + roots.unsqueeze(-1)).square() \
-        / cpu.unsqueeze(-2)
+    after_join = _delay_or_zero(
+        task.unsqueeze(-2), own.unsqueeze(-2), others, noise.unsqueeze(-1), scale.unsqueeze(-1), real
+    )
+    join_transmission = after_join @ chosen + _delay_or_zero(
+        task.unsqueeze(-1), received, total.unsqueeze(-2), noise.unsqueeze(-1), scale.unsqueeze(-1), mask
+    )
+    join_cost = join_transmission + cycles.unsqueeze(-1) * (
+        load.unsqueeze(-2) + roots.unsqueeze(-1)
+    ).square() / cpu.unsqueeze(-2)
     home_cost = server_cost.gather(-1, association)
     delta = leave_cost.unsqueeze(-1) + join_cost - home_cost.unsqueeze(-1) - server_cost.unsqueeze(-2)
     allowed = mask & (chosen == 0) & (received > 0)
     return torch.where(allowed, torch.nan_to_num(delta, nan=math.inf), math.inf)
 
 
-def _delay_or_zero(task: torch.Tensor, received: torch.Tensor, interference: torch.Tensor, noise: torch.Tensor,
-                   scale: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
+def _delay_or_zero(
+    task: torch.Tensor,
+    received: torch.Tensor,
+    interference: torch.Tensor,
+    noise: torch.Tensor,
+    scale: torch.Tensor,
+    where: torch.Tensor,
+) -> torch.Tensor:
     """d ln2 / (b ln(1 + received / (interference + noise))) where ``where``, else 0 (inf at rate 0)."""
     rate = torch.log1p(received / (interference + noise))
     return torch.where(where, task * scale / rate, 0.0)

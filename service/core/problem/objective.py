@@ -27,8 +27,9 @@ def transmission_rates(batch: Batch, power: torch.Tensor) -> torch.Tensor:
     return per_scenario(batch.bandwidth, received) * torch.log1p(sinr) / LN2
 
 
-def link_delays(batch: Batch, allocation: Allocation, rate_floor: float = 0.0,
-                cpu_floor: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+def link_delays(
+    batch: Batch, allocation: Allocation, rate_floor: float = 0.0, cpu_floor: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """[B, N, M] transmission and computing delay of every link, SPEC section 1 semantics.
 
     A link with zero offload contributes exactly 0. A link with positive offload and zero
@@ -55,8 +56,7 @@ def link_delays(batch: Batch, allocation: Allocation, rate_floor: float = 0.0,
     return transmission, computing
 
 
-def user_delays(batch: Batch, allocation: Allocation, rate_floor: float = 0.0,
-                cpu_floor: float = 0.0) -> UserDelays:
+def user_delays(batch: Batch, allocation: Allocation, rate_floor: float = 0.0, cpu_floor: float = 0.0) -> UserDelays:
     """Per-user transmission and computing delay; see :func:`link_delays` for the semantics."""
     transmission, computing = link_delays(batch, allocation, rate_floor, cpu_floor)
     return UserDelays(transmission.sum(-1), computing.sum(-1), batch.user_mask)
@@ -87,7 +87,6 @@ def computing_lower_bound(batch: Batch) -> torch.Tensor:
     roots = torch.sqrt(batch.task_size * batch.user_mask).sum(-1)
     users = batch.user_mask.sum(-1).clamp(min=1)
     return batch.cycles_per_bit * roots.square() / (users * (batch.cpu * batch.server_mask).sum(-1))
-
 
 
 @dataclass(frozen=True)
@@ -121,8 +120,9 @@ class DelayReport:
 def evaluate(scenario: Scenario, allocation: Allocation) -> DelayReport:
     """Exact float64 delay of one allocation of one scenario (infinite delays are kept)."""
     batch = scenario.as_batch()
-    exact = Allocation(*(t.to(torch.float64) for t in (allocation.offload, allocation.power,
-                                                       allocation.cpu_share))).batched()
+    exact = Allocation(
+        *(t.to(torch.float64) for t in (allocation.offload, allocation.power, allocation.cpu_share))
+    ).batched()
     delays = user_delays(batch, exact)
     return DelayReport(delays.transmission[0], delays.computing[0])
 

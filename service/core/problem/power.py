@@ -29,9 +29,14 @@ def fill_server_power(batch: Batch, offload: torch.Tensor, power: torch.Tensor) 
 _LOG_FLOOR = math.log(1e-30)
 
 
-def server_power_control(task_size: torch.Tensor, snr: torch.Tensor, members: torch.Tensor,
-                         bandwidth: float = 1.0, steps: int = 30,
-                         initial: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def server_power_control(
+    task_size: torch.Tensor,
+    snr: torch.Tensor,
+    members: torch.Tensor,
+    bandwidth: float = 1.0,
+    steps: int = 30,
+    initial: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Power control for ``C`` independent groups of users, each sharing one server's band.
 
     ``task_size`` [C, K] and ``snr`` [C, K] describe each group's members: task size and the
@@ -85,8 +90,9 @@ def server_power_control(task_size: torch.Tensor, snr: torch.Tensor, members: to
     return fraction, delay
 
 
-def _group_delay_and_gradient(scaled_bits: torch.Tensor, received: torch.Tensor,
-                              padding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _group_delay_and_gradient(
+    scaled_bits: torch.Tensor, received: torch.Tensor, padding: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """[C] transmission delay of groups with received SNRs ``received`` [C, K], and its
     gradient [C, K] with respect to log ``received``; ``scaled_bits`` = d ln2 / b (0 on
     padding), ``padding`` = 1.0 on padding slots.

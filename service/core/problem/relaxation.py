@@ -12,8 +12,9 @@ from .objective import LN2, kkt_cpu_split
 from .types import Batch, UserDelays, per_scenario
 
 
-def relaxed_user_delays(batch: Batch, offload: torch.Tensor, power: torch.Tensor,
-                        rate_floor: float = 1e-9, sqrt_eps: float = 1e-12) -> UserDelays:
+def relaxed_user_delays(
+    batch: Batch, offload: torch.Tensor, power: torch.Tensor, rate_floor: float = 1e-9, sqrt_eps: float = 1e-12
+) -> UserDelays:
     """A smooth relaxation of the objective for training, exact at one-hot offloads.
 
     ``power`` [B, N, M] is each link's power *if it carries data*. A link's power interferes

@@ -8,8 +8,8 @@ exactly zero offload, power and CPU everywhere.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
 
 import torch
 
@@ -48,8 +48,13 @@ class Scenario:
         return int(self.cpu.shape[0])
 
     @classmethod
-    def from_dense(cls, task_size: Sequence[float], cpu: Sequence[float],
-                   gain: Sequence[Sequence[float]], params: Params | None = None) -> "Scenario":
+    def from_dense(
+        cls,
+        task_size: Sequence[float],
+        cpu: Sequence[float],
+        gain: Sequence[Sequence[float]],
+        params: Params | None = None,
+    ) -> Scenario:
         """Build from an N×M gain matrix, rows in user order, columns in server order."""
         task = torch.as_tensor(task_size, dtype=torch.float64).reshape(-1)
         capacity = torch.as_tensor(cpu, dtype=torch.float64).reshape(-1)
@@ -57,8 +62,13 @@ class Scenario:
         return cls(task, capacity, gains.clamp(min=0.0), params or Params())
 
     @classmethod
-    def from_links(cls, task_size: Sequence[float], cpu: Sequence[float],
-                   links: Iterable[tuple[int, int, float]], params: Params | None = None) -> "Scenario":
+    def from_links(
+        cls,
+        task_size: Sequence[float],
+        cpu: Sequence[float],
+        links: Iterable[tuple[int, int, float]],
+        params: Params | None = None,
+    ) -> Scenario:
         """Build from ``(user index, server index, gain)`` triples; unlisted pairs have no link."""
         task = torch.as_tensor(task_size, dtype=torch.float64).reshape(-1)
         capacity = torch.as_tensor(cpu, dtype=torch.float64).reshape(-1)
@@ -72,7 +82,7 @@ class Scenario:
         users, servers = torch.nonzero(self.gain > 0, as_tuple=True)
         return [(int(i), int(j), float(self.gain[i, j])) for i, j in zip(users, servers)]
 
-    def as_batch(self) -> "Batch":
+    def as_batch(self) -> Batch:
         return collate([self])
 
 
@@ -103,25 +113,40 @@ class Batch:
     def size(self) -> int:
         return int(self.task_size.shape[0])
 
-    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> "Batch":
+    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> Batch:
         def move(tensor: torch.Tensor) -> torch.Tensor:
             if tensor.dtype == torch.bool:
                 return tensor.to(device=device)
             return tensor.to(device=device, dtype=dtype)
+
         return Batch(*(move(getattr(self, name)) for name in _BATCH_FIELDS))
 
     def scenario(self, index: int) -> Scenario:
         """Unpad scenario ``index`` back into a :class:`Scenario`."""
         users = self.user_mask[index]
         servers = self.server_mask[index]
-        params = Params(float(self.bandwidth[index]), float(self.noise_power[index]),
-                        float(self.cycles_per_bit[index]), float(self.p_max[index]))
-        return Scenario(self.task_size[index][users], self.cpu[index][servers],
-                        self.gain[index][users][:, servers], params)
+        params = Params(
+            float(self.bandwidth[index]),
+            float(self.noise_power[index]),
+            float(self.cycles_per_bit[index]),
+            float(self.p_max[index]),
+        )
+        return Scenario(
+            self.task_size[index][users], self.cpu[index][servers], self.gain[index][users][:, servers], params
+        )
 
 
-_BATCH_FIELDS = ("task_size", "cpu", "gain", "user_mask", "server_mask",
-                 "bandwidth", "noise_power", "cycles_per_bit", "p_max")
+_BATCH_FIELDS = (
+    "task_size",
+    "cpu",
+    "gain",
+    "user_mask",
+    "server_mask",
+    "bandwidth",
+    "noise_power",
+    "cycles_per_bit",
+    "p_max",
+)
 
 
 def collate(scenarios: Sequence[Scenario], dtype: torch.dtype = torch.float64) -> Batch:
@@ -147,8 +172,17 @@ def collate(scenarios: Sequence[Scenario], dtype: torch.dtype = torch.float64) -
     def param(name: str) -> torch.Tensor:
         return torch.tensor([getattr(s.params, name) for s in scenarios], dtype=dtype)
 
-    return Batch(task, cpu, gain, user_mask, server_mask, param("bandwidth"),
-                 param("noise_power"), param("cycles_per_bit"), param("p_max"))
+    return Batch(
+        task,
+        cpu,
+        gain,
+        user_mask,
+        server_mask,
+        param("bandwidth"),
+        param("noise_power"),
+        param("cycles_per_bit"),
+        param("p_max"),
+    )
 
 
 @dataclass(frozen=True)
@@ -163,13 +197,13 @@ class Allocation:
     power: torch.Tensor
     cpu_share: torch.Tensor
 
-    def scenario(self, batch: Batch, index: int) -> "Allocation":
+    def scenario(self, batch: Batch, index: int) -> Allocation:
         """Unpad allocation ``index`` of a batched allocation."""
         users = batch.user_mask[index]
         servers = batch.server_mask[index]
         return Allocation(*(t[index][users][:, servers] for t in (self.offload, self.power, self.cpu_share)))
 
-    def batched(self) -> "Allocation":
+    def batched(self) -> Allocation:
         """Add a leading batch dimension to a single-scenario allocation."""
         return Allocation(self.offload.unsqueeze(0), self.power.unsqueeze(0), self.cpu_share.unsqueeze(0))
 
@@ -199,11 +233,9 @@ class UserDelays:
         return self.total_per_user.masked_fill(~self.user_mask, -math.inf).amax(-1)
 
 
-
 def per_scenario(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     """Broadcast a [B] parameter against a [B, N, M] or [B, N] tensor."""
     return values.reshape(values.shape + (1,) * (like.dim() - 1))
-
 
 
 def best_link(batch: Batch) -> torch.Tensor:

@@ -41,7 +41,10 @@ def normalise(batch: Batch) -> tuple[Batch, Scale]:
         task_size=batch.task_size / task_unit.unsqueeze(-1),
         cpu=batch.cpu / cpu_unit.unsqueeze(-1),
         gain=batch.gain * per_scenario(gain_unit, batch.gain),
-        bandwidth=ones, noise_power=ones * CANONICAL_NOISE, cycles_per_bit=ones, p_max=ones,
+        bandwidth=ones,
+        noise_power=ones * CANONICAL_NOISE,
+        cycles_per_bit=ones,
+        p_max=ones,
     )
     return canonical, Scale(task_unit, cpu_unit, batch.p_max, task_unit / batch.bandwidth)
 

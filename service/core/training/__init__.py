@@ -1,10 +1,24 @@
-"""Unsupervised training of the LOGNN: the config, the loss, the loop and the fine-tune recipe."""
+"""Unsupervised training of the LOGNN: the config, the losses, the loop and the fine-tune recipe."""
 
 from .config import SAMPLES_PER_EPOCH, TrainConfig
 from .finetune import FineTuneOutcome, fine_tune, fine_tune_config, split_held_out
 from .loop import Callback, FitResult, TimeLimit, TrainingState, fit, validation_metrics
-from .loss import training_loss
+from .loss import log_ratio_to_bound, soft_allocation_loss, training_loss
 
-__all__ = ["SAMPLES_PER_EPOCH", "Callback", "FineTuneOutcome", "FitResult", "TimeLimit", "TrainConfig",
-           "TrainingState", "fine_tune", "fine_tune_config", "fit", "split_held_out", "training_loss",
-           "validation_metrics"]
+__all__ = [
+    "SAMPLES_PER_EPOCH",
+    "Callback",
+    "FineTuneOutcome",
+    "FitResult",
+    "TimeLimit",
+    "TrainConfig",
+    "TrainingState",
+    "fine_tune",
+    "fine_tune_config",
+    "fit",
+    "log_ratio_to_bound",
+    "soft_allocation_loss",
+    "split_held_out",
+    "training_loss",
+    "validation_metrics",
+]

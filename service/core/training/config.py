@@ -38,15 +38,21 @@ class TrainConfig:
     model: dict = field(default_factory=dict)
 
     def distribution(self) -> PaperDistribution:
-        return PaperDistribution(self.min_servers, self.max_servers, self.min_ratio, self.max_ratio,
-                                 group_size=self.batch_size, real_units_fraction=self.real_units_fraction,
-                                 sparse_fraction=self.sparse_fraction, equal_links=self.equal_links)
+        return PaperDistribution(
+            self.min_servers,
+            self.max_servers,
+            self.min_ratio,
+            self.max_ratio,
+            group_size=self.batch_size,
+            real_units_fraction=self.real_units_fraction,
+            sparse_fraction=self.sparse_fraction,
+            equal_links=self.equal_links,
+        )
 
     @classmethod
-    def from_dict(cls, values: dict) -> "TrainConfig":
+    def from_dict(cls, values: dict) -> TrainConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"unknown training config fields: {', '.join(unknown)}")
         return cls(**values)
-

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 
@@ -23,8 +23,7 @@ from .config import TrainConfig
 from .loop import Callback, fit
 
 
-def split_held_out(scenarios: Sequence[Scenario], fraction: float,
-                   seed: int) -> tuple[list[Scenario], list[Scenario]]:
+def split_held_out(scenarios: Sequence[Scenario], fraction: float, seed: int) -> tuple[list[Scenario], list[Scenario]]:
     """A seeded shuffle into (train, held out), with at least one scenario in each."""
     order = torch.randperm(len(scenarios), generator=torch.Generator().manual_seed(seed)).tolist()
     held = min(max(1, round(fraction * len(scenarios))), len(scenarios) - 1)
@@ -33,8 +32,15 @@ def split_held_out(scenarios: Sequence[Scenario], fraction: float,
 
 def fine_tune_config(*, steps: int, learning_rate: float, seed: int, threads: int, train_count: int) -> TrainConfig:
     """The training config of a fine-tune of ``steps`` steps on ``train_count`` scenarios."""
-    return TrainConfig(steps=steps, learning_rate=learning_rate, batch_size=min(32, train_count), seed=seed,
-                       eval_every=max(1, steps // 5), threads=threads, eval_pipeline=DEFAULT_PIPELINE)
+    return TrainConfig(
+        steps=steps,
+        learning_rate=learning_rate,
+        batch_size=min(32, train_count),
+        seed=seed,
+        eval_every=max(1, steps // 5),
+        threads=threads,
+        eval_pipeline=DEFAULT_PIPELINE,
+    )
 
 
 @dataclass(frozen=True)
@@ -51,15 +57,22 @@ class FineTuneOutcome:
     reason: str | None
 
 
-def fine_tune(base: LOGNN, train: Sequence[Scenario], held_out: Sequence[Scenario], config: TrainConfig,
-              callbacks: Sequence[Callback] = ()) -> FineTuneOutcome:
+def fine_tune(
+    base: LOGNN,
+    train: Sequence[Scenario],
+    held_out: Sequence[Scenario],
+    config: TrainConfig,
+    callbacks: Sequence[Callback] = (),
+) -> FineTuneOutcome:
     """Train a copy of ``base`` on ``train`` and decide on ``held_out``: accepted when the
     candidate's mean delay is finite and no worse than the base's."""
     candidate = copy.deepcopy(base)
     result = fit(candidate, train, config, validation=held_out, callbacks=callbacks)
     candidate.load_state_dict(result.best_state)
-    validation = {"active": model_mean_delay(base, held_out, DEFAULT_PIPELINE),
-                  "candidate": model_mean_delay(candidate, held_out, DEFAULT_PIPELINE)}
+    validation = {
+        "active": model_mean_delay(base, held_out, DEFAULT_PIPELINE),
+        "candidate": model_mean_delay(candidate, held_out, DEFAULT_PIPELINE),
+    }
     best_step = result.best_metrics.get("step")
     if not math.isfinite(validation["candidate"]):
         reason = f"the candidate's held-out mean delay is {validation['candidate']} (training diverged)"

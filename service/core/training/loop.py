@@ -10,8 +10,8 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Sequence
 
 import torch
 
@@ -26,7 +26,7 @@ from .loss import training_loss
 class Callback:
     """Hooks of :func:`fit`; every method is a no-op unless overridden."""
 
-    def on_start(self, state: "TrainingState") -> None:
+    def on_start(self, state: TrainingState) -> None:
         """Called once before the first step, with the live training state."""
 
     def on_step(self, step: int, total: int, loss: float) -> None:
@@ -38,7 +38,7 @@ class Callback:
     def should_stop(self) -> bool:
         return False
 
-    def on_end(self, state: "TrainingState") -> None:
+    def on_end(self, state: TrainingState) -> None:
         """Called once after the last step."""
 
 
@@ -57,12 +57,19 @@ class TrainingState:
     history: list = field(default_factory=list)
 
     def to_checkpoint(self, config: TrainConfig) -> dict:
-        return {"config": self.model.config.to_dict(), "train_config": asdict(config),
-                "state_dict": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "scheduler": self.scheduler.state_dict(), "generator": self.generator.get_state(),
-                "step": self.step, "elapsed_s": self.elapsed_s, "best_metrics": self.best_metrics,
-                "best_state": self.best_state,
-                "history": self.history}
+        return {
+            "config": self.model.config.to_dict(),
+            "train_config": asdict(config),
+            "state_dict": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "generator": self.generator.get_state(),
+            "step": self.step,
+            "elapsed_s": self.elapsed_s,
+            "best_metrics": self.best_metrics,
+            "best_state": self.best_state,
+            "history": self.history,
+        }
 
     def restore(self, checkpoint: dict) -> None:
         self.model.load_state_dict(checkpoint["state_dict"])
@@ -83,7 +90,6 @@ class FitResult:
     history: list[dict]
 
 
-
 def validation_metrics(model: LOGNN, scenarios: Sequence[Scenario], config: TrainConfig) -> dict[str, float]:
     """Held-out relaxed loss and exact mean delay (the model is switched to eval and back)."""
     was_training = model.training
@@ -97,9 +103,17 @@ def validation_metrics(model: LOGNN, scenarios: Sequence[Scenario], config: Trai
     return {"loss": sum(losses) / len(losses), "mean_delay": delay}
 
 
-def fit(model: LOGNN, train: Sequence[Scenario] | Callable[[torch.Generator], list[Scenario]],
-        config: TrainConfig, validation: Sequence[Scenario] = (),
-        callbacks: Sequence[Callback] = (), resume: dict | None = None) -> FitResult:
+Sampler = Callable[[torch.Generator], list[Scenario]]
+
+
+def fit(
+    model: LOGNN,
+    train: Sequence[Scenario] | Callable[[torch.Generator], list[Scenario]],
+    config: TrainConfig,
+    validation: Sequence[Scenario] = (),
+    callbacks: Sequence[Callback] = (),
+    resume: dict | None = None,
+) -> FitResult:
     """Train ``model`` in place by minimising the delay objective; keep the best validation model.
 
     ``train`` is a fixed list of scenarios (batches of ``batch_size`` are sampled from it)
@@ -143,10 +157,11 @@ def _cosine(config: TrainConfig) -> Callable[[int], float]:
     def factor(step: int) -> float:
         progress = min(step / max(config.steps, 1), 1.0)
         return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+
     return factor
 
 
-def _draw(train, count: int, generator: torch.Generator) -> list[Scenario]:
+def _draw(train: Sequence[Scenario] | Sampler, count: int, generator: torch.Generator) -> list[Scenario]:
     if callable(train):
         return train(generator)
     if not train:
@@ -168,8 +183,13 @@ def _optimise(model: LOGNN, optimizer: torch.optim.Optimizer, batch: Batch, conf
     return float(loss.detach())
 
 
-def _evaluate(state: TrainingState, validation: Sequence[Scenario], config: TrainConfig,
-              callbacks: Sequence[Callback], train_loss: float) -> None:
+def _evaluate(
+    state: TrainingState,
+    validation: Sequence[Scenario],
+    config: TrainConfig,
+    callbacks: Sequence[Callback],
+    train_loss: float,
+) -> None:
     metrics = {"step": state.step, "train_loss": train_loss, "elapsed_s": round(state.elapsed_s, 1)}
     if validation:
         metrics.update(validation_metrics(state.model, validation, config))
@@ -184,7 +204,6 @@ def _evaluate(state: TrainingState, validation: Sequence[Scenario], config: Trai
         callback.on_evaluate(state.step, metrics)
 
 
-
 class TimeLimit(Callback):
     """Stops the run once ``seconds`` of wall time have passed."""
 
@@ -193,4 +212,3 @@ class TimeLimit(Callback):
 
     def should_stop(self) -> bool:
         return time.monotonic() >= self.deadline
-

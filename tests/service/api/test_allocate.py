@@ -18,8 +18,9 @@ def returned_allocation(body: dict, answer: dict) -> tuple[Scenario, Allocation]
         for link in body["links"]:
             gains[users[link["user"]]][servers[link["server"]]] = link["gain"]
     params = Params(**body.get("params", {}))
-    scenario = Scenario.from_dense([u["task_size"] for u in body["users"]], [s["cpu"] for s in body["servers"]],
-                                   gains, params)
+    scenario = Scenario.from_dense(
+        [u["task_size"] for u in body["users"]], [s["cpu"] for s in body["servers"]], gains, params
+    )
     parts = {name: torch.zeros(len(users), len(servers), dtype=torch.float64) for name in ("offload", "power", "cpu")}
     for link in answer["allocations"]:
         for name in parts:
@@ -46,8 +47,12 @@ def test_answer_is_feasible_and_its_delay_is_the_objective_of_the_returned_numbe
 
 
 def test_equal_split_on_one_link_matches_the_hand_computed_delay(client):
-    body = {"users": [{"id": "phone", "task_size": 0.5}], "servers": [{"id": "edge", "cpu": 2.0}],
-            "channel_gains": [[1.0]], "solver": "equal-split"}
+    body = {
+        "users": [{"id": "phone", "task_size": 0.5}],
+        "servers": [{"id": "edge", "cpu": 2.0}],
+        "channel_gains": [[1.0]],
+        "solver": "equal-split",
+    }
     answer = client.post("/allocate", json=body).json()
     assert answer["allocations"] == [{"user": "phone", "server": "edge", "offload": 1.0, "power": 1.0, "cpu": 2.0}]
     rate = math.log2(1 + 1.0 / 1e-9)

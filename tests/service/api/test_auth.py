@@ -28,14 +28,19 @@ def test_allocate_needs_the_api_token(guarded):
     assert guarded.post("/allocate", json=body, headers=bearer(API)).status_code == 200
 
 
-@pytest.mark.parametrize("method, path", [
-    ("POST", "/finetune"), ("GET", "/finetune/abc"), ("DELETE", "/finetune/abc"), ("POST", "/models/1/activate"),
-])
-def test_admin_routes_need_the_admin_token(guarded, method, path):
+@pytest.mark.parametrize(
+    "method, path, admitted",
+    [
+        ("POST", "/finetune", 422),  # admitted, then refused: no scenarios to fine-tune on
+        ("GET", "/finetune/abc", 404),
+        ("DELETE", "/finetune/abc", 404),
+        ("POST", "/models/1/activate", 200),
+    ],
+)
+def test_admin_routes_need_the_admin_token(guarded, method, path, admitted):
     assert guarded.request(method, path).status_code == 401
     assert guarded.request(method, path, headers=bearer(API)).status_code == 403
-    allowed = guarded.request(method, path, headers=bearer(ADMIN))
-    assert allowed.status_code not in (401, 403)
+    assert guarded.request(method, path, headers=bearer(ADMIN)).status_code == admitted
 
 
 def test_auth_is_checked_before_the_body(guarded):

@@ -40,5 +40,7 @@ def test_every_line_of_a_request_carries_the_callers_request_id(client):
     records = [json.loads(line) for line in lines.getvalue().splitlines()]
     access = [r for r in records if r["logger"] == "service.access"]
     assert [(r["request_id"], r["path"], r["status"]) for r in access] == [
-        ("trace-7", "/allocate", 200), ("trace-8", "/models/99/activate", 404)]
+        ("trace-7", "/allocate", 200),
+        ("trace-8", "/models/99/activate", 404),
+    ]
     assert access[0]["solver"] == "lognn" and access[0]["duration_ms"] > 0

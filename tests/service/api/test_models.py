@@ -1,15 +1,15 @@
-from tests.conftest import publish_fresh
 import torch
 
 from model_store.store import WEIGHTS_FILE
-from service.core.model import LOGNN, LOGNNConfig
+from tests.conftest import publish_fresh
 from tests.service.api.payloads import dense_body
 
 
 def publish_second(store, activate: bool = False) -> str:
     torch.manual_seed(7)
-    return publish_fresh(store, parent="1", training_data={"source": "test"},
-                         metrics={"held_out_mean_delay": 1.0}, activate=activate)
+    return publish_fresh(
+        store, parent="1", training_data={"source": "test"}, metrics={"held_out_mean_delay": 1.0}, activate=activate
+    )
 
 
 def test_models_lists_versions_with_metrics_and_lineage(model_store_copy, make_client):
@@ -71,7 +71,8 @@ def test_finetune_validation_names_the_scenario_and_field(client):
     assert response.status_code == 422
     assert response.json()["error"]["details"][0] == {
         "field": "scenarios[1].channel_gains[1]",
-        "message": "scenarios[1].channel_gains row 1 has 1 values, expected 2 (one per server)"}
+        "message": "scenarios[1].channel_gains row 1 has 1 values, expected 2 (one per server)",
+    }
     too_many = client.post("/finetune", json={"scenarios": [good, good], "steps": 10**6})
     assert too_many.status_code == 422 and too_many.json()["error"]["details"][0]["field"] == "steps"
     alone = client.post("/finetune", json={"scenarios": [good], "use_recent_traffic": False})

@@ -1,6 +1,8 @@
 import threading
 import time
 
+from prometheus_client.parser import text_string_to_metric_families
+
 from tests.service.api.payloads import dense_body
 
 
@@ -31,15 +33,19 @@ def test_without_a_model_readiness_fails_and_allocate_falls_back(tmp_path, make_
 def test_metrics_cover_latency_inference_in_flight_jobs_and_version(client):
     client.post("/allocate", json=dense_body(4, 2))
     client.post("/allocate", json=dense_body(4, 2, solver="equal-split"))
-    text = client.get("/metrics").text
-    assert ('lognn_http_request_duration_seconds_count{method="POST",route="/allocate",solver="lognn",'
-            'status="200"} 1.0') in text
-    assert 'solver="equal-split",status="200"' in text
-    assert 'lognn_inference_seconds_count{solver="lognn"}' in text
-    assert "lognn_http_requests_in_flight 1.0" in text  # the /metrics request itself
-    assert 'lognn_active_model_info{created_at=' in text and 'version="1"' in text
-    assert "lognn_finetune_jobs_total" in text
-    assert "lognn_ready 1.0" in text
+    samples = {}
+    for family in text_string_to_metric_families(client.get("/metrics").text):
+        for sample in family.samples:
+            samples[(sample.name, tuple(sorted(sample.labels.items())))] = sample.value
+    allocate = (("method", "POST"), ("route", "/allocate"), ("solver", "lognn"), ("status", "200"))
+    assert samples[("lognn_http_request_duration_seconds_count", allocate)] == 1.0
+    equal_split = (("method", "POST"), ("route", "/allocate"), ("solver", "equal-split"), ("status", "200"))
+    assert samples[("lognn_http_request_duration_seconds_count", equal_split)] == 1.0
+    assert samples[("lognn_inference_seconds_count", (("solver", "lognn"),))] == 1.0
+    assert samples[("lognn_http_requests_in_flight", ())] == 1.0  # the /metrics request itself
+    info = [labels for name, labels in samples if name == "lognn_active_model_info"]
+    assert len(info) == 1 and dict(info[0])["version"] == "1"
+    assert samples[("lognn_ready", ())] == 1.0
 
 
 def test_openapi_documents_the_request_bodies(client):

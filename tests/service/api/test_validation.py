@@ -28,51 +28,127 @@ def set_path(body, path, value):
 
 
 INVALID = [
-    ("short row", edited(lambda b: b["channel_gains"][1].pop()), "channel_gains[1]",
-     "channel_gains row 1 has 1 values, expected 2"),
-    ("missing row", edited(lambda b: b["channel_gains"].pop()), "channel_gains",
-     "channel_gains has 1 rows, expected 2"),
+    (
+        "short row",
+        edited(lambda b: b["channel_gains"][1].pop()),
+        "channel_gains[1]",
+        "channel_gains row 1 has 1 values, expected 2",
+    ),
+    (
+        "missing row",
+        edited(lambda b: b["channel_gains"].pop()),
+        "channel_gains",
+        "channel_gains has 1 rows, expected 2",
+    ),
     ("both link forms", edited(lambda b: b.update(links=[])), "links", "exactly one of channel_gains and links"),
     ("no link form", edited(lambda b: b.pop("channel_gains")), "channel_gains", "is required"),
-    ("duplicate user id", edited(lambda b: set_path(b, ["users", 1, "id"], "u0")), "users[1].id",
-     "users[1].id 'u0' repeats users[0].id"),
-    ("duplicate server id", edited(lambda b: set_path(b, ["servers", 1, "id"], "s0")), "servers[1].id",
-     "servers[1].id 's0' repeats servers[0].id"),
-    ("zero task size", edited(lambda b: set_path(b, ["users", 0, "task_size"], 0)), "users[0].task_size",
-     "users[0].task_size must be greater than 0, got 0"),
-    ("negative task size", edited(lambda b: set_path(b, ["users", 1, "task_size"], -1.5)), "users[1].task_size",
-     "must be greater than 0, got -1.5"),
-    ("zero cpu", edited(lambda b: set_path(b, ["servers", 1, "cpu"], 0.0)), "servers[1].cpu",
-     "servers[1].cpu must be greater than 0"),
-    ("negative dense gain", edited(lambda b: set_path(b, ["channel_gains", 0, 1], -0.1)), "channel_gains[0][1]",
-     "channel_gains[0][1] must be greater than or equal to 0, got -0.1"),
-    ("negative sparse gain", sparse_edited(lambda b: set_path(b, ["links", 2, "gain"], -2)), "links[2].gain",
-     "links[2].gain must be greater than or equal to 0"),
-    ("user without a link (dense)", edited(lambda b: set_path(b, ["channel_gains", 1], [0.0, 0.0])), "users[1]",
-     "user 'u1' (users[1]) has no link with positive gain"),
-    ("user without a link (sparse)", sparse_edited(lambda b: b.update(links=b["links"][:2])), "users[1]",
-     "user 'u1' (users[1]) has no link with positive gain"),
-    ("link to an unknown user", sparse_edited(lambda b: set_path(b, ["links", 0, "user"], "ghost")), "links[0].user",
-     "links[0].user 'ghost' is not one of the users' ids"),
-    ("link to an unknown server", sparse_edited(lambda b: set_path(b, ["links", 1, "server"], "s9")),
-     "links[1].server", "links[1].server 's9' is not one of the servers' ids"),
-    ("repeated link", sparse_edited(lambda b: b["links"].append(dict(b["links"][0]))), "links[4]",
-     "links[4] repeats the pair ('u0', 's0') of links[0]"),
-    ("number as a string", edited(lambda b: set_path(b, ["users", 0, "task_size"], "0.4")), "users[0].task_size",
-     "must be a valid number"),
+    (
+        "duplicate user id",
+        edited(lambda b: set_path(b, ["users", 1, "id"], "u0")),
+        "users[1].id",
+        "users[1].id 'u0' repeats users[0].id",
+    ),
+    (
+        "duplicate server id",
+        edited(lambda b: set_path(b, ["servers", 1, "id"], "s0")),
+        "servers[1].id",
+        "servers[1].id 's0' repeats servers[0].id",
+    ),
+    (
+        "zero task size",
+        edited(lambda b: set_path(b, ["users", 0, "task_size"], 0)),
+        "users[0].task_size",
+        "users[0].task_size must be greater than 0, got 0",
+    ),
+    (
+        "negative task size",
+        edited(lambda b: set_path(b, ["users", 1, "task_size"], -1.5)),
+        "users[1].task_size",
+        "must be greater than 0, got -1.5",
+    ),
+    (
+        "zero cpu",
+        edited(lambda b: set_path(b, ["servers", 1, "cpu"], 0.0)),
+        "servers[1].cpu",
+        "servers[1].cpu must be greater than 0",
+    ),
+    (
+        "negative dense gain",
+        edited(lambda b: set_path(b, ["channel_gains", 0, 1], -0.1)),
+        "channel_gains[0][1]",
+        "channel_gains[0][1] must be greater than or equal to 0, got -0.1",
+    ),
+    (
+        "negative sparse gain",
+        sparse_edited(lambda b: set_path(b, ["links", 2, "gain"], -2)),
+        "links[2].gain",
+        "links[2].gain must be greater than or equal to 0",
+    ),
+    (
+        "user without a link (dense)",
+        edited(lambda b: set_path(b, ["channel_gains", 1], [0.0, 0.0])),
+        "users[1]",
+        "user 'u1' (users[1]) has no link with positive gain",
+    ),
+    (
+        "user without a link (sparse)",
+        sparse_edited(lambda b: b.update(links=b["links"][:2])),
+        "users[1]",
+        "user 'u1' (users[1]) has no link with positive gain",
+    ),
+    (
+        "link to an unknown user",
+        sparse_edited(lambda b: set_path(b, ["links", 0, "user"], "ghost")),
+        "links[0].user",
+        "links[0].user 'ghost' is not one of the users' ids",
+    ),
+    (
+        "link to an unknown server",
+        sparse_edited(lambda b: set_path(b, ["links", 1, "server"], "s9")),
+        "links[1].server",
+        "links[1].server 's9' is not one of the servers' ids",
+    ),
+    (
+        "repeated link",
+        sparse_edited(lambda b: b["links"].append(dict(b["links"][0]))),
+        "links[4]",
+        "links[4] repeats the pair ('u0', 's0') of links[0]",
+    ),
+    (
+        "number as a string",
+        edited(lambda b: set_path(b, ["users", 0, "task_size"], "0.4")),
+        "users[0].task_size",
+        "must be a valid number",
+    ),
     ("unknown field", edited(lambda b: b.update(colour="red")), "colour", "colour is not a known field"),
-    ("unknown nested field", edited(lambda b: set_path(b, ["servers", 0, "ram"], 4)), "servers[0].ram",
-     "servers[0].ram is not a known field"),
+    (
+        "unknown nested field",
+        edited(lambda b: set_path(b, ["servers", 0, "ram"], 4)),
+        "servers[0].ram",
+        "servers[0].ram is not a known field",
+    ),
     ("missing users", edited(lambda b: b.pop("users")), "users", "users is required"),
     ("empty users", edited(lambda b: b.update(users=[])), "users", "at least 1 item"),
     ("empty id", edited(lambda b: set_path(b, ["users", 0, "id"], "")), "users[0].id", "at least 1 character"),
     ("numeric id", edited(lambda b: set_path(b, ["users", 0, "id"], 7)), "users[0].id", "must be a valid string"),
-    ("unknown solver", edited(lambda b: b.update(solver="magic")), "solver",
-     "solver 'magic' is unknown; known solvers: ", ),
-    ("zero p_max", edited(lambda b: b.update(params={"p_max": 0})), "params.p_max",
-     "params.p_max must be greater than 0"),
-    ("unknown param", edited(lambda b: b.update(params={"temperature": 3})), "params.temperature",
-     "is not a known field"),
+    (
+        "unknown solver",
+        edited(lambda b: b.update(solver="magic")),
+        "solver",
+        "solver 'magic' is unknown; known solvers: ",
+    ),
+    (
+        "zero p_max",
+        edited(lambda b: b.update(params={"p_max": 0})),
+        "params.p_max",
+        "params.p_max must be greater than 0",
+    ),
+    (
+        "unknown param",
+        edited(lambda b: b.update(params={"temperature": 3})),
+        "params.temperature",
+        "is not a known field",
+    ),
     ("body is a list", [BASE], None, "the body must be an object"),
 ]
 
@@ -96,12 +172,24 @@ def test_unknown_solver_lists_the_known_ones(client):
 
 RAW = [
     ("NaN literal", b'{"users": [{"id": "u0", "task_size": NaN}]}', "users[0].task_size", "finite number"),
-    ("Infinity literal", json.dumps(BASE).replace(str(BASE["users"][1]["task_size"]), "Infinity").encode(),
-     "users[1].task_size", "finite number"),
-    ("-Infinity gain", json.dumps(BASE).replace(str(BASE["channel_gains"][0][0]), "-Infinity").encode(),
-     "channel_gains[0][0]", "finite number"),
-    ("overflowing number", json.dumps(BASE).replace(str(BASE["servers"][0]["cpu"]), "1e999").encode(),
-     "servers[0].cpu", "finite number"),
+    (
+        "Infinity literal",
+        json.dumps(BASE).replace(str(BASE["users"][1]["task_size"]), "Infinity").encode(),
+        "users[1].task_size",
+        "finite number",
+    ),
+    (
+        "-Infinity gain",
+        json.dumps(BASE).replace(str(BASE["channel_gains"][0][0]), "-Infinity").encode(),
+        "channel_gains[0][0]",
+        "finite number",
+    ),
+    (
+        "overflowing number",
+        json.dumps(BASE).replace(str(BASE["servers"][0]["cpu"]), "1e999").encode(),
+        "servers[0].cpu",
+        "finite number",
+    ),
     ("not JSON", b"users=u1&servers=s1", None, "the body is not valid JSON"),
     ("truncated JSON", json.dumps(BASE).encode()[:-5], None, "the body is not valid JSON"),
     ("empty body", b"", None, "the body is not valid JSON"),
@@ -127,17 +215,22 @@ def test_wrong_content_type_is_415(client, content_type):
 
 
 def test_json_with_a_charset_is_accepted(client):
-    response = client.post("/allocate", content=json.dumps(BASE).encode(),
-                           headers={"Content-Type": "application/json; charset=utf-8"})
+    response = client.post(
+        "/allocate", content=json.dumps(BASE).encode(), headers={"Content-Type": "application/json; charset=utf-8"}
+    )
     assert response.status_code == 200
 
 
-@pytest.mark.parametrize("body, field", [
-    (dense_body(5, 1), "users"),
-    (dense_body(2, 4), "servers"),
-    (dense_body(4, 3), "channel_gains"),
-    (sparse_from_dense(dense_body(4, 3)), "links"),
-], ids=["users", "servers", "dense links", "sparse links"])
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        (dense_body(5, 1), "users"),
+        (dense_body(2, 4), "servers"),
+        (dense_body(4, 3), "channel_gains"),
+        (sparse_from_dense(dense_body(4, 3)), "links"),
+    ],
+    ids=["users", "servers", "dense links", "sparse links"],
+)
 def test_sizes_over_the_limits_are_413(make_client, body, field):
     client = make_client(max_users=4, max_servers=3, max_links=11)
     response = client.post("/allocate", json=body)
@@ -152,8 +245,9 @@ def test_body_over_the_byte_limit_is_413_with_or_without_content_length(make_cli
     client = make_client(max_body_bytes=2048)
     raw = json.dumps(dense_body(40, 4)).encode()
     declared = client.post("/allocate", content=raw, headers={"Content-Type": "application/json"})
-    chunked = client.post("/allocate", content=iter([raw[:1000], raw[1000:]]),
-                          headers={"Content-Type": "application/json"})
+    chunked = client.post(
+        "/allocate", content=iter([raw[:1000], raw[1000:]]), headers={"Content-Type": "application/json"}
+    )
     assert declared.status_code == chunked.status_code == 413
     assert "2048 bytes" in declared.json()["error"]["message"]
     assert "2048 bytes" in chunked.json()["error"]["message"]

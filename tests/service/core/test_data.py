@@ -34,8 +34,9 @@ def test_sparse_cells_keep_every_users_strongest_link():
 
 
 def test_distribution_sizes_stay_in_range_and_real_units_normalise_back():
-    distribution = PaperDistribution(min_servers=3, max_servers=5, min_ratio=2, max_ratio=4, group_size=4,
-                                     real_units_fraction=1.0)
+    distribution = PaperDistribution(
+        min_servers=3, max_servers=5, min_ratio=2, max_ratio=4, group_size=4, real_units_fraction=1.0
+    )
     generator = torch.Generator().manual_seed(2)
     for _ in range(10):
         group = distribution(generator)

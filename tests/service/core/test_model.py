@@ -2,9 +2,9 @@ import io
 
 import torch
 
-from service.core.postprocess import link_scores
 from service.core.data import paper_scenario
 from service.core.model import LOGNN, LOGNNConfig
+from service.core.postprocess import link_scores
 from service.core.problem import Scenario, collate, normalise
 
 
@@ -19,8 +19,9 @@ def test_permuting_users_or_servers_permutes_the_outputs(model):
     scenario = paper_scenario(7, 4, generator, link_density=0.7)
     users = torch.randperm(7, generator=generator)
     servers = torch.randperm(4, generator=generator)
-    permuted = Scenario(scenario.task_size[users], scenario.cpu[servers],
-                        scenario.gain[users][:, servers], scenario.params)
+    permuted = Scenario(
+        scenario.task_size[users], scenario.cpu[servers], scenario.gain[users][:, servers], scenario.params
+    )
     base = scores_of(model, [scenario])
     moved = scores_of(model, [permuted])
     for original, shuffled in zip(base, moved):
@@ -31,8 +32,11 @@ def test_permuting_users_or_servers_permutes_the_outputs(model):
 
 def test_batched_forward_equals_single_forwards(model):
     generator = torch.Generator().manual_seed(2)
-    scenarios = [paper_scenario(5, 2, generator), paper_scenario(9, 4, generator, link_density=0.5),
-                 paper_scenario(1, 1, generator)]
+    scenarios = [
+        paper_scenario(5, 2, generator),
+        paper_scenario(9, 4, generator, link_density=0.5),
+        paper_scenario(1, 1, generator),
+    ]
     batched = scores_of(model, scenarios)
     for index, scenario in enumerate(scenarios):
         single = scores_of(model, [scenario])

@@ -1,9 +1,9 @@
 import pytest
 import torch
 
-from service.core.postprocess import PIPELINES, allocate, link_scores, network_association
 from service.core.data import paper_scenario, to_real_units
 from service.core.model import LOGNN, LOGNNConfig
+from service.core.postprocess import PIPELINES, allocate, link_scores, network_association
 from service.core.problem import Scenario, collate, evaluate, feasibility_violations, normalise
 
 
@@ -89,12 +89,14 @@ def test_permuting_users_and_servers_permutes_the_default_allocation(model):
     generator = torch.Generator().manual_seed(6)
     scenario = paper_scenario(9, 4, generator, link_density=0.8)
     users, servers = torch.randperm(9, generator=generator), torch.randperm(4, generator=generator)
-    permuted = Scenario(scenario.task_size[users], scenario.cpu[servers], scenario.gain[users][:, servers],
-                        scenario.params)
+    permuted = Scenario(
+        scenario.task_size[users], scenario.cpu[servers], scenario.gain[users][:, servers], scenario.params
+    )
     base = allocate(model, scenario.as_batch()).scenario(scenario.as_batch(), 0)
     moved = allocate(model, permuted.as_batch()).scenario(permuted.as_batch(), 0)
-    for original, shuffled in zip((base.offload, base.power, base.cpu_share),
-                                  (moved.offload, moved.power, moved.cpu_share)):
+    for original, shuffled in zip(
+        (base.offload, base.power, base.cpu_share), (moved.offload, moved.power, moved.cpu_share)
+    ):
         assert torch.allclose(shuffled, original[users][:, servers], rtol=1e-5, atol=1e-12)
 
 

@@ -1,9 +1,10 @@
 import math
+import time
 
 import torch
 
-from service.paper.ga import GAConfig, decode, ga_allocation, run_ga
 from service.core.problem import Params, Scenario, collate, evaluate, feasibility_violations
+from service.paper.ga import GAConfig, decode, ga_allocation, run_ga
 from service.solvers import SolverContext, get_solver
 
 SMALL = GAConfig(population=20, generations=15)
@@ -11,9 +12,11 @@ SMALL = GAConfig(population=20, generations=15)
 
 def random_scenario(users: int, servers: int, seed: int) -> Scenario:
     generator = torch.Generator().manual_seed(seed)
-    return Scenario(torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
-                    torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
-                    torch.rand(users, servers, generator=generator, dtype=torch.float64))
+    return Scenario(
+        torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
+        torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
+        torch.rand(users, servers, generator=generator, dtype=torch.float64),
+    )
 
 
 def test_single_link_gets_everything():
@@ -79,5 +82,15 @@ def test_batched_run_handles_padded_scenarios():
 
 def test_registered_solver_respects_time_budget_and_is_feasible():
     scenario = random_scenario(6, 3, seed=8)
+    started = time.perf_counter()
     allocation = get_solver("ga").solve(scenario, SolverContext(seed=1, time_budget_s=0.05))
+    elapsed = time.perf_counter() - started
     assert feasibility_violations(scenario, allocation) == []
+    # The budget is checked between generations; one generation of a 6x3 cell takes milliseconds,
+    # while all 500 would take seconds.
+    assert elapsed < 0.5
+
+
+def test_a_time_budget_stops_the_generations_early():
+    result = run_ga(random_scenario(6, 3, seed=8).as_batch(), GAConfig(), seed=1, time_budget_s=0.05)
+    assert 1 < result.history.shape[0] < GAConfig().generations + 1

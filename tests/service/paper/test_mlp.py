@@ -3,17 +3,19 @@ import math
 import pytest
 import torch
 
-from service.paper.mlp import (AllocationMLP, MLPConfig, _blend, mlp_allocation, mlp_di_allocation,
-                                   softmax_heads)
 from service.core.model import LinkOutputs
 from service.core.problem import Params, Scenario, collate, evaluate, feasibility_violations
+from service.paper.mlp import AllocationMLP, MLPConfig, _blend, mlp_allocation, mlp_di_allocation, softmax_heads
 
 
 def random_scenario(users: int, servers: int, seed: int, params: Params | None = None) -> Scenario:
     generator = torch.Generator().manual_seed(seed)
-    return Scenario(torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
-                    torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
-                    torch.rand(users, servers, generator=generator, dtype=torch.float64), params or Params())
+    return Scenario(
+        torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
+        torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
+        torch.rand(users, servers, generator=generator, dtype=torch.float64),
+        params or Params(),
+    )
 
 
 def make_mlp(users: int, servers: int) -> AllocationMLP:
@@ -24,7 +26,12 @@ def make_mlp(users: int, servers: int) -> AllocationMLP:
 def test_four_layers_of_width_64():
     model = make_mlp(6, 2)
     linear = [m for m in model.modules() if isinstance(m, torch.nn.Linear)]
-    assert [(l.in_features, l.out_features) for l in linear] == [(6 + 2 + 12, 64), (64, 64), (64, 64), (64, 36)]
+    assert [(layer.in_features, layer.out_features) for layer in linear] == [
+        (6 + 2 + 12, 64),
+        (64, 64),
+        (64, 64),
+        (64, 36),
+    ]
 
 
 def test_softmax_heads_by_hand():

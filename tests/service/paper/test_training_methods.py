@@ -3,21 +3,25 @@ import math
 import pytest
 import torch
 
-from service.paper.ga import GAConfig
-from service.paper.mlp import AllocationMLP, MLPConfig
-from service.paper.training_methods import (METHODS, MethodConfig, ga_labels, lognn_policy, mlp_policy,
-                                                train, train_mlp)
 from service.core.model import LOGNN, LOGNNConfig
 from service.core.problem import Scenario, collate
+from service.paper.ga import GAConfig
+from service.paper.mlp import AllocationMLP, MLPConfig
+from service.paper.training_methods import METHODS, MethodConfig, ga_labels, lognn_policy, mlp_policy, train, train_mlp
 
 TINY = MethodConfig(epochs=2, batch_size=4, label_ga=GAConfig(population=8, generations=3))
 
 
 def cells(count: int, seed: int, users: int = 4, servers: int = 2) -> list[Scenario]:
     generator = torch.Generator().manual_seed(seed)
-    return [Scenario(torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
-                     torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
-                     torch.rand(users, servers, generator=generator, dtype=torch.float64)) for _ in range(count)]
+    return [
+        Scenario(
+            torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
+            torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
+            torch.rand(users, servers, generator=generator, dtype=torch.float64),
+        )
+        for _ in range(count)
+    ]
 
 
 def make_policy(network: str):
@@ -42,8 +46,13 @@ def test_every_method_runs_with_finite_losses(network, method):
 
 def test_unsupervised_training_lowers_the_objective():
     policy = make_policy("LOGNN")
-    run = train(policy, "unsupervised", cells(8, seed=3), cells(4, seed=4),
-                MethodConfig(epochs=6, batch_size=4, learning_rate=1e-2))
+    run = train(
+        policy,
+        "unsupervised",
+        cells(8, seed=3),
+        cells(4, seed=4),
+        MethodConfig(epochs=6, batch_size=4, learning_rate=1e-2),
+    )
     assert run.epochs[-1].train_delay < run.epochs[0].train_delay
     assert run.epochs[-1].loss < run.epochs[1].loss
 

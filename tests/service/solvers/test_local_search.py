@@ -5,19 +5,29 @@ import pytest
 import torch
 
 from service.bench.solvers import benchmark_local_search
-from service.solvers.local_search import local_search, multi_start
-from service.core.problem import (Allocation, Batch, Params, Scenario, evaluate, feasibility_violations, kkt_cpu_split,
-                             user_delays)
+from service.core.problem import (
+    Allocation,
+    Batch,
+    Params,
+    Scenario,
+    evaluate,
+    feasibility_violations,
+    kkt_cpu_split,
+    user_delays,
+)
 from service.solvers import SolverContext, get_solver
+from service.solvers.local_search import local_search, multi_start
 
 SNR_LOG2 = math.log2(1 + 1e9)  # rate of a lone user with h = 1, p = 1, sigma2 = 1e-9
 
 
 def random_scenario(users: int, servers: int, seed: int) -> Scenario:
     generator = torch.Generator().manual_seed(seed)
-    return Scenario(torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
-                    torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
-                    torch.rand(users, servers, generator=generator, dtype=torch.float64))
+    return Scenario(
+        torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
+        torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
+        torch.rand(users, servers, generator=generator, dtype=torch.float64),
+    )
 
 
 def group_optimum(scenario: Scenario, server: int, group: tuple[int, ...]) -> float:
@@ -25,8 +35,12 @@ def group_optimum(scenario: Scenario, server: int, group: tuple[int, ...]) -> fl
     every SINR, so some member sends at p_max; the others' powers are searched on a
     log grid p_max * 10^(-6..0) (2001 levels for one, 161 x 161 for two), the CPU is split by
     KKT and everything is scored by problem.user_delays."""
-    cell = Scenario(scenario.task_size[list(group)], scenario.cpu[[server]],
-                    scenario.gain[list(group)][:, [server]], scenario.params)
+    cell = Scenario(
+        scenario.task_size[list(group)],
+        scenario.cpu[[server]],
+        scenario.gain[list(group)][:, [server]],
+        scenario.params,
+    )
     size = len(group)
     if size == 1:
         powers = torch.ones(1, 1, dtype=torch.float64)
@@ -37,8 +51,12 @@ def group_optimum(scenario: Scenario, server: int, group: tuple[int, ...]) -> fl
         powers = torch.cat([torch.cat([others[:, :k], ones, others[:, k:]], -1) for k in range(size)])
     powers = powers * scenario.params.p_max
     one = cell.as_batch()
-    batch = Batch(*(getattr(one, name).expand(powers.shape[0], *getattr(one, name).shape[1:])
-                    for name in Batch.__dataclass_fields__))
+    batch = Batch(
+        *(
+            getattr(one, name).expand(powers.shape[0], *getattr(one, name).shape[1:])
+            for name in Batch.__dataclass_fields__
+        )
+    )
     offload = torch.ones(powers.shape[0], size, 1, dtype=torch.float64)
     allocation = Allocation(offload, powers.unsqueeze(-1), kkt_cpu_split(batch, offload))
     return float(user_delays(batch, allocation).total().min())

@@ -1,19 +1,21 @@
 import pytest
 import torch
 
-from service.core.postprocess import allocate
 from service.bench.solvers import benchmark_refine
-from service.solvers.refine import refine
 from service.core.model import LOGNN, LOGNNConfig
+from service.core.postprocess import allocate
 from service.core.problem import Scenario, evaluate, feasibility_violations
 from service.solvers import SolverContext, get_solver
+from service.solvers.refine import refine
 
 
 def random_scenario(users: int, servers: int, seed: int) -> Scenario:
     generator = torch.Generator().manual_seed(seed)
-    return Scenario(torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
-                    torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
-                    torch.rand(users, servers, generator=generator, dtype=torch.float64))
+    return Scenario(
+        torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
+        torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
+        torch.rand(users, servers, generator=generator, dtype=torch.float64),
+    )
 
 
 @pytest.fixture(scope="module")

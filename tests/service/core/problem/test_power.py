@@ -10,8 +10,9 @@ def group_delay(task: torch.Tensor, gain: torch.Tensor, power: torch.Tensor) -> 
     """Transmission delay of users sharing one server, by problem.link_delays."""
     scenario = Scenario(task, torch.ones(1, dtype=torch.float64), gain.reshape(-1, 1))
     offload = torch.ones(1, task.shape[0], 1, dtype=torch.float64)
-    transmission, _ = link_delays(scenario.as_batch(), Allocation(offload, power.reshape(1, -1, 1),
-                                                                  torch.ones_like(offload)))
+    transmission, _ = link_delays(
+        scenario.as_batch(), Allocation(offload, power.reshape(1, -1, 1), torch.ones_like(offload))
+    )
     return float(transmission.sum())
 
 
@@ -25,9 +26,9 @@ def test_reported_delay_is_the_objective_of_the_returned_powers():
 
 
 def test_a_lone_member_sends_at_full_power():
-    fraction, delay = server_power_control(torch.tensor([[2.0]], dtype=torch.float64),
-                                           torch.tensor([[1e9]], dtype=torch.float64),
-                                           torch.tensor([[True]]))
+    fraction, delay = server_power_control(
+        torch.tensor([[2.0]], dtype=torch.float64), torch.tensor([[1e9]], dtype=torch.float64), torch.tensor([[True]])
+    )
     assert fraction.tolist() == [[1.0]]
     assert float(delay) == pytest.approx(2 / math.log2(1 + 1e9), rel=1e-12)
 
@@ -48,8 +49,11 @@ def test_two_members_reach_the_grid_optimum():
     task = torch.tensor([0.4, 0.9], dtype=torch.float64)
     gain = torch.tensor([0.8, 0.05], dtype=torch.float64)
     levels = torch.logspace(-8, 0, 2001, dtype=torch.float64).tolist()
-    best = min(group_delay(task, gain, torch.tensor(pair, dtype=torch.float64))
-               for level in levels for pair in ((level, 1.0), (1.0, level)))
+    best = min(
+        group_delay(task, gain, torch.tensor(pair, dtype=torch.float64))
+        for level in levels
+        for pair in ((level, 1.0), (1.0, level))
+    )
     _, delay = server_power_control(task[None], gain[None] / 1e-9, torch.ones(1, 2, dtype=torch.bool), steps=60)
     assert float(delay) <= best * (1 + 1e-4)
     assert float(delay) >= best * (1 - 1e-3)

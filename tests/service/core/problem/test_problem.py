@@ -4,29 +4,51 @@ import pytest
 import torch
 
 from service.core.data import paper_scenario, to_real_units
-from service.core.problem import (Allocation, Params, Scenario, best_link, collate, computing_lower_bound,
-                             denormalise, evaluate, feasibility_violations, kkt_cpu_split, make_feasible, normalise,
-                             one_hot_association, fill_server_power, relaxed_user_delays,
-                             server_computing_delay, single_move_deltas, user_delays)
+from service.core.problem import (
+    Allocation,
+    Params,
+    Scenario,
+    best_link,
+    collate,
+    computing_lower_bound,
+    denormalise,
+    evaluate,
+    feasibility_violations,
+    fill_server_power,
+    kkt_cpu_split,
+    make_feasible,
+    normalise,
+    one_hot_association,
+    relaxed_user_delays,
+    server_computing_delay,
+    single_move_deltas,
+    user_delays,
+)
 
 
 def hand_case() -> tuple[Scenario, Allocation]:
     """User 0 sends everything to server 0; user 1 splits half/half, so it interferes with
     user 0 at server 0. Noise 1 and p_max 2 keep every SINR a small round number."""
-    scenario = Scenario.from_dense([1.0, 2.0], [2.0, 1.0], [[3.0, 0.0], [1.0, 3.0]],
-                                   Params(bandwidth=1.0, noise_power=1.0, cycles_per_bit=1.0, p_max=2.0))
-    allocation = Allocation(offload=torch.tensor([[1.0, 0.0], [0.5, 0.5]], dtype=torch.float64),
-                            power=torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=torch.float64),
-                            cpu_share=torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=torch.float64))
+    scenario = Scenario.from_dense(
+        [1.0, 2.0],
+        [2.0, 1.0],
+        [[3.0, 0.0], [1.0, 3.0]],
+        Params(bandwidth=1.0, noise_power=1.0, cycles_per_bit=1.0, p_max=2.0),
+    )
+    allocation = Allocation(
+        offload=torch.tensor([[1.0, 0.0], [0.5, 0.5]], dtype=torch.float64),
+        power=torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=torch.float64),
+        cpu_share=torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=torch.float64),
+    )
     return scenario, allocation
 
 
 def test_objective_on_a_two_by_two_case_computed_by_hand():
     scenario, allocation = hand_case()
     # Server 0 hears 3*1 from user 0 and 1*1 from user 1; server 1 hears only user 1 (3*1).
-    rate_00 = math.log2(1 + 3 / (1 + 1))      # SINR 1.5
-    rate_10 = math.log2(1 + 1 / (3 + 1))      # SINR 0.25
-    rate_11 = math.log2(1 + 3 / 1)            # SINR 3, rate 2
+    rate_00 = math.log2(1 + 3 / (1 + 1))  # SINR 1.5
+    rate_10 = math.log2(1 + 1 / (3 + 1))  # SINR 0.25
+    rate_11 = math.log2(1 + 3 / 1)  # SINR 3, rate 2
     user0 = 1 * 1 / rate_00 + 1 * 1 / 1
     user1_transmission = 2 * 0.5 / rate_10 + 2 * 0.5 / rate_11
     user1_computing = 2 * 0.5 / 1 + 2 * 0.5 / 1
@@ -51,8 +73,9 @@ def test_links_without_offload_contribute_nothing_even_without_power_or_cpu():
 
 def test_offload_on_a_link_without_power_is_reported_infinite():
     scenario, allocation = hand_case()
-    starved = Allocation(allocation.offload, torch.tensor([[1.0, 0.0], [1.0, 0.0]], dtype=torch.float64),
-                         allocation.cpu_share)
+    starved = Allocation(
+        allocation.offload, torch.tensor([[1.0, 0.0], [1.0, 0.0]], dtype=torch.float64), allocation.cpu_share
+    )
     report = evaluate(scenario, starved)
     assert math.isinf(report.per_user[1]) and not report.finite
     assert math.isfinite(report.per_user[0])

@@ -4,17 +4,18 @@ import json
 import pytest
 import torch
 
-from service.core.postprocess import allocate
-from service.core.data import PaperDistribution, held_out_set, paper_scenario
-from service.core.model import LOGNN, LOGNNConfig
-from service.core.problem import Params, Scenario, collate, evaluate
 from service.commands.train import register
+from service.core.data import PaperDistribution, held_out_set, paper_scenario
 from service.core.evaluation import model_mean_delay as mean_delay
+from service.core.model import LOGNN, LOGNNConfig
+from service.core.postprocess import allocate
+from service.core.problem import Params, Scenario, collate, evaluate
 from service.core.training import Callback, TrainConfig, fit, training_loss, validation_metrics
 from service.storage import Checkpointing, load_checkpoint, open_store
 
-TINY = dict(batch_size=8, learning_rate=3e-3, min_servers=2, max_servers=4, held_out=6, eval_every=10,
-            equal_links=False)
+TINY = dict(
+    batch_size=8, learning_rate=3e-3, min_servers=2, max_servers=4, held_out=6, eval_every=10, equal_links=False
+)
 
 
 def tiny_model() -> LOGNN:
@@ -35,18 +36,26 @@ def test_a_short_training_run_lowers_the_held_out_loss():
     assert [entry["step"] for entry in result.history] == [10, 20, 30, 40]
 
 
-@pytest.mark.parametrize("scenario", [
-    Scenario.from_dense([0.5, 0.7], [0.4, 0.9], [[1e-14, 1e-13], [1e-15, 1e-14]]),  # h -> 0
-    Scenario.from_dense([1e-9, 0.5], [0.4, 0.9], [[0.3, 0.8], [0.6, 0.1]]),  # a tiny task
-    Scenario.from_dense([0.5], [0.4, 0.9, 0.2], [[0.3, 0.8, 1e-12]]),  # a single user
-    Scenario.from_dense([0.5, 0.2, 0.9], [0.4], [[0.3], [1e-13], [0.5]]),  # a single server
-    Scenario.from_dense([2e6, 5e5], [3e9, 1e9], [[1e-11, 3e-12], [5e-13, 2e-11]],
-                        Params(bandwidth=1e6, noise_power=1e-13, cycles_per_bit=500, p_max=0.2)),  # real units
-])
+@pytest.mark.parametrize(
+    "scenario",
+    [
+        Scenario.from_dense([0.5, 0.7], [0.4, 0.9], [[1e-14, 1e-13], [1e-15, 1e-14]]),  # h -> 0
+        Scenario.from_dense([1e-9, 0.5], [0.4, 0.9], [[0.3, 0.8], [0.6, 0.1]]),  # a tiny task
+        Scenario.from_dense([0.5], [0.4, 0.9, 0.2], [[0.3, 0.8, 1e-12]]),  # a single user
+        Scenario.from_dense([0.5, 0.2, 0.9], [0.4], [[0.3], [1e-13], [0.5]]),  # a single server
+        Scenario.from_dense(
+            [2e6, 5e5],
+            [3e9, 1e9],
+            [[1e-11, 3e-12], [5e-13, 2e-11]],
+            Params(bandwidth=1e6, noise_power=1e-13, cycles_per_bit=500, p_max=0.2),
+        ),  # real units
+    ],
+)
 def test_gradients_stay_finite_on_extreme_inputs(scenario):
     model = tiny_model()
-    loss = training_loss(model, collate([scenario, paper_scenario(3, 2, torch.Generator().manual_seed(0))]),
-                         TrainConfig())
+    loss = training_loss(
+        model, collate([scenario, paper_scenario(3, 2, torch.Generator().manual_seed(0))]), TrainConfig()
+    )
     loss.backward()
     assert torch.isfinite(loss)
     for name, parameter in model.named_parameters():
@@ -100,8 +109,10 @@ def test_fit_samples_batches_from_a_fixed_list_of_scenarios():
 def test_mean_delay_is_the_exact_objective_of_the_allocator():
     model = tiny_model().eval()
     scenarios = [paper_scenario(5, 2, torch.Generator().manual_seed(s)) for s in range(3)]
-    expected = sum(evaluate(s, allocate(model, s.as_batch(), "associate").scenario(s.as_batch(), 0)).mean
-                   for s in scenarios) / 3
+    expected = (
+        sum(evaluate(s, allocate(model, s.as_batch(), "associate").scenario(s.as_batch(), 0)).mean for s in scenarios)
+        / 3
+    )
     assert mean_delay(model, scenarios, "associate") == pytest.approx(expected, rel=1e-12)
 
 
@@ -110,8 +121,22 @@ def test_train_command_writes_a_loadable_best_checkpoint_and_publishes(tmp_path)
     register(parser.add_subparsers())
     config_file = tmp_path / "config.json"
     config_file.write_text(json.dumps({"model": {"hidden": 16}, "held_out": 4}))
-    args = parser.parse_args(["train", "--quick", "--config", str(config_file), "--steps", "6", "--eval-every", "3",
-                              "--out", str(tmp_path / "run"), "--publish", str(tmp_path / "store")])
+    args = parser.parse_args(
+        [
+            "train",
+            "--quick",
+            "--config",
+            str(config_file),
+            "--steps",
+            "6",
+            "--eval-every",
+            "3",
+            "--out",
+            str(tmp_path / "run"),
+            "--publish",
+            str(tmp_path / "store"),
+        ]
+    )
     assert args.handler(args) == 0
     best = load_checkpoint(tmp_path / "run" / "best.pt")
     assert best["config"]["hidden"] == 16 and best["metrics"]["step"] in (3, 6)

@@ -1,0 +1,52 @@
+"""The client's models mirror the service's schemas: same request fields and defaults, and
+every response field the client reads is one the service sends.
+
+The client installs without the service (no torch), so it keeps its own copy; this test is
+what keeps the two equal.
+"""
+
+import pytest
+
+from clients import models as client
+from service.api import schemas as service
+from service.jobs.records import JobRecord, Progress, Validation
+
+REQUESTS = [
+    (client.User, service.UserIn),
+    (client.Server, service.ServerIn),
+    (client.Link, service.LinkIn),
+    (client.Params, service.ParamsIn),
+    (client.AllocateRequest, service.AllocateRequest),
+    (client.FinetuneRequest, service.FinetuneRequest),
+]
+RESPONSES = [
+    (client.LinkAllocation, service.AllocationOut),
+    (client.UserDelay, service.UserDelayOut),
+    (client.DelaySummary, service.DelaySummary),
+    (client.AllocateResponse, service.AllocateResponse),
+    (client.FinetuneAccepted, service.FinetuneAccepted),
+    (client.JobProgress, Progress),
+    (client.JobValidation, Validation),
+    (client.Job, JobRecord),
+    (client.ModelVersion, service.ModelOut),
+    (client.ModelList, service.ModelsOut),
+]
+
+
+@pytest.mark.parametrize(("mine", "theirs"), REQUESTS, ids=lambda model: model.__name__)
+def test_request_models_have_the_same_fields(mine, theirs):
+    assert set(mine.model_fields) == set(theirs.model_fields)
+
+
+@pytest.mark.parametrize(("mine", "theirs"), RESPONSES, ids=lambda model: model.__name__)
+def test_response_models_read_only_fields_the_service_sends(mine, theirs):
+    assert set(mine.model_fields) <= set(theirs.model_fields)
+
+
+def test_physical_defaults_are_the_services():
+    mine, theirs = client.Params(), service.ParamsIn()
+    assert mine.model_dump() == theirs.model_dump()
+
+
+def test_job_statuses_are_the_services():
+    assert set(JobRecord.model_fields["status"].annotation.__args__) == client.JOB_STATUSES
