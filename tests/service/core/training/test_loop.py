@@ -150,3 +150,30 @@ def test_distribution_groups_are_valid_training_batches():
     distribution = PaperDistribution(max_servers=4, group_size=3)
     batch = collate(distribution(torch.Generator().manual_seed(0)))
     assert batch.size == 3
+
+
+def test_train_init_rebuilds_the_checkpoints_own_architecture(tmp_path):
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    small = tmp_path / "small.json"
+    small.write_text(json.dumps({"model": {"hidden": 16}, "held_out": 4}))
+    first = ["train", "--quick", "--config", str(small), "--steps", "2", "--eval-every", "2"]
+    args = parser.parse_args([*first, "--out", str(tmp_path / "first")])
+    assert args.handler(args) == 0
+    # The second run's own config asks for the default hidden size; --init must win.
+    args = parser.parse_args(
+        [
+            "train",
+            "--quick",
+            "--steps",
+            "2",
+            "--eval-every",
+            "2",
+            "--out",
+            str(tmp_path / "second"),
+            "--init",
+            str(tmp_path / "first" / "best.pt"),
+        ]
+    )
+    assert args.handler(args) == 0
+    assert load_checkpoint(tmp_path / "second" / "best.pt")["config"]["hidden"] == 16
