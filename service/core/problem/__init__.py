@@ -1,67 +1,69 @@
-"""The MEC delay problem of docs/MODEL.md, as pure functions over padded dense tensors.
+"""The MEC delay problem of docs/MODEL.md on edge lists, as pure functions.
 
-Everything that decides how good an allocation is lives in this package and nowhere
-else: the data types (:mod:`.types`), the exact objective (:mod:`.objective`), its training
-relaxation (:mod:`.relaxation`), the feasibility check and repair (:mod:`.feasibility`), the
-power fill and per-server power control (:mod:`.power`), single-user moves (:mod:`.moves`)
-and the unit normalisation (:mod:`.units`). Training, the solvers, the benchmarks and the
-HTTP API all call these functions, so a predicted delay is the delay.
+Everything that decides how good an allocation is lives in this package and nowhere else:
+the data types (:mod:`.types`), segment reductions (:mod:`.segment`), the exact objective
+and its training relaxation (:mod:`.objective`), the feasibility check and repair
+(:mod:`.feasibility`), the power fill and per-server power control (:mod:`.power`),
+single-user moves (:mod:`.moves`) and the unit normalisation (:mod:`.units`). Training, the
+solvers, the benchmarks and the HTTP API all call these functions, so a predicted delay is
+the delay. Every cost is linear in links (times a server's load where exactness needs it).
 """
 
-from .feasibility import checked_report, feasibility_violations, make_feasible
-from .moves import single_move_deltas
+from .feasibility import (
+    allocation_from_choice,
+    checked_report,
+    fallback_choice,
+    feasibility_violations,
+    make_feasible,
+)
+from .moves import best_snr_choice, improve, single_move_deltas
 from .objective import (
     LN2,
     DelayReport,
-    batch_mean_delay,
+    UserDelays,
     computing_lower_bound,
     evaluate,
     kkt_cpu_split,
     link_delays,
+    local_delays,
+    relaxed_user_delays,
     server_computing_delay,
     transmission_rates,
     user_delays,
 )
-from .power import fill_server_power, server_power_control
-from .relaxation import relaxed_user_delays
-from .types import (
-    Allocation,
-    Batch,
-    Params,
-    Scenario,
-    UserDelays,
-    best_link,
-    collate,
-    one_hot_association,
-    per_scenario,
-)
-from .units import CANONICAL_NOISE, Scale, denormalise, normalise
+from .power import fill_server_power, grouped_power, one_hot, server_power_control
+from .types import LOCAL, Allocation, Batch, Params, Scenario, collate
+from .units import NumericalRangeError, Scale, denormalise, normalise
 
 __all__ = [
-    "CANONICAL_NOISE",
     "LN2",
+    "LOCAL",
     "Allocation",
     "Batch",
     "DelayReport",
+    "NumericalRangeError",
     "Params",
     "Scale",
     "Scenario",
     "UserDelays",
-    "batch_mean_delay",
-    "best_link",
+    "allocation_from_choice",
+    "best_snr_choice",
     "checked_report",
     "collate",
     "computing_lower_bound",
     "denormalise",
     "evaluate",
+    "fallback_choice",
     "feasibility_violations",
     "fill_server_power",
+    "grouped_power",
+    "improve",
     "kkt_cpu_split",
     "link_delays",
+    "local_delays",
     "make_feasible",
     "normalise",
-    "one_hot_association",
-    "per_scenario",
+    "one_hot",
     "relaxed_user_delays",
     "server_computing_delay",
     "server_power_control",

@@ -1,4 +1,13 @@
-"""Power decisions for a one-hot association: the per-server power fill and per-server power control."""
+"""Transmit power of a one-hot association, on edge lists.
+
+With every task sent whole on one link (``choice`` [U], see :mod:`.types`), the servers
+decouple: server j's transmission delay depends only on the powers of its own members, the
+users whose chosen link ends at j. Everything here is therefore a reduction over *members*
+keyed by their server (segment sums), linear in links and members, never N x M or padded.
+
+Shapes: U users, S servers, E links of the batch; K members (users that do not compute
+locally); C groups (independent bands) in :func:`server_power_control`.
+"""
 
 from __future__ import annotations
 
@@ -6,73 +15,126 @@ import math
 
 import torch
 
-from .objective import LN2
-from .types import Batch, per_scenario
+from .segment import segment_argmax, segment_max, segment_sum
+from .types import LOCAL, Batch
 
-
-def fill_server_power(batch: Batch, offload: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
-    """[B, N, M] powers scaled up, server by server, until the strongest sender is at p_max.
-
-    For an allocation where every user carries data on one link only. Scaling every power
-    on one server's band by the same factor above 1 raises every SINR there, since
-    q_i / (sum_k q_k + noise) grows with the factor, and it touches no other server, so the
-    result is never worse. A lone user on a server always ends at full power.
-    """
-    carried = power * ((offload > 0) & batch.link_mask)
-    peak = carried.amax(dim=-2, keepdim=True)
-    p_max = per_scenario(batch.p_max, carried)
-    factor = torch.where(peak > 0, p_max / peak.clamp(min=1e-300), torch.ones_like(peak))
-    return (carried * factor.clamp(min=1.0)).minimum(p_max)
-
+LN2 = math.log(2.0)
 
 # Received SNRs below this carry no useful rate; the floor keeps logs and steps finite.
 _LOG_FLOOR = math.log(1e-30)
 
 
-def server_power_control(
-    task_size: torch.Tensor,
-    snr: torch.Tensor,
-    members: torch.Tensor,
-    bandwidth: float = 1.0,
-    steps: int = 30,
-    initial: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Power control for ``C`` independent groups of users, each sharing one server's band.
+def one_hot(batch: Batch, choice: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``choice`` [U] → (``offload`` [E], ``local_offload`` [U]): 1 on each user's chosen
+    link, resp. 1 for the users whose choice is LOCAL, 0 elsewhere (``batch.gain``'s dtype)."""
+    linked = choice != LOCAL
+    offload = torch.zeros_like(batch.gain)
+    offload[choice[linked]] = 1.0
+    return offload, (~linked).to(batch.gain.dtype)
 
-    ``task_size`` [C, K] and ``snr`` [C, K] describe each group's members: task size and the
-    SNR of the member's link at full power, h p_max / sigma2; ``members`` [C, K] bool marks
-    real members (padding slots are ignored). Returns the power of every member as a
-    fraction of p_max [C, K] (0 on padding) and each group's total transmission delay [C],
-    sum_k d_k / (b log2(1 + SINR_k)), which is what :func:`link_delays` gives for those powers.
 
-    Received powers are optimised in log space with Adam-style normalised steps on an
-    analytic gradient, from two starts at once -- every member received at the weakest
-    member's full-power level (a good start when interference dominates, as with the
-    paper's gains), and full power (good when noise dominates) -- plus ``initial`` [C, K]
-    (fractions of p_max) when given. The best iterate of any start is returned, so the
-    answer is never worse than any start; the step schedule does not depend on ``steps``,
-    so more steps never give a worse answer.
+def group_largest(values: torch.Tensor, group: torch.Tensor, size: int) -> torch.Tensor:
+    """[K] → [K] bool: marks each group's largest value (the lowest index on ties)."""
+    top = segment_argmax(values, group, size)
+    largest = torch.zeros_like(values, dtype=torch.bool)
+    largest[top[top >= 0]] = True
+    return largest
+
+
+def exclusive_sum(values: torch.Tensor, group: torch.Tensor, size: int) -> torch.Tensor:
+    """[K] → [K]: for each element, the sum of the *other* non-negative ``values`` of its group.
+
+    ``total - own`` would lose up to 1e-16 of the total, which matters when the others are
+    near the noise and the element is loud (a lone member at SNR 1e9 would see interference
+    1e-7 times the noise instead of 0). Splitting off each group's largest element avoids it:
+    the largest sees the plain sum of the rest; any other element k sees
+    top + (rest - v_k), whose rounding error, a few ulps of ``rest`` <= (K - 1) top, is a few
+    ulps of the result.
     """
-    snr = snr * members
-    level = snr.masked_fill(~members, math.inf).amin(-1, keepdim=True).expand_as(snr)
-    starts = [level, snr] + ([initial.clamp(max=1.0) * snr] if initial is not None else [])
+    is_top = group_largest(values, group, size)
+    top = segment_sum(torch.where(is_top, values, 0.0), group, size)[group]
+    rest = segment_sum(torch.where(is_top, 0.0, values), group, size)[group]
+    return torch.where(is_top, rest, top + (rest - values).clamp(min=0.0))
+
+
+def member_links(choice: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(``users`` [K], ``links`` [K]): the users that send their task on a link, and that link."""
+    users = torch.nonzero(choice != LOCAL).reshape(-1)
+    return users, choice[users]
+
+
+def transmission_delays(batch: Batch, links: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
+    """[K] transmission delay d / (b log2(1 + SINR)) of each member sending on ``links`` [K]
+    at ``power`` [K], under the interference of the other members on the same server
+    (idle links silent); +inf where the rate is 0."""
+    received = power * batch.gain[links]
+    servers = batch.link_server[links]
+    scenario = batch.link_scenario[links]
+    others = exclusive_sum(received, servers, batch.num_servers)
+    nats = torch.log1p(received / (others + batch.noise_power[scenario]))
+    return batch.task_size[batch.link_user[links]] * LN2 / (batch.bandwidth[scenario] * nats)
+
+
+def fill_server_power(batch: Batch, choice: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
+    """[E] the carrying links' ``power`` [E] scaled, server by server, by one common factor
+    so that the server's strongest sender is at p_max; links that carry nothing get 0.
+
+    Never worse for feasible powers (<= p_max): the factor a is >= 1, and a member's SINR
+    a q_k / (a sum_{l != k} q_l + sigma2) = q_k / (sum_{l != k} q_l + sigma2 / a) rises with a,
+    while no other server's band is touched and the CPU split does not depend on power. A
+    lone member therefore always ends at full power. A server whose members all have power 0
+    (infinite delay) gets p_max on every member, the limit of equal tiny powers scaled up.
+    """
+    offload, _ = one_hot(batch, choice)
+    carries = offload > 0
+    carried = torch.where(carries, power, 0.0)
+    peak = segment_max(carried, batch.link_server, batch.num_servers, empty=0.0)[batch.link_server]
+    # Ratio first, so a peak near the smallest float cannot overflow the factor.
+    ratio = torch.where(peak > 0, carried / torch.where(peak > 0, peak, 1.0), 1.0)
+    return torch.where(carries, ratio * batch.per_link(batch.p_max), 0.0)
+
+
+def server_power_control(task_size: torch.Tensor, snr: torch.Tensor, group: torch.Tensor, num_groups: int,
+                         bandwidth: torch.Tensor | float = 1.0, steps: int = 30,
+                         initial: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Power control of ``num_groups`` independent groups of members, each sharing one band.
+
+    Members are flat: ``task_size`` [K], ``snr`` [K] (the SNR of the member's link at full
+    power, h p_max / sigma2) and ``group`` [K] (int64 in [0, C)); ``bandwidth`` is [C] or a
+    float. Returns each member's power as a fraction of p_max [K] and each group's
+    transmission delay [C], sum_k d_k / (b log2(1 + SINR_k)) at those powers (0 for a group
+    without members).
+
+    Received powers are optimised in log space with Adam-style normalised steps on the
+    analytic gradient, from several starts at once: every member received at the group's
+    weakest member's full-power level (good when interference dominates, as with the
+    paper's gains), full power (good when noise dominates), and ``initial`` [K] (fractions
+    of p_max) when given. The best iterate of any start is kept, so the answer is never
+    worse than any start; the step schedule does not depend on ``steps``, so more steps
+    never give a worse answer. Each step is a few segment sums over the starts x K members,
+    so the cost is O(starts x K x steps).
+    """
+    weakest = -segment_max(-snr, group, num_groups)
+    starts = [weakest[group], snr]
+    if initial is not None:
+        starts.append(torch.nan_to_num(initial, nan=0.0).clamp(min=0.0, max=1.0) * snr)
     count = len(starts)
-    mask = members.repeat(count, 1)
-    log_cap = snr.repeat(count, 1).clamp(min=1e-300).log()
+    slots = count * num_groups
+    slot_group = torch.cat([group + start * num_groups for start in range(count)])
+    log_cap = snr.clamp(min=1e-300).log().repeat(count)
     log_received = torch.minimum(torch.cat(starts).clamp(min=1e-300).log().clamp(min=_LOG_FLOOR), log_cap)
-    received = log_received.exp() * mask
-    scaled_bits = (task_size * members).repeat(count, 1) * (LN2 / bandwidth)
-    padding = (~mask).to(received.dtype)
-    best_delay = torch.full((received.shape[0],), math.inf, dtype=received.dtype)
+    band = torch.as_tensor(bandwidth, dtype=snr.dtype).expand(num_groups)[group]
+    scaled_bits = (task_size * LN2 / band).repeat(count)
+    best_delay = torch.full((slots,), math.inf, dtype=snr.dtype)
     best_log = log_received
-    moment = torch.zeros_like(received)
-    second = torch.zeros_like(received)
+    moment = torch.zeros_like(log_received)
+    second = torch.zeros_like(log_received)
     step_size = 0.5
     for step in range(steps + 1):
-        delay, gradient = _group_delay_and_gradient(scaled_bits, received, padding)
+        delay, gradient = _group_delay_and_gradient(scaled_bits, log_received.exp(), slot_group, slots)
         improved = delay < best_delay
         best_delay = torch.where(improved, delay, best_delay)
-        best_log = torch.where(improved.unsqueeze(-1), log_received, best_log)
+        best_log = torch.where(improved[slot_group], log_received, best_log)
         if step == steps:
             break
         moment.mul_(0.8).add_(gradient, alpha=0.2)
@@ -80,32 +142,55 @@ def server_power_control(
         scale = step_size / (1 - 0.8 ** (step + 1))
         denominator = (second / (1 - 0.95 ** (step + 1))).sqrt_().add_(1e-12)
         log_received = torch.minimum((log_received - scale * moment / denominator).clamp_(min=_LOG_FLOOR), log_cap)
-        received = log_received.exp() * mask
         step_size *= 0.93
-    delay, choice = best_delay.reshape(count, -1).min(0)
+    delay, best_start = best_delay.reshape(count, num_groups).min(0)
     # Fractions from log differences, so a member held at its cap gets exactly p_max.
-    best_log = (best_log - log_cap).reshape(count, *snr.shape)
-    best_log = best_log.gather(0, choice.reshape(1, -1, 1).expand(1, *snr.shape))[0]
-    fraction = torch.where(members, best_log.exp(), torch.zeros_like(best_log)).clamp(max=1.0)
+    best_log = (best_log - log_cap).reshape(count, -1)
+    fraction = best_log.gather(0, best_start[group].unsqueeze(0))[0].exp().clamp(max=1.0)
     return fraction, delay
 
 
-def _group_delay_and_gradient(
-    scaled_bits: torch.Tensor, received: torch.Tensor, padding: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """[C] transmission delay of groups with received SNRs ``received`` [C, K], and its
-    gradient [C, K] with respect to log ``received``; ``scaled_bits`` = d ln2 / b (0 on
-    padding), ``padding`` = 1.0 on padding slots.
+def _group_delay_and_gradient(scaled_bits: torch.Tensor, received: torch.Tensor, group: torch.Tensor,
+                              size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """[size] transmission delay of groups whose members have received SNRs ``received`` [K],
+    and its gradient [K] with respect to log ``received``; ``scaled_bits`` [K] = d ln2 / b.
 
-    With I = 1 + sum_k q_k, member k's rate in nats is L_k = log1p(q_k / (I - q_k)); the
-    derivative of sum_i d_i ln2 / (b L_i) in q_k is A - w_k / (I - q_k), where
+    With I = 1 + sum_k q_k (noise 1), member k's rate in nats is L_k = log1p(q_k / (I - q_k));
+    the derivative of sum_i d_i ln2 / (b L_i) in q_k is A - w_k / (I - q_k), where
     w_i = d_i ln2 / (b L_i^2) and A = sum_i w_i q_i / (I (I - q_i)).
     """
-    total = received.sum(-1, keepdim=True)
-    others = (total - received).clamp_(min=0.0).add_(1.0)
-    nats = torch.log1p(received / others).add_(padding)
+    total = segment_sum(received, group, size)
+    others = exclusive_sum(received, group, size) + 1.0
+    nats = torch.log1p(received / others)
     per_member = scaled_bits / nats
     weight = per_member / nats
-    shared = (weight * received / others).sum(-1, keepdim=True) / (1.0 + total)
-    gradient = received * (shared - weight / others)
-    return per_member.sum(-1), gradient.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+    shared = segment_sum(weight * received / others, group, size) / (1.0 + total)
+    gradient = received * (shared[group] - weight / others)
+    return segment_sum(per_member, group, size), gradient.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def grouped_power(batch: Batch, choice: torch.Tensor, initial_power: torch.Tensor, steps: int) -> torch.Tensor:
+    """[E] powers after per-server power control of the association ``choice`` [U].
+
+    Each server's members (local users excluded) form one group of
+    :func:`server_power_control`, started from ``initial_power`` [E] (watts, <= p_max) among
+    its other starts. The control keeps its best iterate; a final exact comparison per
+    server then keeps ``initial_power`` wherever the control did not beat it, so no server's
+    transmission delay ends worse than at ``initial_power`` even by rounding. Links that
+    carry nothing get 0. O(E + K x steps).
+    """
+    users, links = member_links(choice)
+    servers = batch.link_server[links]
+    scenario = batch.link_scenario[links]
+    p_max = batch.p_max[scenario]
+    snr = batch.gain[links] * p_max / batch.noise_power[scenario]
+    start = initial_power[links] / p_max
+    fraction, _ = server_power_control(batch.task_size[users], snr, servers, batch.num_servers,
+                                       batch.per_server(batch.bandwidth), steps, start)
+    tuned = fraction * p_max
+    tuned_delay = segment_sum(transmission_delays(batch, links, tuned), servers, batch.num_servers)
+    start_delay = segment_sum(transmission_delays(batch, links, initial_power[links]), servers, batch.num_servers)
+    keep_start = ~(tuned_delay < start_delay)
+    power = torch.zeros_like(batch.gain)
+    power[links] = torch.where(keep_start[servers], initial_power[links], tuned)
+    return power
