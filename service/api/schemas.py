@@ -22,19 +22,40 @@ class RequestModel(BaseModel):
 
 
 class UserIn(RequestModel):
-    id: Identifier
-    task_size: Positive
+    """A mobile user (device) with one task."""
+
+    id: Identifier = Field(description="unique among the users")
+    task_size: Positive = Field(description="the task's size d_i, in bits (any unit works if used consistently)")
+    local_cpu: Positive | None = Field(
+        None,
+        description="the device's own CPU f_i^loc, in the unit of servers[].cpu (cycles/s); when given, part "
+        "or all of the task may run on the device. A user with no usable link and no local_cpu is unserved.",
+    )
 
 
 class ServerIn(RequestModel):
-    id: Identifier
-    cpu: Positive
+    """An edge server with its own band and CPU."""
+
+    id: Identifier = Field(description="unique among the servers")
+    cpu: Positive = Field(description="the server's CPU capacity f_j, in cycles/s, shared by its users")
 
 
 class LinkIn(RequestModel):
-    user: Identifier
-    server: Identifier
-    gain: Gain
+    """One user-server link of the sparse form; an absent pair has no link."""
+
+    user: Identifier = Field(description="a users[].id")
+    server: Identifier = Field(description="a servers[].id")
+    gain: Gain = Field(description="the channel power gain h_ij (linear, not dB); 0 means no link")
+
+
+class WarmStartIn(RequestModel):
+    """One user's association in the previous slot."""
+
+    user: Identifier = Field(description="a users[].id (unknown ids are ignored)")
+    server: Identifier | None = Field(
+        description="the servers[].id it sent its task to, or null when it computed locally (unknown or "
+        "unlinked servers are ignored)"
+    )
 
 
 # The physical defaults are the core's (the paper's), defined once in service.core.problem.Params.
@@ -42,65 +63,94 @@ _DEFAULTS = Params()
 
 
 class ParamsIn(RequestModel):
-    bandwidth: Positive = _DEFAULTS.bandwidth
-    noise_power: Positive = _DEFAULTS.noise_power
-    cycles_per_bit: Positive = _DEFAULTS.cycles_per_bit
-    p_max: Positive = _DEFAULTS.p_max
+    """The cell's physical constants (docs/MODEL.md); every one defaults to the paper's value."""
+
+    bandwidth: Positive = Field(_DEFAULTS.bandwidth, description="b, each server's own band, in Hz")
+    noise_power: Positive = Field(
+        _DEFAULTS.noise_power, description="sigma^2, the noise power over one server's whole band, in W"
+    )
+    cycles_per_bit: Positive = Field(_DEFAULTS.cycles_per_bit, description="c, CPU cycles per task bit")
+    p_max: Positive = Field(_DEFAULTS.p_max, description="each user's transmit power budget over all its links, in W")
+
+
+EXAMPLE_CELL = {
+    "users": [{"id": "u1", "task_size": 0.42}, {"id": "u2", "task_size": 0.7, "local_cpu": 0.2}],
+    "servers": [{"id": "s1", "cpu": 0.8}, {"id": "s2", "cpu": 0.5}],
+    "channel_gains": [[0.31, 0.05], [0.12, 0.6]],
+}
 
 
 class AllocateRequest(RequestModel):
     """One cell. Give exactly one of ``channel_gains`` (dense N×M) and ``links`` (sparse)."""
 
-    users: list[UserIn] = Field(min_length=1)
-    servers: list[ServerIn] = Field(min_length=1)
-    channel_gains: list[list[Gain]] | None = None
-    links: list[LinkIn] | None = None
-    params: ParamsIn | None = None
-    solver: str = "lognn"
-
-    model_config = ConfigDict(
-        json_schema_extra={
-            "examples": [
-                {
-                    "users": [{"id": "u1", "task_size": 0.42}, {"id": "u2", "task_size": 0.7}],
-                    "servers": [{"id": "s1", "cpu": 0.8}],
-                    "channel_gains": [[0.31], [0.12]],
-                    "params": {"bandwidth": 1.0, "noise_power": 1e-9, "cycles_per_bit": 1.0, "p_max": 1.0},
-                    "solver": "lognn",
-                }
-            ]
-        }
+    users: list[UserIn] = Field(min_length=1, description="the users; their order is the rows of channel_gains")
+    servers: list[ServerIn] = Field(
+        min_length=1, description="the servers; their order is the columns of channel_gains"
     )
+    channel_gains: list[list[Gain]] | None = Field(
+        None, description="dense N×M gains h_ij (linear), rows in users order, columns in servers order; 0 = no link"
+    )
+    links: list[LinkIn] | None = Field(None, description="sparse links; an absent pair has no link")
+    params: ParamsIn | None = Field(None, description="physical constants; the paper's defaults when omitted")
+    solver: str = Field("lognn", description="lognn, lognn-refine, local-search, ga or equal-split")
+    model_version: Identifier | None = Field(
+        None,
+        description="pin the model version that answers (404 model_version_not_found when the store has "
+        "no good version of that name); default: the active one",
+    )
+    time_budget_ms: Annotated[float, Field(gt=0, le=600_000)] | None = Field(
+        None, description="cap on an iterative solver's time (local-search, lognn-refine, ga), in ms"
+    )
+    warm_start: list[WarmStartIn] | None = Field(
+        None, description="the previous slot's association; iterative solvers start from it and never end worse"
+    )
+
+    model_config = ConfigDict(json_schema_extra={"examples": [EXAMPLE_CELL]})
 
 
 class AllocationOut(BaseModel):
-    user: str
-    server: str
-    offload: float
-    power: float
-    cpu: float
+    """One link (or a local share) with a nonzero decision; omitted links are all 0."""
+
+    user: str = Field(description="users[].id")
+    server: str | None = Field(description="servers[].id, or null for the share computed on the device")
+    offload: float = Field(description="x_ij, the share of the task sent on this link (or computed locally)")
+    power: float = Field(description="p_ij, transmit power on this link, in W (0 for a local share)")
+    cpu: float = Field(
+        description="f_ij, the CPU the server gives this share, in cycles/s (local_cpu for a local share)"
+    )
 
 
 class UserDelayOut(BaseModel):
-    id: str
-    delay: float
-    transmission_delay: float
-    computing_delay: float
+    id: str = Field(description="users[].id")
+    delay: float = Field(description="D_i = transmission + computing, in seconds (task units / rate units)")
+    transmission_delay: float = Field(description="sum_j d_i x_ij / r_ij")
+    computing_delay: float = Field(description="sum_j c d_i x_ij / f_ij, plus c d_i x_i0 / f_i^loc")
 
 
 class DelaySummary(BaseModel):
-    mean: float
-    total: float
-    max: float
+    mean: float = Field(description="mean over served users of D_i (the paper's figure)")
+    total: float = Field(description="sum over served users of D_i")
+    max: float = Field(description="the worst served user's D_i")
+    served: int = Field(description="the number of users the figures cover (all users but the unserved)")
 
 
 class AllocateResponse(BaseModel):
     model_version: str | None = Field(description="the model that served the request; null when none is loaded")
     solver: str = Field(description="the solver that produced the answer (local-search while no model is ready)")
+    pipeline: str | None = Field(
+        None, description="for lognn: which candidate won on the exact objective, 'network' or 'best-snr floor'"
+    )
     allocations: list[AllocationOut]
-    users: list[UserDelayOut]
-    predicted_delay: DelaySummary
-    inference_ms: float
+    users: list[UserDelayOut] = Field(description="every served user's delay")
+    unserved: list[str] = Field(description="users with no usable link and no local CPU: no allocation, no delay")
+    predicted_delay: DelaySummary = Field(description="the objective evaluated on exactly the returned numbers")
+    inference_ms: float = Field(description="the solver's wall time inside the server, in ms")
+
+
+class BatchRequest(RequestModel):
+    """Several cells in one request; each is answered on its own."""
+
+    cells: list[AllocateRequest] = Field(min_length=1, description="allocate bodies")
 
 
 class FinetuneRequest(RequestModel):
@@ -156,3 +206,9 @@ class ErrorBody(BaseModel):
 
 class ErrorResponse(BaseModel):
     error: ErrorBody
+
+
+class BatchResponse(BaseModel):
+    results: list[AllocateResponse | ErrorResponse] = Field(
+        description="one item per cell, in order: an allocate answer, or {'error': {...}} for that cell alone"
+    )

@@ -12,13 +12,21 @@ from typing import Any
 
 import torch
 
-from service.core.data import held_out_set
 from service.core.model import LOGNN, LOGNNConfig
 from service.core.problem import Scenario
 from service.core.training import SAMPLES_PER_EPOCH, Callback, FitResult, TimeLimit, TrainConfig, TrainingState, fit
 from service.storage import Checkpointing, load_checkpoint, model_from_checkpoint, open_store, publish_model
 
-QUICK = {"steps": 30, "batch_size": 8, "eval_every": 15, "max_servers": 6, "held_out": 8, "learning_rate": 1e-3}
+# A run of seconds for smoke tests: small groups of three small families, one held-out cell each.
+QUICK = {
+    "steps": 30,
+    "batch_size": 8,
+    "eval_every": 15,
+    "held_out": 1,
+    "target_links": 500,
+    "learning_rate": 1e-3,
+    "families": {"paper": 1.0, "pathloss": 1.0, "hotspots": 1.0},
+}
 
 
 class ProgressBar(Callback):
@@ -107,12 +115,12 @@ def run_train(args: argparse.Namespace) -> int:
     config = config_from_args(args, resume["train_config"] if resume else None)
     torch.set_num_threads(config.threads)
     model = initial_model(args, config)
-    validation = held_out_set(config.held_out, distribution=config.distribution())
+    validation = config.validation_set()
     callbacks: list[Callback] = [ProgressBar(), Checkpointing(args.out, config)]
     if args.time_limit is not None:
         callbacks.append(TimeLimit(args.time_limit))
     started = time.monotonic()
-    result = fit(model, config.distribution(), config, validation, callbacks, resume=resume)
+    result = fit(model, config.mixture(), config, validation, callbacks, resume=resume)
     wall = time.monotonic() - started
     print(json.dumps({"best": result.best_metrics, "wall_s": round(wall, 1), "out": str(args.out)}))
     if args.publish is not None:
@@ -142,11 +150,9 @@ def publish(
 
         metrics["bench_quality_quick"] = quality_summary(model, quick=True)
     training_data = {
-        "distribution": "paper U(0,1)",
-        "servers": [config.min_servers, config.max_servers],
-        "users_per_server": [config.min_ratio, config.max_ratio],
-        "real_units_fraction": config.real_units_fraction,
-        "sparse_fraction": config.sparse_fraction,
+        "distribution": "scenario family mixture",
+        "families": config.families,
+        "target_links": config.target_links,
         "steps_run": last.get("step", 0),
         "wall_s": last.get("elapsed_s"),
         "seed": config.seed,

@@ -6,6 +6,7 @@ solver through :func:`measure`, so a figure from one of them means the same in t
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -15,7 +16,7 @@ import torch
 
 from service.core.model import LOGNN
 from service.core.postprocess import DEFAULT_PIPELINE, allocate
-from service.core.problem import Allocation, DelayReport, Scenario, checked_report
+from service.core.problem import Allocation, DelayReport, Scenario, checked_report, computing_lower_bound
 
 Allocator = Callable[[Scenario], Allocation]
 
@@ -61,25 +62,56 @@ def mean_of_means(measurements: Sequence[Measurement]) -> float:
     return statistics.mean(m.mean_delay for m in measurements)
 
 
-def model_allocator(model: LOGNN, pipeline: str = DEFAULT_PIPELINE) -> Allocator:
-    """The model's feasible allocation of one scenario, in the scenario's own units."""
+def model_allocator(model: LOGNN, pipeline: str = DEFAULT_PIPELINE, floor: bool = True) -> Allocator:
+    """The model's feasible allocation of one scenario, in the scenario's own units (with or
+    without the safety floor of :func:`service.core.postprocess.decide`)."""
 
     def solve(scenario: Scenario) -> Allocation:
         batch = scenario.as_batch()
         with torch.no_grad():
-            return allocate(model, batch, pipeline).scenario(batch, 0)
+            return allocate(model, batch, pipeline, floor).scenario(batch, 0)
 
     return solve
 
 
-def model_mean_delay(model: LOGNN, scenarios: Sequence[Scenario], pipeline: str = DEFAULT_PIPELINE) -> float:
-    """Exact mean per-user delay of the model's allocations, averaged over ``scenarios``;
-    the model is evaluated in eval mode and put back in the mode it was in."""
+def log_ratio_score(measurements: Sequence[Measurement], scenarios: Sequence[Scenario]) -> float:
+    """The mean over scenarios of log(mean delay / computing lower bound): a scale-free
+    figure (lower is better) that cells in different units can be averaged on."""
+    if not measurements:
+        raise ValueError("no measurements to score")
+    logs = []
+    for measurement, scenario in zip(measurements, scenarios, strict=True):
+        bound = float(computing_lower_bound(scenario.as_batch())[0])
+        ratio = measurement.mean_delay / bound
+        logs.append(math.log(ratio) if math.isfinite(ratio) and ratio > 0 else math.inf)
+    return statistics.fmean(logs)
+
+
+@dataclass(frozen=True)
+class ModelFigures:
+    """A model's held-out figures: the mean of the scenarios' mean delays (in their own
+    units) and the scale-free :func:`log_ratio_score`."""
+
+    mean_delay: float
+    score: float
+
+
+def model_figures(model: LOGNN, scenarios: Sequence[Scenario], pipeline: str = DEFAULT_PIPELINE,
+                  floor: bool = False) -> ModelFigures:
+    """The model's own figures on ``scenarios`` (by default without the safety floor, so the
+    floor cannot hide what the network does); evaluated in eval mode, then put back."""
     if not scenarios:
-        raise ValueError("model_mean_delay needs at least one scenario")
+        raise ValueError("model_figures needs at least one scenario")
     was_training = model.training
     model.eval()
     try:
-        return mean_of_means(measure_all(model_allocator(model, pipeline), scenarios))
+        measurements = measure_all(model_allocator(model, pipeline, floor), scenarios)
     finally:
         model.train(was_training)
+    return ModelFigures(mean_of_means(measurements), log_ratio_score(measurements, scenarios))
+
+
+def model_mean_delay(model: LOGNN, scenarios: Sequence[Scenario], pipeline: str = DEFAULT_PIPELINE,
+                     floor: bool = False) -> float:
+    """Exact mean per-user delay of the model's allocations, averaged over ``scenarios``."""
+    return model_figures(model, scenarios, pipeline, floor).mean_delay

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Callable
+
+import torch
 
 from service.core.model import LOGNN
 from service.core.problem import Allocation, Scenario
@@ -11,25 +13,41 @@ from service.core.problem import Allocation, Scenario
 
 @dataclass(frozen=True)
 class SolverContext:
-    """What a solver may use besides the scenario: the active model, a seed, a time budget."""
+    """What a solver may use besides the scenario.
+
+    ``model``: the model answering (model solvers only); ``seed``; ``time_budget_s``: the
+    wall time an iterative solver may spend (None: its own default); ``warm_start``: the
+    previous slot's association, [N] server index per user, -1 for local, -2 for no hint
+    (iterative solvers start from it and never end worse than it).
+    """
 
     model: LOGNN | None = None
     seed: int = 0
     time_budget_s: float | None = None
+    warm_start: torch.Tensor | None = None
 
 
-SolveFn = Callable[[Scenario, SolverContext], Allocation]
+@dataclass(frozen=True)
+class SolverAnswer:
+    """A solver's feasible allocation, and for ``lognn`` which candidate won (``pipeline``)."""
+
+    allocation: Allocation
+    pipeline: str | None = None
+
+
+SolveFn = Callable[[Scenario, SolverContext], SolverAnswer]
 
 
 @dataclass(frozen=True)
 class SolverSpec:
     """A named solver: ``solve`` maps a scenario in the caller's units to an exactly feasible
-    allocation of the same shape."""
+    allocation of the same shape. ``iterative`` solvers honour time budgets and warm starts."""
 
     name: str
     solve: SolveFn
     needs_model: bool
     description: str
+    iterative: bool = False
 
 
 def require_model(context: SolverContext, name: str) -> LOGNN:

@@ -1,16 +1,19 @@
-"""``lognn``: one LOGNN forward pass plus the default exact post-processing pipeline."""
+"""``lognn``: one LOGNN forward pass, the default exact post-processing pipeline, and the
+safety floor (:func:`service.core.postprocess.decide`)."""
 
 from __future__ import annotations
 
-from service.core.postprocess import allocate
-from service.core.problem import Allocation, Scenario
+from service.core.postprocess import decide
+from service.core.problem import Scenario
 
-from .base import SolverContext, SolverSpec, require_model
+from .base import SolverAnswer, SolverContext, SolverSpec, require_model
 
 
-def _solve(scenario: Scenario, context: SolverContext) -> Allocation:
+def _solve(scenario: Scenario, context: SolverContext) -> SolverAnswer:
     batch = scenario.as_batch()
-    return allocate(require_model(context, "lognn"), batch).scenario(batch, 0)
+    decision = decide(require_model(context, "lognn"), batch)
+    return SolverAnswer(decision.allocation.scenario(batch, 0), decision.source[0])
 
 
-SPEC = SolverSpec("lognn", _solve, needs_model=True, description="one LOGNN forward pass plus feasible post-processing")
+SPEC = SolverSpec("lognn", _solve, needs_model=True,
+                  description="one LOGNN forward pass, exact post-processing, never worse than a best-SNR floor")

@@ -56,7 +56,7 @@ def transmission_rates(batch: Batch, power: torch.Tensor) -> torch.Tensor:
     return batch.per_link(batch.bandwidth) * torch.log1p(sinr) / LN2
 
 
-def _share_delay(work: torch.Tensor, share: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+def share_delay(work: torch.Tensor, share: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
     """``work / speed`` where ``share`` > 0 (+inf where speed is 0), exactly 0 where share is 0.
 
     The denominators of the branch that is not selected are replaced by 1, so gradients
@@ -77,8 +77,8 @@ def link_delays(batch: Batch, allocation: Allocation) -> tuple[torch.Tensor, tor
     offload = allocation.offload
     bits = batch.task_size[batch.link_user] * offload
     rate = transmission_rates(batch, allocation.power)
-    transmission = _share_delay(bits, offload, rate)
-    computing = _share_delay(batch.per_link(batch.cycles_per_bit) * bits, offload, allocation.cpu_share)
+    transmission = share_delay(bits, offload, rate)
+    computing = share_delay(batch.per_link(batch.cycles_per_bit) * bits, offload, allocation.cpu_share)
     return transmission, computing
 
 
@@ -86,7 +86,7 @@ def local_share_delays(batch: Batch, local_offload: torch.Tensor) -> torch.Tenso
     """[U] c d x0 / f_loc for local shares ``local_offload`` [U] (0 where x0 = 0, +inf where
     x0 > 0 and the device has no CPU)."""
     cycles = batch.per_user(batch.cycles_per_bit) * batch.task_size * local_offload
-    return _share_delay(cycles, local_offload, batch.local_cpu)
+    return share_delay(cycles, local_offload, batch.local_cpu)
 
 
 def local_delays(batch: Batch, allocation: Allocation) -> torch.Tensor:
@@ -255,7 +255,7 @@ def relaxed_user_delays(batch: Batch, offload: torch.Tensor, local_offload: torc
     sinr = received / (others_at_server(batch, heard) + batch.per_link(batch.noise_power))
     rate = batch.per_link(batch.bandwidth) * torch.log1p(sinr) / LN2 + rate_floor
     bits = batch.task_size[batch.link_user] * offload
-    transmission = _share_delay(bits, offload, rate)
+    transmission = share_delay(bits, offload, rate)
     cpu = kkt_cpu_split(batch, offload, eps=sqrt_eps)
-    computing = _share_delay(batch.per_link(batch.cycles_per_bit) * bits, offload, cpu)
+    computing = share_delay(batch.per_link(batch.cycles_per_bit) * bits, offload, cpu)
     return _user_delays(batch, transmission, computing, local_share_delays(batch, local_offload))

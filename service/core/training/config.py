@@ -4,8 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 
-from service.core.data import PaperDistribution
+from service.core.data import DEFAULT_WEIGHTS, FAMILIES, Mixture, reference_set
 from service.core.postprocess import DEFAULT_PIPELINE
+from service.core.problem import Scenario
+
+# Seed of the validation cells: fixed so every run, checkpoint and benchmark sees the same ones,
+# and different from the reference sets' seed, so benchmarks do not score on training's choice.
+HELD_OUT_SEED = 20240918
 
 # Paper: 2048 training samples per epoch.
 SAMPLES_PER_EPOCH = 2048
@@ -13,7 +18,13 @@ SAMPLES_PER_EPOCH = 2048
 
 @dataclass
 class TrainConfig:
-    """Every knob of one training run; ``lognn train --config FILE`` reads these names."""
+    """Every knob of one training run; ``lognn train --config FILE`` reads these names.
+
+    Pretraining draws its batches from the scenario families' :class:`Mixture`: each step is
+    one group of cells of one family and one size, about ``target_links`` links in all
+    (between 2 and ``batch_size`` cells). ``families`` weights the families; ``held_out``
+    cells of every family with a positive weight form the validation set.
+    """
 
     steps: int = 200
     learning_rate: float = 1e-4
@@ -27,27 +38,24 @@ class TrainConfig:
     sqrt_eps: float = 1e-12
     eval_pipeline: str = DEFAULT_PIPELINE
     threads: int = 1
-    min_servers: int = 2
-    max_servers: int = 35
-    min_ratio: float = 2.0
-    max_ratio: float = 4.0
-    real_units_fraction: float = 0.1
-    sparse_fraction: float = 0.1
-    held_out: int = 48
-    equal_links: bool = True
+    families: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
+    target_links: int = 10_000
+    held_out: int = 4
     model: dict = field(default_factory=dict)
 
-    def distribution(self) -> PaperDistribution:
-        return PaperDistribution(
-            self.min_servers,
-            self.max_servers,
-            self.min_ratio,
-            self.max_ratio,
-            group_size=self.batch_size,
-            real_units_fraction=self.real_units_fraction,
-            sparse_fraction=self.sparse_fraction,
-            equal_links=self.equal_links,
-        )
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.families) - set(FAMILIES))
+        if unknown:
+            raise ValueError(f"unknown families {unknown}; known: {sorted(FAMILIES)}")
+
+    def mixture(self) -> Mixture:
+        return Mixture(weights=self.families, target_links=self.target_links, min_cells=min(2, self.batch_size),
+                       max_cells=self.batch_size)
+
+    def validation_set(self) -> list[Scenario]:
+        """``held_out`` fixed cells of every family in the mix (the same on every run)."""
+        return [cell for name, weight in self.families.items() if weight > 0
+                for cell in reference_set(name, self.held_out, seed=HELD_OUT_SEED)]
 
     @classmethod
     def from_dict(cls, values: dict) -> TrainConfig:

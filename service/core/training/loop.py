@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
-from service.core.evaluation import model_mean_delay
+from service.core.evaluation import model_figures
 from service.core.model import LOGNN
 from service.core.problem import Batch, Scenario, collate
 
@@ -91,16 +91,17 @@ class FitResult:
 
 
 def validation_metrics(model: LOGNN, scenarios: Sequence[Scenario], config: TrainConfig) -> dict[str, float]:
-    """Held-out relaxed loss and exact mean delay (the model is switched to eval and back)."""
+    """Held-out relaxed loss, exact mean delay and scale-free score
+    (:func:`service.core.evaluation.log_ratio_score`) of the model's own answers."""
     was_training = model.training
     model.eval()
     try:
         with torch.no_grad():
             losses = [float(training_loss(model, collate([s]), config)) for s in scenarios]
-        delay = model_mean_delay(model, scenarios, config.eval_pipeline)
+        figures = model_figures(model, scenarios, config.eval_pipeline)
     finally:
         model.train(was_training)
-    return {"loss": sum(losses) / len(losses), "mean_delay": delay}
+    return {"loss": sum(losses) / len(losses), "mean_delay": figures.mean_delay, "score": figures.score}
 
 
 Sampler = Callable[[torch.Generator], list[Scenario]]
@@ -193,7 +194,7 @@ def _evaluate(
     metrics = {"step": state.step, "train_loss": train_loss, "elapsed_s": round(state.elapsed_s, 1)}
     if validation:
         metrics.update(validation_metrics(state.model, validation, config))
-        if not state.best_metrics or metrics["mean_delay"] < state.best_metrics["mean_delay"]:
+        if not state.best_metrics or metrics["score"] < state.best_metrics.get("score", math.inf):
             state.best_metrics = dict(metrics)
             state.best_state = copy.deepcopy(state.model.state_dict())
     else:
