@@ -14,7 +14,7 @@ import contextvars
 import logging
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -25,7 +25,8 @@ import torch
 from model_store import ModelStore, StoreError
 from service.core.data import paper_scenario
 from service.core.model import LOGNN
-from service.core.problem import Allocation, DelayReport, Scenario, checked_report
+from service.core.postprocess import decide
+from service.core.problem import Allocation, DelayReport, NumericalRangeError, Scenario, checked_report, collate
 from service.jobs import JobRunner
 from service.metrics import Metrics
 from service.settings import Settings
@@ -50,13 +51,33 @@ class Serving:
 
 @dataclass(frozen=True)
 class Solution:
-    """A feasible allocation of one scenario, its exact delay and who produced it how fast."""
+    """A feasible allocation of one scenario, its exact delay and who produced it how fast;
+    ``pipeline`` names the candidate that won for ``lognn``."""
 
     solver: str
     model_version: str | None
     allocation: Allocation
     report: DelayReport
     inference_s: float
+    pipeline: str | None = None
+
+
+class UnknownModelVersion(LookupError):
+    """A pinned model version that the store has no good version of."""
+
+
+class UnanswerableCell(ValueError):
+    """No solver, the fallback included, produced a feasible answer with a finite delay."""
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """What a request may ask of one solve besides the solver: a pinned model version, a time
+    budget in seconds, and a warm start ([N] server per user, -1 local, -2 no hint)."""
+
+    model_version: str | None = None
+    time_budget_s: float | None = None
+    warm_start: torch.Tensor | None = None
 
 
 def resolve_device(setting: str) -> torch.device:
@@ -82,6 +103,8 @@ class Service:
         self.recent_traffic: deque[Scenario] = deque(maxlen=settings.recent_traffic)
         self.allocate_in_flight = 0
         self._activation = threading.Lock()
+        self._pinned: OrderedDict[str, Serving] = OrderedDict()
+        self._pinned_lock = threading.Lock()
         self.executor = ThreadPoolExecutor(
             settings.solver_workers,
             thread_name_prefix="solver",
@@ -212,6 +235,40 @@ class Service:
             return None, problems
         version = serving.version if serving and spec.needs_model else self.model_version
         return Solution(spec.name, version, exact, report, elapsed), problems
+
+    def solve_lognn_together(
+        self, scenarios: list[Scenario], options: list[SolveOptions]
+    ) -> list[Solution | Exception]:
+        """``lognn`` answers of several scenarios from one batched forward pass and batched
+        post-processing (with the model of the first's options, which all must share), each
+        checked like :meth:`solve`. A scenario whose answer fails the check, or a batch that
+        cannot be normalised as a whole, is solved alone; its error is its item."""
+        serving = self.serving_for(options[0].model_version)
+        started = time.perf_counter()
+        batch = collate(scenarios)
+        try:
+            decision = decide(serving.model, batch) if serving is not None else None
+        except NumericalRangeError:
+            decision = None
+        if decision is None or serving is None:
+            return [self._solve_or_error(scenario, option) for scenario, option in zip(scenarios, options, strict=True)]
+        elapsed = (time.perf_counter() - started) / len(scenarios)
+        solutions: list[Solution | Exception] = []
+        for index, (scenario, option) in enumerate(zip(scenarios, options, strict=True)):
+            exact = decision.allocation.scenario(batch, index).to(torch.float64)
+            report, problems = checked_report(scenario, exact)
+            if report is None or problems:
+                solutions.append(self._solve_or_error(scenario, option))
+                continue
+            self.metrics.inference_time.labels("lognn").observe(elapsed)
+            solutions.append(Solution("lognn", serving.version, exact, report, elapsed, decision.source[index]))
+        return solutions
+
+    def _solve_or_error(self, scenario: Scenario, options: SolveOptions) -> Solution | Exception:
+        try:
+            return self.solve(scenario, "lognn", options)
+        except (NumericalRangeError, UnanswerableCell, UnknownModelVersion) as error:
+            return error
 
     def remember(self, scenario: Scenario) -> None:
         if self.recent_traffic.maxlen:

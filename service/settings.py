@@ -44,6 +44,12 @@ class Settings(BaseSettings):
     admin_token: SecretStr | None = None
 
     recent_traffic: int = Field(256, ge=0, description="scenarios kept from /allocate for fine-tuning")
+    pinned_models: int = Field(
+        4,
+        ge=1,
+        description="model versions other than the serving one kept loaded for "
+        "requests that pin a model_version (least recently used evicted first)",
+    )
     finetune_max_steps: int = Field(5000, ge=1)
     finetune_max_scenarios: int = Field(2048, ge=1)
     finetune_holdout_fraction: float = Field(0.25, gt=0, lt=1)

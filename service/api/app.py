@@ -21,9 +21,9 @@ from service.settings import Settings
 from .errors import install_handlers
 from .middleware import ServiceMiddleware
 from .routes import router
-from .schemas import AllocateRequest, FinetuneRequest
+from .schemas import AllocateRequest, BatchRequest, FinetuneRequest
 
-BODY_MODELS = (AllocateRequest, FinetuneRequest)
+BODY_MODELS = (AllocateRequest, BatchRequest, FinetuneRequest)
 
 
 def _openapi(app: FastAPI) -> Callable[[], dict]:

@@ -61,9 +61,13 @@ def invalid(problems: list[tuple[str | None, str]], status: int = 422, code: str
     return ApiError(status, message, code=code, details=details)
 
 
+def error_body(error: ApiError) -> dict:
+    """The SPEC error body of ``error``."""
+    return {"error": {"code": error.code, "message": error.message, "details": error.details}}
+
+
 def error_response(error: ApiError) -> JSONResponse:
-    body = {"error": {"code": error.code, "message": error.message, "details": error.details}}
-    return JSONResponse(body, status_code=error.status, headers=error.headers)
+    return JSONResponse(error_body(error), status_code=error.status, headers=error.headers)
 
 
 def field_path(location: Iterable[str | int]) -> str:

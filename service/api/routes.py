@@ -14,18 +14,21 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ValidationError
 
 from model_store.store import CorruptVersion, UnknownVersion
+from service.core.problem import NumericalRangeError
 from service.core.training import split_held_out
 from service.jobs import JobConflict, JobFinished, JobRecord, JobSpec, UnknownJob
-from service.runtime import Service
+from service.runtime import Service, SolveOptions, UnanswerableCell, UnknownModelVersion
 from service.settings import Settings
 
 from .answers import response_body
 from .deps import ServiceDep, require_admin_token, require_api_token
-from .errors import ApiError, invalid, validation_problems
+from .errors import ApiError, error_body, invalid, validation_problems
 from .scenarios import ParsedScenario, bad_request, check_solver, read_scenario
 from .schemas import (
     AllocateRequest,
     AllocateResponse,
+    BatchRequest,
+    BatchResponse,
     ErrorResponse,
     FinetuneAccepted,
     FinetuneRequest,
@@ -111,10 +114,134 @@ async def allocate(request: Request, service: ServiceDep) -> Response:
 
 def _allocate(service: Service, raw: bytes) -> tuple[ParsedScenario, dict]:
     """Parse, check, solve and evaluate, all on a solver thread (large bodies stay off the loop)."""
-    body = parse_body(raw, AllocateRequest)
-    check_solver(body.solver, list(service.solvers))
-    parsed = read_scenario(body, service.settings)
-    return parsed, response_body(parsed, service.solve(parsed.scenario, body.solver))
+    return answer_cell(service, parse_body(raw, AllocateRequest))
+
+
+def answer_cell(service: Service, body: AllocateRequest, prefix: str = "") -> tuple[ParsedScenario, dict]:
+    """One cell's answer, or an :class:`ApiError` naming what is wrong with it."""
+    parsed, options = prepare_cell(service, body, prefix)
+    try:
+        solution = service.solve(parsed.scenario, body.solver, options)
+    except (UnknownModelVersion, NumericalRangeError, UnanswerableCell) as error:
+        raise solve_error(error, parsed, prefix) from None
+    return parsed, response_body(parsed, solution)
+
+
+def prepare_cell(service: Service, body: AllocateRequest, prefix: str = "") -> tuple[ParsedScenario, SolveOptions]:
+    """The cell's scenario and solve options, after every check that needs no solver."""
+    check_solver(body.solver, list(service.solvers), field=f"{prefix}solver")
+    parsed = read_scenario(body, service.settings, prefix)
+    if parsed.scenario.num_users == 0:
+        message = (
+            f"every user of the cell is unserved (no usable link and no local_cpu): {', '.join(parsed.unserved[:5])}"
+        )
+        raise invalid([(f"{prefix}users", message)])
+    budget = None if body.time_budget_ms is None else body.time_budget_ms / 1000.0
+    return parsed, SolveOptions(body.model_version, budget, parsed.warm_start)
+
+
+def solve_error(error: Exception, parsed: ParsedScenario, prefix: str) -> ApiError:
+    """The error answer of a cell that could not be solved."""
+    if isinstance(error, UnknownModelVersion):
+        return ApiError(
+            404,
+            str(error),
+            code="model_version_not_found",
+            details=[{"field": f"{prefix}model_version", "message": str(error)}],
+        )
+    if isinstance(error, NumericalRangeError):
+        return invalid(
+            [(parsed.field_of(error), f"the cell is numerically out of range: {error.message}")],
+            code="numerically_out_of_range",
+        )
+    return invalid([(None, str(error))], code="unanswerable")
+
+
+@router.post(
+    "/allocate/batch",
+    response_model=BatchResponse,
+    tags=["allocate"],
+    responses={**ERRORS, 200: {"description": "one answer or error per cell, in order"}},
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/BatchRequest"}}},
+        }
+    },
+    dependencies=[Depends(require_api_token)],
+)
+async def allocate_batch(request: Request, service: ServiceDep) -> Response:
+    """Allocate several cells at once; lognn cells share batched forward passes."""
+    settings = service.settings
+    if service.allocate_in_flight >= settings.max_concurrent_requests:
+        raise ApiError(
+            429,
+            f"{service.allocate_in_flight} /allocate requests are in flight, the limit is "
+            f"{settings.max_concurrent_requests}; retry later",
+            headers={"Retry-After": str(settings.retry_after_s)},
+        )
+    service.allocate_in_flight += 1
+    try:
+        raw = await read_raw_body(request, settings)
+        answered, results = await service.run(_allocate_batch, service, raw)
+    finally:
+        service.allocate_in_flight -= 1
+    for parsed in answered:
+        service.remember(parsed.scenario)
+    request.state.solver = "batch"
+    return JSONResponse({"results": results}, headers={"X-Model-Version": service.model_version or "none"})
+
+
+def _allocate_batch(service: Service, raw: bytes) -> tuple[list[ParsedScenario], list[dict]]:
+    """Every cell's answer or error; the lognn cells of one model are solved together."""
+    body = parse_body(raw, BatchRequest)
+    check_batch_limits(body.cells, service.settings)
+    results: list[dict | None] = [None] * len(body.cells)
+    answered: list[ParsedScenario] = []
+    together: dict[str | None, list[tuple[int, ParsedScenario, SolveOptions]]] = {}
+    for index, cell in enumerate(body.cells):
+        prefix = f"cells[{index}]."
+        try:
+            if cell.solver == "lognn":
+                parsed, options = prepare_cell(service, cell, prefix)
+                together.setdefault(cell.model_version, []).append((index, parsed, options))
+                continue
+            parsed, answer = answer_cell(service, cell, prefix)
+        except ApiError as error:
+            results[index] = error_body(error)
+            continue
+        answered.append(parsed)
+        results[index] = answer
+    for group in together.values():
+        solutions = service.solve_lognn_together([p.scenario for _, p, _ in group], [o for _, _, o in group])
+        for (index, parsed, _), solution in zip(group, solutions, strict=True):
+            if isinstance(solution, Exception):
+                results[index] = error_body(solve_error(solution, parsed, f"cells[{index}]."))
+            else:
+                answered.append(parsed)
+                results[index] = response_body(parsed, solution)
+    return answered, [result for result in results if result is not None]
+
+
+def check_batch_limits(cells: list[AllocateRequest], settings: Settings) -> None:
+    """413 when the batch as a whole is over the users, servers or links limits."""
+    users = sum(len(cell.users) for cell in cells)
+    servers = sum(len(cell.servers) for cell in cells)
+    links = sum(
+        len(cell.users) * len(cell.servers) if cell.channel_gains is not None else len(cell.links or ())
+        for cell in cells
+    )
+    problems: list[tuple[str | None, str]] = [
+        ("cells", f"the batch has {count} {name} in all, the limit is {limit}")
+        for name, count, limit in (
+            ("users", users, settings.max_users),
+            ("servers", servers, settings.max_servers),
+            ("links", links, settings.max_links),
+        )
+        if count > limit
+    ]
+    if problems:
+        raise invalid(problems, status=413)
 
 
 # -- /finetune -----------------------------------------------------------------------------

@@ -1,76 +1,161 @@
 """From a validated :class:`AllocateRequest` to a :class:`Scenario`, with the checks pydantic cannot do.
 
 pydantic has already checked types, signs and finiteness. Here come the size limits (413),
-the cross-field rules (one link form, unique ids, matrix shape, known link ends, a usable
-link per user) and the mapping between ids and tensor indices.
+the cross-field rules (one link form, unique ids, matrix shape, known link ends) and the
+mapping between ids and tensor indices. Users with no positive-gain link and no local CPU
+are unserved: they are left out of the scenario and listed in the answer (docs/API.md).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
 from service.api.errors import ApiError, invalid
-from service.api.schemas import AllocateRequest
-from service.core.problem import Params, Scenario
+from service.api.schemas import AllocateRequest, UserIn
+from service.core.problem import NumericalRangeError, Params, Scenario
 from service.settings import Settings
+
+# A warm start's "no hint" for a user, and its "computes locally" (solvers.base.SolverContext).
+NO_HINT = -2
+LOCAL_HINT = -1
 
 
 @dataclass(frozen=True)
 class ParsedScenario:
+    """The core's scenario of one request and how its indices map back to the request.
+
+    ``user_ids`` and ``user_positions`` are the served users (in scenario order) and their
+    positions in ``users``; ``link_fields`` names each scenario link's place in the body.
+    ``warm_start`` is [N] server index per served user, -1 local, -2 no hint, or None.
+    """
+
     scenario: Scenario
     user_ids: list[str]
     server_ids: list[str]
+    unserved: list[str]
+    user_positions: list[int]
+    link_fields: list[str]
+    prefix: str = ""
+    warm_start: torch.Tensor | None = None
+
+    def field_of(self, error: NumericalRangeError) -> str | None:
+        """The request field that a numerical-range error of the scenario points at."""
+        index = error.index
+        if error.entity == "params":
+            return f"{self.prefix}params.{error.quantity}"
+        if index is None:
+            return None
+        if error.entity == "user":
+            user = f"{self.prefix}users[{self.user_positions[index]}]"
+            # "gain" or "cpu" at a user: none of its options is usable, which is the user's whole row.
+            return f"{user}.{error.quantity}" if error.quantity in ("task_size", "local_cpu") else user
+        if error.entity == "server":
+            return f"{self.prefix}servers[{index}].cpu"
+        return self.link_fields[index] if index < len(self.link_fields) else None
 
 
 def read_scenario(body: AllocateRequest, settings: Settings, prefix: str = "") -> ParsedScenario:
-    """Check ``body`` against the limits and the SPEC rules; raises :class:`ApiError` (413 or 422)."""
-    _check_limits(body, settings, prefix)
+    """Check ``body`` against the limits and the contract's rules; raises :class:`ApiError` (413 or 422)."""
+    check_limits(body, settings, prefix)
     problems = _link_form_problems(body, prefix)
     problems += _duplicate_ids(body.users, f"{prefix}users") + _duplicate_ids(body.servers, f"{prefix}servers")
     if problems:
         raise invalid(problems)
-    user_ids = [user.id for user in body.users]
     server_ids = [server.id for server in body.servers]
-    params = Params(**body.params.model_dump()) if body.params else Params()
-    task = [user.task_size for user in body.users]
-    cpu = [server.cpu for server in body.servers]
     if body.channel_gains is not None:
-        problems = _dense_shape_problems(body.channel_gains, len(user_ids), len(server_ids), prefix)
+        problems = _dense_shape_problems(body.channel_gains, len(body.users), len(server_ids), prefix)
         if problems:
             raise invalid(problems)
-        scenario = Scenario.from_dense(task, cpu, body.channel_gains, params)
+        users, servers, gains, fields = _dense_links(body.channel_gains, prefix)
     else:
-        triples, problems = _sparse_links(body, user_ids, server_ids, prefix)
+        users, servers, gains, fields, problems = _sparse_links(body, server_ids, prefix)
         if problems:
             raise invalid(problems)
-        scenario = Scenario.from_links(task, cpu, triples, params)
-    unlinked = torch.nonzero(~(scenario.gain > 0).any(-1)).flatten().tolist()
-    if unlinked:
-        raise invalid(
-            [
-                (f"{prefix}users[{i}]", f"user {user_ids[i]!r} ({prefix}users[{i}]) has no link with positive gain")
-                for i in unlinked
-            ]
-        )
-    return ParsedScenario(scenario, user_ids, server_ids)
+    return _served_scenario(body, server_ids, users, servers, gains, fields, prefix)
 
 
-def _check_limits(body: AllocateRequest, settings: Settings, prefix: str) -> None:
+def check_limits(body: AllocateRequest, settings: Settings, prefix: str = "") -> None:
+    """413 when a cell is over the configured users, servers or links."""
     link_entries = len(body.users) * len(body.servers) if body.channel_gains is not None else len(body.links or ())
     limits = [
         ("users", len(body.users), settings.max_users),
         ("servers", len(body.servers), settings.max_servers),
         ("channel_gains" if body.channel_gains is not None else "links", link_entries, settings.max_links),
     ]
-    problems = [
+    problems: list[tuple[str | None, str]] = [
         (f"{prefix}{name}", f"{prefix}{name} has {count} entries, the limit is {limit}")
         for name, count, limit in limits
         if count > limit
     ]
     if problems:
         raise invalid(problems, status=413)
+
+
+def _served_scenario(
+    body: AllocateRequest,
+    server_ids: list[str],
+    users: torch.Tensor,
+    servers: torch.Tensor,
+    gains: torch.Tensor,
+    fields: list[str],
+    prefix: str,
+) -> ParsedScenario:
+    """The scenario of the served users: linked users and users with a local CPU."""
+    local = torch.tensor([user.local_cpu or 0.0 for user in body.users], dtype=torch.float64)
+    linked = torch.zeros(len(body.users), dtype=torch.bool)
+    linked[users] = True
+    served = linked | (local > 0)
+    positions = torch.nonzero(served).flatten()
+    renumber = torch.full((len(body.users),), -1, dtype=torch.int64)
+    renumber[positions] = torch.arange(positions.shape[0])
+    task = torch.tensor([user.task_size for user in body.users], dtype=torch.float64)[positions]
+    cpu = torch.tensor([server.cpu for server in body.servers], dtype=torch.float64)
+    params = Params(**body.params.model_dump()) if body.params else Params()
+    scenario = Scenario.from_links(task, cpu, renumber[users], servers, gains, params, local[positions])
+    order = torch.argsort(renumber[users] * max(len(server_ids), 1) + servers, stable=True).tolist()
+    user_ids = [body.users[i].id for i in positions.tolist()]
+    unserved = [user.id for user, ok in zip(body.users, served.tolist(), strict=True) if not ok]
+    parsed = ParsedScenario(
+        scenario, user_ids, server_ids, unserved, positions.tolist(), [fields[k] for k in order], prefix
+    )
+    if body.warm_start:
+        return _with_warm_start(parsed, body)
+    return parsed
+
+
+def _with_warm_start(parsed: ParsedScenario, body: AllocateRequest) -> ParsedScenario:
+    """The warm start as server indices of the served users; unknown ids are ignored."""
+    user_index = {uid: i for i, uid in enumerate(parsed.user_ids)}
+    server_index = {sid: j for j, sid in enumerate(parsed.server_ids)}
+    hint = torch.full((len(parsed.user_ids),), NO_HINT, dtype=torch.int64)
+    for entry in body.warm_start or ():
+        user = user_index.get(entry.user)
+        if user is None:
+            continue
+        if entry.server is None:
+            hint[user] = LOCAL_HINT
+        elif entry.server in server_index:
+            hint[user] = server_index[entry.server]
+    return ParsedScenario(
+        parsed.scenario,
+        parsed.user_ids,
+        parsed.server_ids,
+        parsed.unserved,
+        parsed.user_positions,
+        parsed.link_fields,
+        parsed.prefix,
+        hint,
+    )
+
+
+def _dense_links(gains: list[list[float]], prefix: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[str]]:
+    matrix = torch.tensor(gains, dtype=torch.float64)
+    users, servers = torch.nonzero(matrix > 0, as_tuple=True)
+    fields = [f"{prefix}channel_gains[{i}][{j}]" for i, j in zip(users.tolist(), servers.tolist(), strict=True)]
+    return users, servers, matrix[users, servers], fields
 
 
 def _link_form_problems(body: AllocateRequest, prefix: str) -> list[tuple[str | None, str]]:
@@ -83,9 +168,9 @@ def _link_form_problems(body: AllocateRequest, prefix: str) -> list[tuple[str | 
     return []
 
 
-def _duplicate_ids(items, field: str) -> list[tuple[str, str]]:
+def _duplicate_ids(items: Sequence[UserIn] | Sequence, field: str) -> list[tuple[str | None, str]]:
     first_seen: dict[str, int] = {}
-    problems = []
+    problems: list[tuple[str | None, str]] = []
     for index, item in enumerate(items):
         if item.id in first_seen:
             problems.append(
@@ -99,7 +184,9 @@ def _duplicate_ids(items, field: str) -> list[tuple[str, str]]:
     return problems
 
 
-def _dense_shape_problems(gains: list[list[float]], users: int, servers: int, prefix: str) -> list[tuple[str, str]]:
+def _dense_shape_problems(
+    gains: list[list[float]], users: int, servers: int, prefix: str
+) -> list[tuple[str | None, str]]:
     field = f"{prefix}channel_gains"
     if len(gains) != users:
         return [(field, f"{field} has {len(gains)} rows, expected {users} (one per user)")]
@@ -111,12 +198,13 @@ def _dense_shape_problems(gains: list[list[float]], users: int, servers: int, pr
 
 
 def _sparse_links(
-    body: AllocateRequest, user_ids: list[str], server_ids: list[str], prefix: str
-) -> tuple[list[tuple[int, int, float]], list[tuple[str, str]]]:
-    user_index = {uid: i for i, uid in enumerate(user_ids)}
+    body: AllocateRequest, server_ids: list[str], prefix: str
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[str], list[tuple[str | None, str]]]:
+    user_index = {user.id: i for i, user in enumerate(body.users)}
     server_index = {sid: j for j, sid in enumerate(server_ids)}
     seen: dict[tuple[int, int], int] = {}
-    triples, problems = [], []
+    users, servers, gains, fields = [], [], [], []
+    problems: list[tuple[str | None, str]] = []
     for k, link in enumerate(body.links or ()):
         field = f"{prefix}links[{k}]"
         i, j = user_index.get(link.user), server_index.get(link.server)
@@ -132,8 +220,18 @@ def _sparse_links(
             )
             continue
         seen[i, j] = k
-        triples.append((i, j, link.gain))
-    return triples, problems
+        if link.gain > 0:
+            users.append(i)
+            servers.append(j)
+            gains.append(link.gain)
+            fields.append(f"{field}.gain")
+    return (
+        torch.tensor(users, dtype=torch.int64),
+        torch.tensor(servers, dtype=torch.int64),
+        torch.tensor(gains, dtype=torch.float64),
+        fields,
+        problems,
+    )
 
 
 def check_solver(name: str, known: list[str], field: str = "solver") -> None:

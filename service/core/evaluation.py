@@ -96,8 +96,9 @@ class ModelFigures:
     score: float
 
 
-def model_figures(model: LOGNN, scenarios: Sequence[Scenario], pipeline: str = DEFAULT_PIPELINE,
-                  floor: bool = False) -> ModelFigures:
+def model_figures(
+    model: LOGNN, scenarios: Sequence[Scenario], pipeline: str = DEFAULT_PIPELINE, floor: bool = False
+) -> ModelFigures:
     """The model's own figures on ``scenarios`` (by default without the safety floor, so the
     floor cannot hide what the network does); evaluated in eval mode, then put back."""
     if not scenarios:
@@ -111,7 +112,8 @@ def model_figures(model: LOGNN, scenarios: Sequence[Scenario], pipeline: str = D
     return ModelFigures(mean_of_means(measurements), log_ratio_score(measurements, scenarios))
 
 
-def model_mean_delay(model: LOGNN, scenarios: Sequence[Scenario], pipeline: str = DEFAULT_PIPELINE,
-                     floor: bool = False) -> float:
+def model_mean_delay(
+    model: LOGNN, scenarios: Sequence[Scenario], pipeline: str = DEFAULT_PIPELINE, floor: bool = False
+) -> float:
     """Exact mean per-user delay of the model's allocations, averaged over ``scenarios``."""
     return model_figures(model, scenarios, pipeline, floor).mean_delay

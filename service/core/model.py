@@ -51,6 +51,7 @@ LN2 = math.log(2.0)
 # The CSR products below are exact and tested; torch only warns that their API may change.
 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta", category=UserWarning)
 
+
 @dataclass(frozen=True)
 class LOGNNConfig:
     """Everything needed to rebuild a :class:`LOGNN`; checkpoints store :meth:`to_dict`.
@@ -79,7 +80,7 @@ class LOGNNConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict) -> "LOGNNConfig":
+    def from_dict(cls, values: dict) -> LOGNNConfig:
         """Rebuild from :meth:`to_dict`; keys this version does not know are ignored."""
         return cls(**{name: values[name] for name in cls.__dataclass_fields__ if name in values})
 
@@ -147,13 +148,20 @@ def link_graph(batch: Batch) -> LinkGraph:
     neighbours = torch.cat([link_server + users, link_user.index_select(0, by_server)])
     block_sources = neighbours * 2 + 1
     return LinkGraph(
-        link_user=link_user, link_server=link_server, user_rows=user_rows, server_rows=server_rows,
-        by_server=by_server, user_degree=user_degree, server_degree=server_degree,
+        link_user=link_user,
+        link_server=link_server,
+        user_rows=user_rows,
+        server_rows=server_rows,
+        by_server=by_server,
+        user_degree=user_degree,
+        server_degree=server_degree,
         block_rows=torch.cat([user_rows, server_rows[1:] + links]).to(torch.int32),
         block_nodes=neighbours.to(torch.int32),
         block_links=torch.cat([torch.arange(links, device=link_user.device), by_server]).to(torch.int32),
-        block_targets=torch.cat([link_user, sorted_servers.to(torch.int64) + users]) * 2, block_sources=block_sources,
-        head_pairs=torch.stack([link_user * 2, block_sources[:links]], dim=1))
+        block_targets=torch.cat([link_user, sorted_servers.to(torch.int64) + users]) * 2,
+        block_sources=block_sources,
+        head_pairs=torch.stack([link_user * 2, block_sources[:links]], dim=1),
+    )
 
 
 def _rows(degree: torch.Tensor) -> torch.Tensor:
@@ -161,16 +169,18 @@ def _rows(degree: torch.Tensor) -> torch.Tensor:
     return functional.pad(torch.cumsum(degree, 0), (1, 0))
 
 
-def weighted_sum(rows: torch.Tensor, columns: torch.Tensor, weights: torch.Tensor,
-                 values: torch.Tensor) -> torch.Tensor:
+def weighted_sum(
+    rows: torch.Tensor, columns: torch.Tensor, weights: torch.Tensor, values: torch.Tensor
+) -> torch.Tensor:
     """out[t] = sum over k in rows[t]:rows[t + 1] of weights[k] * values[columns[k]].
 
     Shapes: ``rows`` [T + 1], ``columns`` [K] (same integer dtype), ``weights`` [K],
     ``values`` [V, D] contiguous → [T, D]. One CSR sparse-times-dense product, so the [K, D]
     terms are never materialised; differentiable in ``weights`` and ``values``.
     """
-    matrix = torch.sparse_csr_tensor(rows, columns, weights, (rows.shape[0] - 1, values.shape[0]),
-                                     check_invariants=False)
+    matrix = torch.sparse_csr_tensor(
+        rows, columns, weights, (rows.shape[0] - 1, values.shape[0]), check_invariants=False
+    )
     return torch.sparse.mm(matrix, values)
 
 
@@ -222,8 +232,8 @@ def _feature_matrix(logs: list[torch.Tensor], counts: list[torch.Tensor]) -> tor
     (signed logs) / LOG_SCALE clamped to +-LOG_BOUND, ``counts`` (>= 0) / COUNT_SCALE clamped
     to [0, COUNT_BOUND]."""
     rows = torch.stack(logs + counts, dim=0).to(torch.float32)
-    rows[:len(logs)].mul_(1.0 / LOG_SCALE).clamp_(-LOG_BOUND, LOG_BOUND)
-    rows[len(logs):].mul_(1.0 / COUNT_SCALE).clamp_(0.0, COUNT_BOUND)
+    rows[: len(logs)].mul_(1.0 / LOG_SCALE).clamp_(-LOG_BOUND, LOG_BOUND)
+    rows[len(logs) :].mul_(1.0 / COUNT_SCALE).clamp_(0.0, COUNT_BOUND)
     return rows
 
 
@@ -257,11 +267,18 @@ def minimal_features(batch: Batch) -> Features:
     mean_cpu = _scenario_means(cpu, batch.server_offsets)
     local_speed = torch.where(has_local, torch.log(local / work.index_select(0, batch.user_scenario)), 0.0)
     return Features(
-        user=_feature_matrix([torch.log(task / mean_task.index_select(0, batch.user_scenario)), local_speed],
-                             [_float(has_local)]),
-        server=_feature_matrix([torch.log(cpu / mean_cpu.index_select(0, batch.server_scenario)),
-                                torch.log(cpu / work.index_select(0, batch.server_scenario))], []),
-        link=_feature_matrix([torch.log(_link_snr(batch))], []))
+        user=_feature_matrix(
+            [torch.log(task / mean_task.index_select(0, batch.user_scenario)), local_speed], [_float(has_local)]
+        ),
+        server=_feature_matrix(
+            [
+                torch.log(cpu / mean_cpu.index_select(0, batch.server_scenario)),
+                torch.log(cpu / work.index_select(0, batch.server_scenario)),
+            ],
+            [],
+        ),
+        link=_feature_matrix([torch.log(_link_snr(batch))], []),
+    )
 
 
 def regime_features(batch: Batch, graph: LinkGraph) -> Features:
@@ -318,34 +335,53 @@ def regime_features(batch: Batch, graph: LinkGraph) -> Features:
     heard = server_sums(own, graph)
     # Row by row: gathering one row at a time is several times faster than along dim 1.
     interference, best_interference, load = (
-        _float((heard[row].index_select(0, link_server) - own[row]).clamp_(min=0.0)) for row in range(3))
+        _float((heard[row].index_select(0, link_server) - own[row]).clamp_(min=0.0)) for row in range(3)
+    )
     crowding = torch.addcdiv(snr.new_ones(()), load, link_root, value=2.0)
     sinr_best = (snr / (1.0 + best_interference)).clamp_(min=SNR_FLOOR)
     log_estimate = torch.log(torch.addcmul(LN2 / torch.log1p(sinr_best), compute, crowding))
     log_best_snr = user_max(log_snr, graph)
     log_server_best_snr = server_max(log_snr, graph)
     link = _feature_matrix(
-        [log_snr, log_snr - log_best_snr.index_select(0, link_user),
-         log_snr - log_server_best_snr.index_select(0, link_server), torch.log(transmit / compute),
-         log_snr - torch.log1p(interference), torch.log(sinr_best)],
-        [regret, torch.log(crowding), log_estimate - user_min(log_estimate, graph).index_select(0, link_user)])
+        [
+            log_snr,
+            log_snr - log_best_snr.index_select(0, link_user),
+            log_snr - log_server_best_snr.index_select(0, link_server),
+            torch.log(transmit / compute),
+            log_snr - torch.log1p(interference),
+            torch.log(sinr_best),
+        ],
+        [regret, torch.log(crowding), log_estimate - user_min(log_estimate, graph).index_select(0, link_user)],
+    )
 
     user_scenario, server_scenario = batch.user_scenario, batch.server_scenario
     means = _scenario_means(torch.stack([task, root], dim=1), batch.user_offsets)
     has_local = local > 0
     local_time = work.index_select(0, user_scenario) / local
     user = _feature_matrix(
-        [torch.log(task / means[:, 0].index_select(0, user_scenario)),
-         torch.where(has_local, torch.log(local_time) - log_least, 0.0), log_best_snr, log_least],
-        [_float(has_local), torch.log1p(_float(graph.user_degree))])
+        [
+            torch.log(task / means[:, 0].index_select(0, user_scenario)),
+            torch.where(has_local, torch.log(local_time) - log_least, 0.0),
+            log_best_snr,
+            log_least,
+        ],
+        [_float(has_local), torch.log1p(_float(graph.user_degree))],
+    )
 
     mean_cpu = _scenario_means(cpu, batch.server_offsets)
     best_users, best_load = _float(heard[3]), _float(heard[2])
     server = _feature_matrix(
-        [torch.log(cpu / mean_cpu.index_select(0, server_scenario)),
-         torch.log(cpu / work.index_select(0, server_scenario)), log_server_best_snr],
-        [torch.log1p(_float(graph.server_degree)), torch.log1p(best_users),
-         torch.log1p(best_load / means[:, 1].index_select(0, server_scenario))])
+        [
+            torch.log(cpu / mean_cpu.index_select(0, server_scenario)),
+            torch.log(cpu / work.index_select(0, server_scenario)),
+            log_server_best_snr,
+        ],
+        [
+            torch.log1p(_float(graph.server_degree)),
+            torch.log1p(best_users),
+            torch.log1p(best_load / means[:, 1].index_select(0, server_scenario)),
+        ],
+    )
     return Features(user, server, link)
 
 
@@ -393,12 +429,19 @@ class BipartiteAttention(nn.Module):
         # Column 0: the node as the attending target, column 1: as the attended source.
         self.score = nn.Linear(hidden, 2, bias=False)
         pooled = hidden + (link_features if link_messages else 0)
-        self.update = nn.Sequential(nn.Linear(hidden + pooled + 1, hidden), nn.LeakyReLU(negative_slope),
-                                    nn.Linear(hidden, hidden))
+        self.update = nn.Sequential(
+            nn.Linear(hidden + pooled + 1, hidden), nn.LeakyReLU(negative_slope), nn.Linear(hidden, hidden)
+        )
         self.norm = nn.LayerNorm(hidden)
 
-    def forward(self, nodes: torch.Tensor, extra: torch.Tensor, link: torch.Tensor | None,
-                link_logits: torch.Tensor, graph: LinkGraph) -> torch.Tensor:
+    def forward(
+        self,
+        nodes: torch.Tensor,
+        extra: torch.Tensor,
+        link: torch.Tensor | None,
+        link_logits: torch.Tensor,
+        graph: LinkGraph,
+    ) -> torch.Tensor:
         terms = self.score(nodes).reshape(-1)
         logits = terms.index_select(0, graph.block_targets).add_(terms.index_select(0, graph.block_sources))
         logits = logits.add_(link_logits)
@@ -456,8 +499,9 @@ class LOGNN(nn.Module):
         # The link terms of every round's logits at once: rows (2 r, 2 r + 1) for round r's
         # user and server sides.
         self.link_score = nn.Linear(link_features, 2 * config.layers)
-        self.rounds = nn.ModuleList(BipartiteAttention(hidden, link_features, slope, config.link_messages)
-                                    for _ in range(config.layers))
+        self.rounds = nn.ModuleList(
+            BipartiteAttention(hidden, link_features, slope, config.link_messages) for _ in range(config.layers)
+        )
         self.head = LinkHead(hidden, link_features, config.head_hidden, slope)
         self.local_head = nn.Linear(hidden, 1)
 

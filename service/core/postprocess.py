@@ -67,8 +67,9 @@ def soft_offload(canonical: Batch, scores: LinkOutputs) -> tuple[torch.Tensor, t
     a CPU, its local option; a user's shares sum to 1."""
     users = canonical.num_users
     local_score = torch.where(canonical.has_local, scores.local, -math.inf)
-    peak = torch.maximum(segment_max(scores.offload.detach(), canonical.link_user, users),
-                         local_score.detach()).clamp(min=-1e30)
+    peak = torch.maximum(segment_max(scores.offload.detach(), canonical.link_user, users), local_score.detach()).clamp(
+        min=-1e30
+    )
     link_weight = torch.exp(scores.offload - peak[canonical.link_user])
     local_weight = torch.where(canonical.has_local, torch.exp(local_score - peak), 0.0)
     total = segment_sum(link_weight, canonical.link_user, users) + local_weight
@@ -178,10 +179,12 @@ def safe_decision(canonical: Batch, allocation: Allocation, pipeline: str) -> tu
         return allocation, [NETWORK] * canonical.num_scenarios
     per_link = use_floor[canonical.link_scenario]
     per_user = use_floor[canonical.user_scenario]
-    merged = Allocation(torch.where(per_link, floor.offload, allocation.offload),
-                        torch.where(per_link, floor.power, allocation.power),
-                        torch.where(per_link, floor.cpu_share, allocation.cpu_share),
-                        torch.where(per_user, floor.local_offload, allocation.local_offload))
+    merged = Allocation(
+        torch.where(per_link, floor.offload, allocation.offload),
+        torch.where(per_link, floor.power, allocation.power),
+        torch.where(per_link, floor.cpu_share, allocation.cpu_share),
+        torch.where(per_user, floor.local_offload, allocation.local_offload),
+    )
     return merged, [FLOOR if flag else NETWORK for flag in use_floor.tolist()]
 
 

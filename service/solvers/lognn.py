@@ -15,5 +15,9 @@ def _solve(scenario: Scenario, context: SolverContext) -> SolverAnswer:
     return SolverAnswer(decision.allocation.scenario(batch, 0), decision.source[0])
 
 
-SPEC = SolverSpec("lognn", _solve, needs_model=True,
-                  description="one LOGNN forward pass, exact post-processing, never worse than a best-SNR floor")
+SPEC = SolverSpec(
+    "lognn",
+    _solve,
+    needs_model=True,
+    description="one LOGNN forward pass, exact post-processing, never worse than a best-SNR floor",
+)

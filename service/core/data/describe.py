@@ -34,7 +34,9 @@ def describe(scenario: Scenario) -> dict[str, float | int | str]:
     n, m, e = scenario.num_users, scenario.num_servers, scenario.num_links
     links_per_user = torch.bincount(scenario.link_user, minlength=n)
     stats: dict[str, float | int | str] = {
-        "num_users": n, "num_servers": m, "num_links": e,
+        "num_users": n,
+        "num_servers": m,
+        "num_links": e,
         "link_density": e / (n * m),
         "links_per_user_mean": e / n,
         "links_per_user_max": int(links_per_user.max()) if n else 0,
@@ -57,8 +59,9 @@ def describe(scenario: Scenario) -> dict[str, float | int | str]:
     stats["spread_db_max"] = float((best - worst).max())
     inr_db = interference_to_noise_db(scenario)
     stats["inr_db_median"] = inr_db
-    stats["regime"] = ("interference-limited" if inr_db > MIXED_BAND_DB
-                       else "noise-limited" if inr_db < -MIXED_BAND_DB else "mixed")
+    stats["regime"] = (
+        "interference-limited" if inr_db > MIXED_BAND_DB else "noise-limited" if inr_db < -MIXED_BAND_DB else "mixed"
+    )
     return stats
 
 

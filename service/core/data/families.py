@@ -78,11 +78,14 @@ def fold_into_square(points: torch.Tensor, side_m: float) -> torch.Tensor:
 class UniformLayout:
     """Users and servers i.i.d. uniform over the square."""
 
-    def place(self, num_users: int, num_servers: int, side_m: float,
-              generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    def place(
+        self, num_users: int, num_servers: int, side_m: float, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Positions (m): users [N, 2], servers [M, 2]."""
-        return (sampling.uniform(generator, 0.0, side_m, (num_users, 2)),
-                sampling.uniform(generator, 0.0, side_m, (num_servers, 2)))
+        return (
+            sampling.uniform(generator, 0.0, side_m, (num_users, 2)),
+            sampling.uniform(generator, 0.0, side_m, (num_servers, 2)),
+        )
 
 
 @dataclass(frozen=True)
@@ -98,8 +101,9 @@ class HotspotLayout:
     clustered: tuple[float, float] = (0.7, 1.0)
     server_cluster_probability: float = 0.5
 
-    def place(self, num_users: int, num_servers: int, side_m: float,
-              generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    def place(
+        self, num_users: int, num_servers: int, side_m: float, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Positions (m): users [N, 2], servers [M, 2]."""
         count = sampling.integer(generator, *self.hotspots)
         centres = sampling.uniform(generator, 0.0, side_m, (count, 2))
@@ -115,8 +119,7 @@ class HotspotLayout:
         return fold_into_square(users, side_m), fold_into_square(servers, side_m)
 
     @staticmethod
-    def _around(centres: torch.Tensor, deviation: torch.Tensor, count: int,
-                generator: torch.Generator) -> torch.Tensor:
+    def _around(centres: torch.Tensor, deviation: torch.Tensor, count: int, generator: torch.Generator) -> torch.Tensor:
         which = torch.randint(0, centres.shape[0], (count,), generator=generator)
         offset = torch.randn((count, 2), generator=generator, dtype=torch.float64)
         return centres[which] + deviation[which, None] * offset
@@ -144,8 +147,9 @@ class NeighbourLinks:
         if not 1 <= self.nearest[0] <= self.nearest[1] <= self.max_links <= self.candidates:
             raise ValueError("need 1 <= nearest[0] <= nearest[1] <= max_links <= candidates")
 
-    def select(self, distance_m: torch.Tensor, gain: torch.Tensor, spacing_m: float,
-               generator: torch.Generator) -> torch.Tensor:
+    def select(
+        self, distance_m: torch.Tensor, gain: torch.Tensor, spacing_m: float, generator: torch.Generator
+    ) -> torch.Tensor:
         """Each user's candidates, nearest first: distances and gains [N, C] → [N, C] bool, the
         listed links."""
         num_users, count = distance_m.shape
@@ -248,13 +252,15 @@ class SpatialCell:
             user = torch.arange(num_users).repeat_interleave(num_servers)
             server = torch.arange(num_servers).repeat(num_users)
         task, cpu, cycles = self._computing(num_users, num_servers, generator)
-        params = Params(bandwidth=radio.bandwidth_hz, noise_power=radio.noise_w, cycles_per_bit=cycles,
-                        p_max=radio.p_max_w)
+        params = Params(
+            bandwidth=radio.bandwidth_hz, noise_power=radio.noise_w, cycles_per_bit=cycles, p_max=radio.p_max_w
+        )
         return Scenario.from_links(task, cpu, user, server, gain, params)
 
     @staticmethod
-    def _neighbour_links(links: NeighbourLinks, horizontal_m: torch.Tensor, radio: Radio, spacing_m: float,
-                         generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _neighbour_links(
+        links: NeighbourLinks, horizontal_m: torch.Tensor, radio: Radio, spacing_m: float, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """[N, M] distances → the listed links' users, servers and gains [E]."""
         num_users, num_servers = horizontal_m.shape
         count = min(links.candidates, num_servers)
@@ -268,8 +274,9 @@ class SpatialCell:
         """[count] device CPUs, log-uniform in ``compute.local_cpu_hz``."""
         return sampling.log_uniform(generator, *self.compute.local_cpu_hz, (count,))
 
-    def _computing(self, num_users: int, num_servers: int,
-                   generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, float]:
+    def _computing(
+        self, num_users: int, num_servers: int, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor, float]:
         compute = self.compute
         task = around_typical(*compute.task_bits, compute.task_spread, num_users, generator)
         if self.cpu_decades is None:
@@ -307,8 +314,9 @@ class Family:
         servers = self.sizes.servers(generator)
         return self.sizes.users(servers, generator), servers
 
-    def __call__(self, generator: torch.Generator, *, num_servers: int | None = None,
-                 num_users: int | None = None) -> Scenario:
+    def __call__(
+        self, generator: torch.Generator, *, num_servers: int | None = None, num_users: int | None = None
+    ) -> Scenario:
         """One cell; M drawn unless given, N drawn from M's ratio unless given."""
         servers = self.sizes.servers(generator) if num_servers is None else num_servers
         users = self.sizes.users(servers, generator) if num_users is None else num_users
@@ -327,7 +335,9 @@ class Family:
     def _local_cpu(self, cell: CellModel, num_users: int, generator: torch.Generator) -> torch.Tensor:
         fraction = self.local_fraction
         if fraction is None:
-            fraction = sampling.scalar(generator, 0.0, 1.0) if sampling.chance(generator, self.local_probability) else 0.0
+            fraction = (
+                sampling.scalar(generator, 0.0, 1.0) if sampling.chance(generator, self.local_probability) else 0.0
+            )
         count = math.ceil(fraction * num_users)
         local = torch.zeros(num_users, dtype=torch.float64)
         if count:
@@ -340,25 +350,39 @@ SPARSE_LINKS = NeighbourLinks()
 # 8 to 16 links per user: radius 1.6 to 2.26 spacings holds pi r^2 = 8 to 16 servers on average.
 LARGE_SPARSE_LINKS = NeighbourLinks(radius_spacings=(1.6, 2.26), nearest=(8, 16), max_links=16)
 
-FAMILIES: Mapping[str, Family] = MappingProxyType({
-    "paper": Family(Sizes(1, 50, 2.0, 3.0, ratio_choices=(2.0, 3.0)), (PaperCell(),)),
-    "pathloss": Family(Sizes(1, 40, 0.5, 6.0), (SpatialCell(),)),
-    "sparse": Family(Sizes(2, 100, 1.0, 6.0), (SpatialCell(links=SPARSE_LINKS),)),
-    "hotspots": Family(Sizes(1, 40, 2.0, 8.0),
-                       (SpatialCell(layout=HotspotLayout(), links=SPARSE_LINKS, sparse_probability=0.5),)),
-    "hetero_cpu": Family(Sizes(2, 40, 1.5, 4.0),
-                         (PaperCell(cpu_decades=(2.0, 3.0)),
-                          SpatialCell(links=SPARSE_LINKS, sparse_probability=0.5, cpu_decades=(2.0, 3.0)))),
-    "overload": Family(Sizes(1, 30, 4.0, 12.0),
-                       (PaperCell(), SpatialCell(links=SPARSE_LINKS, sparse_probability=0.5))),
-    "large_sparse": Family(Sizes(100, 300, 3.0, 5.0),
-                           (SpatialCell(links=LARGE_SPARSE_LINKS),)),
-})
+FAMILIES: Mapping[str, Family] = MappingProxyType(
+    {
+        "paper": Family(Sizes(1, 50, 2.0, 3.0, ratio_choices=(2.0, 3.0)), (PaperCell(),)),
+        "pathloss": Family(Sizes(1, 40, 0.5, 6.0), (SpatialCell(),)),
+        "sparse": Family(Sizes(2, 100, 1.0, 6.0), (SpatialCell(links=SPARSE_LINKS),)),
+        "hotspots": Family(
+            Sizes(1, 40, 2.0, 8.0), (SpatialCell(layout=HotspotLayout(), links=SPARSE_LINKS, sparse_probability=0.5),)
+        ),
+        "hetero_cpu": Family(
+            Sizes(2, 40, 1.5, 4.0),
+            (
+                PaperCell(cpu_decades=(2.0, 3.0)),
+                SpatialCell(links=SPARSE_LINKS, sparse_probability=0.5, cpu_decades=(2.0, 3.0)),
+            ),
+        ),
+        "overload": Family(
+            Sizes(1, 30, 4.0, 12.0), (PaperCell(), SpatialCell(links=SPARSE_LINKS, sparse_probability=0.5))
+        ),
+        "large_sparse": Family(Sizes(100, 300, 3.0, 5.0), (SpatialCell(links=LARGE_SPARSE_LINKS),)),
+    }
+)
 
-DEFAULT_WEIGHTS: Mapping[str, float] = MappingProxyType({
-    "paper": 2.0, "pathloss": 2.0, "sparse": 1.5, "hotspots": 1.5,
-    "hetero_cpu": 1.0, "overload": 1.0, "large_sparse": 1.0,
-})
+DEFAULT_WEIGHTS: Mapping[str, float] = MappingProxyType(
+    {
+        "paper": 2.0,
+        "pathloss": 2.0,
+        "sparse": 1.5,
+        "hotspots": 1.5,
+        "hetero_cpu": 1.0,
+        "overload": 1.0,
+        "large_sparse": 1.0,
+    }
+)
 
 
 @dataclass(frozen=True)

@@ -51,5 +51,12 @@ def to_real_units(scenario: Scenario, generator: torch.Generator) -> Scenario:
     noise = old.noise_power * gain_unit * p_max / old.p_max
     params = Params(bandwidth=bandwidth, noise_power=noise, cycles_per_bit=cycles, p_max=p_max)
     cpu_unit = cycles * bandwidth / (old.cycles_per_bit * old.bandwidth)
-    return Scenario(scenario.task_size * bits, scenario.cpu * cpu_unit, scenario.link_user, scenario.link_server,
-                    scenario.gain * gain_unit, scenario.local_cpu * cpu_unit, params)
+    return Scenario(
+        scenario.task_size * bits,
+        scenario.cpu * cpu_unit,
+        scenario.link_user,
+        scenario.link_server,
+        scenario.gain * gain_unit,
+        scenario.local_cpu * cpu_unit,
+        params,
+    )

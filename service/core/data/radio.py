@@ -60,19 +60,30 @@ def log_distance_loss_db(distance_m: torch.Tensor, carrier_ghz: float, exponent:
 
 def breakpoint_m(server_height_m: float, carrier_ghz: float) -> float:
     """TR 38.901's breakpoint distance d'_BP = 4 h'_BS h'_UT fc / c (metres)."""
-    return (4 * (server_height_m - ENVIRONMENT_HEIGHT_M) * (USER_HEIGHT_M - ENVIRONMENT_HEIGHT_M)
-            * carrier_ghz * 1e9 / SPEED_OF_LIGHT_MPS)
+    return (
+        4
+        * (server_height_m - ENVIRONMENT_HEIGHT_M)
+        * (USER_HEIGHT_M - ENVIRONMENT_HEIGHT_M)
+        * carrier_ghz
+        * 1e9
+        / SPEED_OF_LIGHT_MPS
+    )
 
 
-def los_loss_db(model: str, horizontal_m: torch.Tensor, distance_m: torch.Tensor, carrier_ghz: float,
-                server_height_m: float) -> torch.Tensor:
+def los_loss_db(
+    model: str, horizontal_m: torch.Tensor, distance_m: torch.Tensor, carrier_ghz: float, server_height_m: float
+) -> torch.Tensor:
     """[...] → [...]: the UMi or UMa LOS path loss (two slopes around the breakpoint)."""
     intercept, near_slope, far_term = (32.4, 21.0, 9.5) if model == UMI else (28.0, 22.0, 9.0)
     bp = breakpoint_m(server_height_m, carrier_ghz)
     frequency = 20 * math.log10(carrier_ghz)
     near = intercept + near_slope * torch.log10(distance_m) + frequency
-    far = (intercept + 40 * torch.log10(distance_m) + frequency
-           - far_term * math.log10(bp ** 2 + (server_height_m - USER_HEIGHT_M) ** 2))
+    far = (
+        intercept
+        + 40 * torch.log10(distance_m)
+        + frequency
+        - far_term * math.log10(bp**2 + (server_height_m - USER_HEIGHT_M) ** 2)
+    )
     return torch.where(horizontal_m <= bp, near, far)
 
 
@@ -153,7 +164,8 @@ class Radio:
         los = los_loss_db(self.model, horizontal, distance, self.carrier_ghz, self.server_height_m)
         nlos = torch.maximum(los, nlos_loss_db(self.model, distance, self.carrier_ghz))
         is_los = torch.rand(horizontal.shape, generator=generator, dtype=torch.float64) < los_probability(
-            self.model, horizontal)
+            self.model, horizontal
+        )
         return torch.where(is_los, los, nlos)
 
     def gain(self, horizontal_m: torch.Tensor, generator: torch.Generator) -> torch.Tensor:

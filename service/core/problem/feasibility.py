@@ -35,10 +35,17 @@ def _named(kind: str, indices: list[int], describe) -> list[str]:
 
 
 def _shape_problems(scenario: Scenario, allocation: Allocation) -> list[str]:
-    expected = {"offload": scenario.num_links, "power": scenario.num_links,
-                "cpu_share": scenario.num_links, "local_offload": scenario.num_users}
-    return [f"{name} has shape {tuple(getattr(allocation, name).shape)}, expected ({size},)"
-            for name, size in expected.items() if tuple(getattr(allocation, name).shape) != (size,)]
+    expected = {
+        "offload": scenario.num_links,
+        "power": scenario.num_links,
+        "cpu_share": scenario.num_links,
+        "local_offload": scenario.num_users,
+    }
+    return [
+        f"{name} has shape {tuple(getattr(allocation, name).shape)}, expected ({size},)"
+        for name, size in expected.items()
+        if tuple(getattr(allocation, name).shape) != (size,)
+    ]
 
 
 def feasibility_violations(scenario: Scenario, allocation: Allocation, tol: float = 1e-9) -> list[str]:
@@ -47,8 +54,9 @@ def feasibility_violations(scenario: Scenario, allocation: Allocation, tol: floa
     return checked_report(scenario, allocation, tol)[1]
 
 
-def checked_report(scenario: Scenario, allocation: Allocation,
-                   tol: float = 1e-9) -> tuple[DelayReport | None, list[str]]:
+def checked_report(
+    scenario: Scenario, allocation: Allocation, tol: float = 1e-9
+) -> tuple[DelayReport | None, list[str]]:
     """The exact delay of ``allocation`` and every constraint it breaks, from one evaluation.
 
     Checked: shapes ([E] per link, [N] local); finite and non-negative values; per user
@@ -78,13 +86,20 @@ def checked_report(scenario: Scenario, allocation: Allocation,
     problems += _named("users", bad, lambda i: f"user {i} power sums to {float(power_sum[i])!r} > p_max {p_max!r}")
     cpu_sum = segment_sum(allocation.cpu_share, servers, scenario.num_servers)
     bad = torch.nonzero(cpu_sum > scenario.cpu * (1 + tol)).flatten().tolist()
-    problems += _named("servers", bad, lambda j: f"server {j} cpu sums to {float(cpu_sum[j])!r} "
-                                                 f"> capacity {float(scenario.cpu[j])!r}")
+    problems += _named(
+        "servers", bad, lambda j: f"server {j} cpu sums to {float(cpu_sum[j])!r} > capacity {float(scenario.cpu[j])!r}"
+    )
     report = evaluate(scenario, allocation)
     delay = report.per_user
     bad = torch.nonzero(~torch.isfinite(delay)).flatten().tolist()
-    problems += _named("users", bad, lambda i: f"user {i} has delay {float(delay[i])!r} (a share on a link "
-                                               "with zero rate or cpu, or on a device without a CPU)")
+    problems += _named(
+        "users",
+        bad,
+        lambda i: (
+            f"user {i} has delay {float(delay[i])!r} (a share on a link "
+            "with zero rate or cpu, or on a device without a CPU)"
+        ),
+    )
     return report, problems
 
 
@@ -107,8 +122,7 @@ def worst_case_delays(batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.T
     transmission = torch.where(rate > 0, task / rate, torch.full_like(task, float("inf")))
     computing = torch.where(half_share > 0, cycles / half_share, torch.full_like(task, float("inf")))
     local_cycles = batch.per_user(batch.cycles_per_bit) * batch.task_size
-    local = torch.where(batch.has_local, local_cycles / batch.local_cpu,
-                        torch.full_like(local_cycles, float("inf")))
+    local = torch.where(batch.has_local, local_cycles / batch.local_cpu, torch.full_like(local_cycles, float("inf")))
     return transmission, computing, local
 
 
@@ -130,8 +144,9 @@ def fallback_choice(batch: Batch) -> torch.Tensor:
     """
     link_safe, local_safe = safe_options(batch)
     users = batch.num_users
-    strongest_safe = segment_argmax(torch.where(link_safe, batch.gain, torch.full_like(batch.gain, -1.0)),
-                                    batch.link_user, users)
+    strongest_safe = segment_argmax(
+        torch.where(link_safe, batch.gain, torch.full_like(batch.gain, -1.0)), batch.link_user, users
+    )
     has_safe = segment_max(link_safe.to(batch.gain.dtype), batch.link_user, users, empty=0.0) > 0
     strongest = segment_argmax(batch.gain, batch.link_user, users)
     link = torch.where(has_safe, strongest_safe, strongest)
@@ -174,8 +189,9 @@ def _peak(values: torch.Tensor, index: torch.Tensor, size: int, extra: torch.Ten
     return torch.where(peak > 0, peak, torch.ones_like(peak))
 
 
-def _rescale(values: torch.Tensor, index: torch.Tensor, size: int, target: torch.Tensor,
-             only_down: bool) -> torch.Tensor:
+def _rescale(
+    values: torch.Tensor, index: torch.Tensor, size: int, target: torch.Tensor, only_down: bool
+) -> torch.Tensor:
     """Scale each segment of non-negative finite ``values`` [E] so it sums to ``target`` [size]
     (only where it sums to more when ``only_down``). Dividing by the segment's peak first
     keeps the sum from overflowing; an all-zero segment stays 0."""
@@ -183,13 +199,17 @@ def _rescale(values: torch.Tensor, index: torch.Tensor, size: int, target: torch
     scaled = values / peak[index]
     total = segment_sum(scaled, index, size)
     over = total * peak > target if only_down else total > 0
-    factor = torch.where(over, target / torch.where(total > 0, total, torch.ones_like(total)),
-                         torch.ones_like(total))
+    factor = torch.where(over, target / torch.where(total > 0, total, torch.ones_like(total)), torch.ones_like(total))
     return torch.where(over[index], scaled * factor[index], values)
 
 
-def make_feasible(batch: Batch, offload: torch.Tensor, local_offload: torch.Tensor, power: torch.Tensor,
-                  cpu_share: torch.Tensor | None = None) -> Allocation:
+def make_feasible(
+    batch: Batch,
+    offload: torch.Tensor,
+    local_offload: torch.Tensor,
+    power: torch.Tensor,
+    cpu_share: torch.Tensor | None = None,
+) -> Allocation:
     """Turn any output (``offload``, ``power``, ``cpu_share`` [E], ``local_offload`` [U];
     NaN, inf and negatives allowed) into a feasible float64 allocation with finite delay.
 
@@ -241,8 +261,9 @@ def _cap_power(batch: Batch, power: torch.Tensor) -> torch.Tensor:
     return _rescale(power, batch.link_user, batch.num_users, batch.per_user(batch.p_max), only_down=True)
 
 
-def _usable_shares(batch: Batch, offload: torch.Tensor, local: torch.Tensor,
-                   power: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _usable_shares(
+    batch: Batch, offload: torch.Tensor, local: torch.Tensor, power: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Cleaned shares with unusable ones dropped, rows renormalised to 1 (or all 0)."""
     task = batch.task_size[batch.link_user]
     offload = offload * _can_finish(task, transmission_rates(batch, power))
@@ -256,8 +277,14 @@ def _usable_shares(batch: Batch, offload: torch.Tensor, local: torch.Tensor,
     return offload / row[batch.link_user], local / row
 
 
-def _send_to_fallback(batch: Batch, offload: torch.Tensor, local: torch.Tensor, power: torch.Tensor,
-                      users: torch.Tensor, fallback: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _send_to_fallback(
+    batch: Batch,
+    offload: torch.Tensor,
+    local: torch.Tensor,
+    power: torch.Tensor,
+    users: torch.Tensor,
+    fallback: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Users ``users`` [U] bool get their whole task on ``fallback`` [U], at p_max."""
     if not bool(users.any()):
         return offload, local, power

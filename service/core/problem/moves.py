@@ -48,8 +48,9 @@ class MoveTable:
     total: torch.Tensor
 
 
-def single_move_deltas(batch: Batch, choice: torch.Tensor,
-                       link_power: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def single_move_deltas(
+    batch: Batch, choice: torch.Tensor, link_power: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(``link_delta`` [E], ``local_delta`` [U]): the exact change of the scenario's total
     delay if user i alone moved its whole task to link e (resp. to its own CPU), every other
     user keeping its choice and power, idle links silent, CPU by KKT before and after.
@@ -124,9 +125,21 @@ class _Members:
         bits, noise = _bits_and_noise(batch, links)
         load = torch.bincount(server, minlength=batch.num_servers)
         root = batch.task_size[users].sqrt()
-        return cls(users, links, server, received, interference, _delay(bits, received, interference, noise),
-                   bits, noise, root, torch.cumsum(load, 0) - load, load,
-                   segment_sum(root, server, batch.num_servers), segment_sum(received, server, batch.num_servers))
+        return cls(
+            users,
+            links,
+            server,
+            received,
+            interference,
+            _delay(bits, received, interference, noise),
+            bits,
+            noise,
+            root,
+            torch.cumsum(load, 0) - load,
+            load,
+            segment_sum(root, server, batch.num_servers),
+            segment_sum(received, server, batch.num_servers),
+        )
 
 
 def _bits_and_noise(batch: Batch, links: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -154,8 +167,9 @@ def _expand(starts: torch.Tensor, counts: torch.Tensor) -> tuple[torch.Tensor, t
     return owner, torch.arange(owner.shape[0]) + _take(shift, owner)
 
 
-def _sum_without_pair(values: torch.Tensor, group: torch.Tensor, size: int, first: torch.Tensor,
-                      second: torch.Tensor) -> torch.Tensor:
+def _sum_without_pair(
+    values: torch.Tensor, group: torch.Tensor, size: int, first: torch.Tensor, second: torch.Tensor
+) -> torch.Tensor:
     """[P] for each pair of distinct elements (``first`` [P], ``second`` [P]) of one group,
     the sum of the group's non-negative ``values`` [K] without both.
 
@@ -183,8 +197,9 @@ def _leave_deltas(batch: Batch, choice: torch.Tensor, members: _Members) -> torc
     distinct = leaver != other
     leaver, other = leaver[distinct], other[distinct]
     remainder = _sum_without_pair(members.received, home, batch.num_servers, leaver, other)
-    repriced = _delay(_take(members.bits, other), _take(members.received, other), remainder,
-                      _take(members.noise, other))
+    repriced = _delay(
+        _take(members.bits, other), _take(members.received, other), remainder, _take(members.noise, other)
+    )
     count = home.shape[0]
     transmission_change = segment_sum(repriced - _take(members.transmission, other), leaver, count)
     others_root = segment_sum(_take(members.root, other), leaver, count)
@@ -205,15 +220,27 @@ def _join_deltas(batch: Batch, link_power: torch.Tensor, members: _Members) -> t
     target = batch.link_server
     owner, member = _expand(_take(members.start, target), _take(members.load, target))
     received = link_power * batch.gain
-    repriced = _delay(_take(members.bits, member), _take(members.received, member),
-                      _take(members.interference, member) + _take(received, owner), _take(members.noise, member))
+    repriced = _delay(
+        _take(members.bits, member),
+        _take(members.received, member),
+        _take(members.interference, member) + _take(received, owner),
+        _take(members.noise, member),
+    )
     transmission_change = segment_sum(repriced - _take(members.transmission, member), owner, batch.num_links)
     task = _take(batch.task_size, batch.link_user)
-    joiner = _delay(task * LN2 / batch.per_link(batch.bandwidth), received, _take(members.band_total, target),
-                    batch.per_link(batch.noise_power))
+    joiner = _delay(
+        task * LN2 / batch.per_link(batch.bandwidth),
+        received,
+        _take(members.band_total, target),
+        batch.per_link(batch.noise_power),
+    )
     root = task.sqrt()
-    computing_change = (batch.per_link(batch.cycles_per_bit) * root * (2.0 * _take(members.root_sum, target) + root)
-                        / _take(batch.cpu, target))
+    computing_change = (
+        batch.per_link(batch.cycles_per_bit)
+        * root
+        * (2.0 * _take(members.root_sum, target) + root)
+        / _take(batch.cpu, target)
+    )
     join = joiner + transmission_change + computing_change
     join[members.link] = math.inf
     return join
@@ -225,8 +252,9 @@ def _total_delay(batch: Batch, choice: torch.Tensor, members: _Members, local_co
     server_cost = cycles * members.root_sum.square() / batch.cpu
     server_cost = server_cost + segment_sum(members.transmission, members.server, batch.num_servers)
     local = torch.where(choice == LOCAL, local_cost, 0.0)
-    return (segment_sum(server_cost, batch.server_scenario, batch.num_scenarios)
-            + segment_sum(local, batch.user_scenario, batch.num_scenarios))
+    return segment_sum(server_cost, batch.server_scenario, batch.num_scenarios) + segment_sum(
+        local, batch.user_scenario, batch.num_scenarios
+    )
 
 
 def improve(batch: Batch, choice: torch.Tensor, link_power: torch.Tensor, rounds: int) -> torch.Tensor:
@@ -250,8 +278,9 @@ def improve(batch: Batch, choice: torch.Tensor, link_power: torch.Tensor, rounds
     return choice
 
 
-def _disjoint_improving_moves(batch: Batch, choice: torch.Tensor,
-                              table: MoveTable) -> tuple[torch.Tensor, torch.Tensor]:
+def _disjoint_improving_moves(
+    batch: Batch, choice: torch.Tensor, table: MoveTable
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(``users`` [A], ``targets`` [A]): improving moves with pairwise disjoint servers.
 
     Each pass takes every still-free user's best move among those whose servers are still
@@ -302,9 +331,13 @@ class _Proposals:
     def improving(cls, batch: Batch, table: MoveTable, threshold: torch.Tensor) -> _Proposals:
         links = torch.nonzero(table.link_delta < -threshold[batch.link_user]).reshape(-1)
         local_delta = torch.where(table.local_delta < -threshold, table.local_delta, math.inf)
-        return cls(torch.cat([links, links.new_full((1,), LOCAL)]), batch.link_user[links],
-                   torch.cat([batch.link_server[links], links.new_full((1,), batch.num_servers)]),
-                   table.link_delta[links], local_delta)
+        return cls(
+            torch.cat([links, links.new_full((1,), LOCAL)]),
+            batch.link_user[links],
+            torch.cat([batch.link_server[links], links.new_full((1,), batch.num_servers)]),
+            table.link_delta[links],
+            local_delta,
+        )
 
     def best(self, free: torch.Tensor, touched: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(``improvement``, ``proposal``, ``goal``) [U]: each free user's best move to an
@@ -332,8 +365,9 @@ def _server_of(batch: Batch, choice: torch.Tensor) -> torch.Tensor:
     return server
 
 
-def _server_winners(live: torch.Tensor, improvement: torch.Tensor, home: torch.Tensor, goal: torch.Tensor,
-                    num_servers: int) -> torch.Tensor:
+def _server_winners(
+    live: torch.Tensor, improvement: torch.Tensor, home: torch.Tensor, goal: torch.Tensor, num_servers: int
+) -> torch.Tensor:
     """[U] bool: live proposals that are the best (ties: lowest user) on each server they touch."""
     entry_server = torch.stack([home, goal], 1).reshape(-1)
     entry_user = torch.arange(home.shape[0]).repeat_interleave(2)
@@ -359,6 +393,8 @@ def best_snr_choice(batch: Batch) -> torch.Tensor:
     scenario = batch.link_scenario[links]
     snr = batch.gain[links] * batch.p_max[scenario] / batch.noise_power[scenario]
     task = batch.task_size[has_link]
-    lone_cost[has_link] = (task * LN2 / (batch.bandwidth[scenario] * torch.log1p(snr))
-                           + cycles[has_link] * task / batch.cpu[batch.link_server[links]])
+    lone_cost[has_link] = (
+        task * LN2 / (batch.bandwidth[scenario] * torch.log1p(snr))
+        + cycles[has_link] * task / batch.cpu[batch.link_server[links]]
+    )
     return torch.where(local_cost < lone_cost, LOCAL, strongest)

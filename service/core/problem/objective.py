@@ -38,8 +38,7 @@ def others_at_server(batch: Batch, received: torch.Tensor) -> torch.Tensor:
     loudest = segment_argmax(received.detach(), batch.link_server, servers)
     is_loudest = torch.zeros_like(batch.link_server, dtype=torch.bool)
     is_loudest[loudest[loudest >= 0]] = True
-    quiet_total = segment_sum(torch.where(is_loudest, torch.zeros_like(received), received),
-                              batch.link_server, servers)
+    quiet_total = segment_sum(torch.where(is_loudest, torch.zeros_like(received), received), batch.link_server, servers)
     minus_own = (total[batch.link_server] - received).clamp(min=0.0)
     return torch.where(is_loudest, quiet_total[batch.link_server], minus_own)
 
@@ -128,13 +127,15 @@ class UserDelays:
         return segment_max(self.per_user, self.user_scenario, self.num_scenarios, empty=0.0)
 
 
-def _user_delays(batch: Batch, transmission: torch.Tensor, computing: torch.Tensor,
-                 local: torch.Tensor) -> UserDelays:
+def _user_delays(batch: Batch, transmission: torch.Tensor, computing: torch.Tensor, local: torch.Tensor) -> UserDelays:
     """Sum link delays [E] into their users and add the local delay [U]."""
     users = batch.num_users
-    return UserDelays(segment_sum(transmission, batch.link_user, users),
-                      segment_sum(computing, batch.link_user, users) + local,
-                      batch.user_scenario, batch.user_offsets)
+    return UserDelays(
+        segment_sum(transmission, batch.link_user, users),
+        segment_sum(computing, batch.link_user, users) + local,
+        batch.user_scenario,
+        batch.user_offsets,
+    )
 
 
 def user_delays(batch: Batch, allocation: Allocation) -> UserDelays:
@@ -222,14 +223,21 @@ def computing_lower_bound(batch: Batch) -> torch.Tensor:
     """
     scenarios = batch.num_scenarios
     roots = segment_sum(torch.sqrt(batch.task_size), batch.user_scenario, scenarios)
-    capacity = (segment_sum(batch.cpu, batch.server_scenario, scenarios)
-                + segment_sum(batch.local_cpu, batch.user_scenario, scenarios))
+    capacity = segment_sum(batch.cpu, batch.server_scenario, scenarios) + segment_sum(
+        batch.local_cpu, batch.user_scenario, scenarios
+    )
     users = (batch.user_offsets[1:] - batch.user_offsets[:-1]).clamp(min=1).to(roots.dtype)
     return batch.cycles_per_bit * (roots / users) * (roots / capacity)
 
 
-def relaxed_user_delays(batch: Batch, offload: torch.Tensor, local_offload: torch.Tensor, power: torch.Tensor,
-                        rate_floor: float = 1e-9, sqrt_eps: float = 1e-12) -> UserDelays:
+def relaxed_user_delays(
+    batch: Batch,
+    offload: torch.Tensor,
+    local_offload: torch.Tensor,
+    power: torch.Tensor,
+    rate_floor: float = 1e-9,
+    sqrt_eps: float = 1e-12,
+) -> UserDelays:
     """The smooth TRAINING relaxation of the objective, for fractional ``offload`` [E],
     ``local_offload`` [U] and ``power`` [E]. Call it with float64 tensors.
 

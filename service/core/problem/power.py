@@ -94,9 +94,15 @@ def fill_server_power(batch: Batch, choice: torch.Tensor, power: torch.Tensor) -
     return torch.where(carries, ratio * batch.per_link(batch.p_max), 0.0)
 
 
-def server_power_control(task_size: torch.Tensor, snr: torch.Tensor, group: torch.Tensor, num_groups: int,
-                         bandwidth: torch.Tensor | float = 1.0, steps: int = 30,
-                         initial: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def server_power_control(
+    task_size: torch.Tensor,
+    snr: torch.Tensor,
+    group: torch.Tensor,
+    num_groups: int,
+    bandwidth: torch.Tensor | float = 1.0,
+    steps: int = 30,
+    initial: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Power control of ``num_groups`` independent groups of members, each sharing one band.
 
     Members are flat: ``task_size`` [K], ``snr`` [K] (the SNR of the member's link at full
@@ -150,8 +156,9 @@ def server_power_control(task_size: torch.Tensor, snr: torch.Tensor, group: torc
     return fraction, delay
 
 
-def _group_delay_and_gradient(scaled_bits: torch.Tensor, received: torch.Tensor, group: torch.Tensor,
-                              size: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _group_delay_and_gradient(
+    scaled_bits: torch.Tensor, received: torch.Tensor, group: torch.Tensor, size: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """[size] transmission delay of groups whose members have received SNRs ``received`` [K],
     and its gradient [K] with respect to log ``received``; ``scaled_bits`` [K] = d ln2 / b.
 
@@ -185,8 +192,9 @@ def grouped_power(batch: Batch, choice: torch.Tensor, initial_power: torch.Tenso
     p_max = batch.p_max[scenario]
     snr = batch.gain[links] * p_max / batch.noise_power[scenario]
     start = initial_power[links] / p_max
-    fraction, _ = server_power_control(batch.task_size[users], snr, servers, batch.num_servers,
-                                       batch.per_server(batch.bandwidth), steps, start)
+    fraction, _ = server_power_control(
+        batch.task_size[users], snr, servers, batch.num_servers, batch.per_server(batch.bandwidth), steps, start
+    )
     tuned = fraction * p_max
     tuned_delay = segment_sum(transmission_delays(batch, links, tuned), servers, batch.num_servers)
     start_delay = segment_sum(transmission_delays(batch, links, initial_power[links]), servers, batch.num_servers)

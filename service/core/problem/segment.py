@@ -12,15 +12,15 @@ import torch
 
 def segment_sum(values: torch.Tensor, index: torch.Tensor, size: int) -> torch.Tensor:
     """[E, ...] → [size, ...]: the sum of each segment's values."""
-    out = values.new_zeros((size,) + tuple(values.shape[1:]))
+    out = values.new_zeros((size, *tuple(values.shape[1:])))
     return out.index_add_(0, index, values)
 
 
 def segment_max(values: torch.Tensor, index: torch.Tensor, size: int, empty: float = float("-inf")) -> torch.Tensor:
     """[E, ...] → [size, ...]: the largest value of each segment (``empty`` where it has none)."""
-    out = values.new_full((size,) + tuple(values.shape[1:]), empty)
+    out = values.new_full((size, *tuple(values.shape[1:])), empty)
     expanded = index.reshape((-1,) + (1,) * (values.dim() - 1)).expand_as(values)
-    return out.scatter_reduce_(0, expanded, values, "amax", include_self=True)
+    return out.scatter_reduce_(0, expanded, values, "amax", include_self=False)
 
 
 def segment_softmax(scores: torch.Tensor, index: torch.Tensor, size: int) -> torch.Tensor:

@@ -16,8 +16,8 @@ Shapes: U users, S servers, E links and B scenarios in the batch.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import torch
 
@@ -82,10 +82,16 @@ class Scenario:
         return int(self.gain.shape[0])
 
     @classmethod
-    def from_links(cls, task_size: Sequence[float] | torch.Tensor, cpu: Sequence[float] | torch.Tensor,
-                   link_user: Sequence[int] | torch.Tensor, link_server: Sequence[int] | torch.Tensor,
-                   gain: Sequence[float] | torch.Tensor, params: Params | None = None,
-                   local_cpu: Sequence[float] | torch.Tensor | None = None) -> "Scenario":
+    def from_links(
+        cls,
+        task_size: Sequence[float] | torch.Tensor,
+        cpu: Sequence[float] | torch.Tensor,
+        link_user: Sequence[int] | torch.Tensor,
+        link_server: Sequence[int] | torch.Tensor,
+        gain: Sequence[float] | torch.Tensor,
+        params: Params | None = None,
+        local_cpu: Sequence[float] | torch.Tensor | None = None,
+    ) -> Scenario:
         """Build from parallel link arrays; links with gain <= 0 are dropped, the rest sorted."""
         task = _vector(task_size)
         capacity = _vector(cpu)
@@ -101,9 +107,14 @@ class Scenario:
         return scenario
 
     @classmethod
-    def from_dense(cls, task_size: Sequence[float] | torch.Tensor, cpu: Sequence[float] | torch.Tensor,
-                   gain: Sequence[Sequence[float]] | torch.Tensor, params: Params | None = None,
-                   local_cpu: Sequence[float] | torch.Tensor | None = None) -> "Scenario":
+    def from_dense(
+        cls,
+        task_size: Sequence[float] | torch.Tensor,
+        cpu: Sequence[float] | torch.Tensor,
+        gain: Sequence[Sequence[float]] | torch.Tensor,
+        params: Params | None = None,
+        local_cpu: Sequence[float] | torch.Tensor | None = None,
+    ) -> Scenario:
         """Build from an N x M gain matrix (0 = no link), rows in user order."""
         task = _vector(task_size)
         capacity = _vector(cpu)
@@ -118,8 +129,12 @@ class Scenario:
             raise ValueError(f"local_cpu has shape {tuple(self.local_cpu.shape)}, expected ({n},)")
         if not (self.link_user.shape == self.link_server.shape == (e,)):
             raise ValueError("link_user, link_server and gain must have the same length")
-        if e and (int(self.link_user.min()) < 0 or int(self.link_user.max()) >= n
-                  or int(self.link_server.min()) < 0 or int(self.link_server.max()) >= m):
+        if e and (
+            int(self.link_user.min()) < 0
+            or int(self.link_user.max()) >= n
+            or int(self.link_server.min()) < 0
+            or int(self.link_server.max()) >= m
+        ):
             raise ValueError("a link names a user or server that does not exist")
         key = self.link_user * max(m, 1) + self.link_server
         if e > 1 and not bool((key[1:] > key[:-1]).all()):
@@ -137,7 +152,7 @@ class Scenario:
         matrix[self.link_user, self.link_server] = self.gain
         return matrix
 
-    def as_batch(self) -> "Batch":
+    def as_batch(self) -> Batch:
         return collate([self])
 
 
@@ -201,19 +216,29 @@ class Batch:
         return values[self.server_scenario]
 
     def params(self, index: int) -> Params:
-        return Params(float(self.bandwidth[index]), float(self.noise_power[index]),
-                      float(self.cycles_per_bit[index]), float(self.p_max[index]))
+        return Params(
+            float(self.bandwidth[index]),
+            float(self.noise_power[index]),
+            float(self.cycles_per_bit[index]),
+            float(self.p_max[index]),
+        )
 
     def scenario(self, index: int) -> Scenario:
         """Scenario ``index`` on its own, with local indices."""
         u0, u1 = int(self.user_offsets[index]), int(self.user_offsets[index + 1])
         s0, s1 = int(self.server_offsets[index]), int(self.server_offsets[index + 1])
         e0, e1 = int(self.link_offsets[index]), int(self.link_offsets[index + 1])
-        return Scenario(self.task_size[u0:u1], self.cpu[s0:s1], self.link_user[e0:e1] - u0,
-                        self.link_server[e0:e1] - s0, self.gain[e0:e1], self.local_cpu[u0:u1],
-                        self.params(index))
+        return Scenario(
+            self.task_size[u0:u1],
+            self.cpu[s0:s1],
+            self.link_user[e0:e1] - u0,
+            self.link_server[e0:e1] - s0,
+            self.gain[e0:e1],
+            self.local_cpu[u0:u1],
+            self.params(index),
+        )
 
-    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> "Batch":
+    def to(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> Batch:
         """Floating tensors cast to ``dtype`` (indices keep int64), all moved to ``device``."""
         values = {}
         for name in self.__dataclass_fields__:
@@ -243,10 +268,24 @@ def collate(scenarios: Sequence[Scenario]) -> Batch:
 
     if len(scenarios) == 1:
         only = scenarios[0]
-        return Batch(only.task_size, only.cpu, only.local_cpu, only.link_user, only.link_server, only.gain,
-                     torch.zeros(only.num_users, dtype=torch.int64), torch.zeros(only.num_servers, dtype=torch.int64),
-                     torch.zeros(only.num_links, dtype=torch.int64), param("bandwidth"), param("noise_power"),
-                     param("cycles_per_bit"), param("p_max"), users, servers, links)
+        return Batch(
+            only.task_size,
+            only.cpu,
+            only.local_cpu,
+            only.link_user,
+            only.link_server,
+            only.gain,
+            torch.zeros(only.num_users, dtype=torch.int64),
+            torch.zeros(only.num_servers, dtype=torch.int64),
+            torch.zeros(only.num_links, dtype=torch.int64),
+            param("bandwidth"),
+            param("noise_power"),
+            param("cycles_per_bit"),
+            param("p_max"),
+            users,
+            servers,
+            links,
+        )
     link_scenario = torch.repeat_interleave(index, links[1:] - links[:-1])
     return Batch(
         task_size=torch.cat([s.task_size for s in scenarios]),
@@ -258,9 +297,13 @@ def collate(scenarios: Sequence[Scenario]) -> Batch:
         user_scenario=torch.repeat_interleave(index, users[1:] - users[:-1]),
         server_scenario=torch.repeat_interleave(index, servers[1:] - servers[:-1]),
         link_scenario=link_scenario,
-        bandwidth=param("bandwidth"), noise_power=param("noise_power"),
-        cycles_per_bit=param("cycles_per_bit"), p_max=param("p_max"),
-        user_offsets=users, server_offsets=servers, link_offsets=links,
+        bandwidth=param("bandwidth"),
+        noise_power=param("noise_power"),
+        cycles_per_bit=param("cycles_per_bit"),
+        p_max=param("p_max"),
+        user_offsets=users,
+        server_offsets=servers,
+        link_offsets=links,
     )
 
 
@@ -278,12 +321,13 @@ class Allocation:
     cpu_share: torch.Tensor
     local_offload: torch.Tensor
 
-    def scenario(self, batch: Batch, index: int) -> "Allocation":
+    def scenario(self, batch: Batch, index: int) -> Allocation:
         """The part of a batch allocation that belongs to scenario ``index``."""
         u0, u1 = int(batch.user_offsets[index]), int(batch.user_offsets[index + 1])
         e0, e1 = int(batch.link_offsets[index]), int(batch.link_offsets[index + 1])
         return Allocation(self.offload[e0:e1], self.power[e0:e1], self.cpu_share[e0:e1], self.local_offload[u0:u1])
 
-    def to(self, dtype: torch.dtype = torch.float64) -> "Allocation":
-        return Allocation(*(t.detach().to("cpu", dtype) for t in
-                            (self.offload, self.power, self.cpu_share, self.local_offload)))
+    def to(self, dtype: torch.dtype = torch.float64) -> Allocation:
+        return Allocation(
+            *(t.detach().to("cpu", dtype) for t in (self.offload, self.power, self.cpu_share, self.local_offload))
+        )

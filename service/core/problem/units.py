@@ -82,8 +82,9 @@ def _ldexp(mantissa: torch.Tensor, exponent: torch.Tensor) -> torch.Tensor:
     return torch.ldexp(torch.ldexp(mantissa, half), exponent - half)
 
 
-def _times(values: torch.Tensor, factors: Sequence[torch.Tensor] = (),
-           divisors: Sequence[torch.Tensor] = ()) -> torch.Tensor:
+def _times(
+    values: torch.Tensor, factors: Sequence[torch.Tensor] = (), divisors: Sequence[torch.Tensor] = ()
+) -> torch.Tensor:
     """values x prod(factors) / prod(divisors), all broadcastable, positive (or 0) float64.
 
     Mantissas (in [0.5, 1)) and integer exponents are combined separately, so the result
@@ -149,16 +150,23 @@ def _first(bad: torch.Tensor) -> int | None:
     return int(found[0]) if found.numel() else None
 
 
-def _raise_at(index: int, entity: str, quantity: str, owner: torch.Tensor, offsets: torch.Tensor,
-              reason: str) -> NoReturn:
+def _raise_at(
+    index: int, entity: str, quantity: str, owner: torch.Tensor, offsets: torch.Tensor, reason: str
+) -> NoReturn:
     """Raise for the entity with global index ``index`` (``owner`` maps it to its scenario)."""
     scenario = int(owner[index])
     local = index - int(offsets[scenario])
     raise NumericalRangeError(entity, local, quantity, f"{entity} {local} of scenario {scenario}: {reason}", scenario)
 
 
-def _raise_first(bad: torch.Tensor, entity: str, quantity: str, owner: torch.Tensor, offsets: torch.Tensor,
-                 describe: Callable[[int], str]) -> None:
+def _raise_first(
+    bad: torch.Tensor,
+    entity: str,
+    quantity: str,
+    owner: torch.Tensor,
+    offsets: torch.Tensor,
+    describe: Callable[[int], str],
+) -> None:
     """Raise for the first True of ``bad`` [global indices], described by ``describe(index)``."""
     index = _first(bad)
     if index is not None:
@@ -170,18 +178,29 @@ def _check_params(batch: Batch) -> None:
         values = getattr(batch, name)
         scenario = _first(~_representable(values))
         if scenario is not None:
-            raise NumericalRangeError("params", None, name, f"params.{name} of scenario {scenario} is "
-                                      f"{float(values[scenario])!r}, not a normal positive float64", scenario)
+            raise NumericalRangeError(
+                "params",
+                None,
+                name,
+                f"params.{name} of scenario {scenario} is {float(values[scenario])!r}, not a normal positive float64",
+                scenario,
+            )
     for entity, name, values, owner, offsets in (
-            ("user", "task_size", batch.task_size, batch.user_scenario, batch.user_offsets),
-            ("server", "cpu", batch.cpu, batch.server_scenario, batch.server_offsets),
-            ("link", "gain", batch.gain, batch.link_scenario, batch.link_offsets)):
+        ("user", "task_size", batch.task_size, batch.user_scenario, batch.user_offsets),
+        ("server", "cpu", batch.cpu, batch.server_scenario, batch.server_offsets),
+        ("link", "gain", batch.gain, batch.link_scenario, batch.link_offsets),
+    ):
         index = _first(~(torch.isfinite(values) & (values > 0)))
         if index is not None:
             _raise_at(index, entity, name, owner, offsets, f"{name} {float(values[index])!r} is not finite and > 0")
-    _raise_first(~(torch.isfinite(batch.local_cpu) & (batch.local_cpu >= 0)), "user", "local_cpu",
-                 batch.user_scenario, batch.user_offsets,
-                 lambda i: f"local_cpu {float(batch.local_cpu[i])!r} is not finite and >= 0")
+    _raise_first(
+        ~(torch.isfinite(batch.local_cpu) & (batch.local_cpu >= 0)),
+        "user",
+        "local_cpu",
+        batch.user_scenario,
+        batch.user_offsets,
+        lambda i: f"local_cpu {float(batch.local_cpu[i])!r} is not finite and >= 0",
+    )
 
 
 def _canonical_tasks(batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -193,9 +212,17 @@ def _canonical_tasks(batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     counts = (batch.user_offsets[1:] - batch.user_offsets[:-1]).clamp(min=1).to(ratio.dtype)
     mean_ratio = segment_sum(ratio, batch.user_scenario, scenarios) / counts
     task = ratio / batch.per_user(2 * mean_ratio)
-    _raise_first(~_representable(task), "user", "task_size", batch.user_scenario, batch.user_offsets,
-                 lambda i: f"task_size {float(batch.task_size[i])!r} is too small next to the scenario's largest "
-                           f"task {float(peak[batch.user_scenario[i]])!r}: its canonical size underflows float64")
+    _raise_first(
+        ~_representable(task),
+        "user",
+        "task_size",
+        batch.user_scenario,
+        batch.user_offsets,
+        lambda i: (
+            f"task_size {float(batch.task_size[i])!r} is too small next to the scenario's largest "
+            f"task {float(peak[batch.user_scenario[i]])!r}: its canonical size underflows float64"
+        ),
+    )
     return task, peak, mean_ratio
 
 
@@ -203,24 +230,45 @@ def _canonical_cpus(batch: Batch, task: torch.Tensor) -> tuple[torch.Tensor, tor
     """(cpu [S], local_cpu [U]) divided by c b; unusable local CPUs become 0."""
     cycle_rate = (batch.cycles_per_bit, batch.bandwidth)
     cpu = _times(batch.cpu, divisors=[v[batch.server_scenario] for v in cycle_rate])
-    _raise_first(~_representable(cpu), "server", "cpu", batch.server_scenario, batch.server_offsets,
-                 lambda j: f"cpu {float(batch.cpu[j])!r} divided by cycles_per_bit x bandwidth "
-                           f"is {float(cpu[j])!r}, outside float64's normal range")
+    _raise_first(
+        ~_representable(cpu),
+        "server",
+        "cpu",
+        batch.server_scenario,
+        batch.server_offsets,
+        lambda j: (
+            f"cpu {float(batch.cpu[j])!r} divided by cycles_per_bit x bandwidth "
+            f"is {float(cpu[j])!r}, outside float64's normal range"
+        ),
+    )
     local = _times(batch.local_cpu, divisors=[v[batch.user_scenario] for v in cycle_rate])
-    _raise_first(torch.isinf(local), "user", "local_cpu", batch.user_scenario, batch.user_offsets,
-                 lambda i: f"local_cpu {float(batch.local_cpu[i])!r} divided by cycles_per_bit x bandwidth "
-                           "overflows float64")
+    _raise_first(
+        torch.isinf(local),
+        "user",
+        "local_cpu",
+        batch.user_scenario,
+        batch.user_offsets,
+        lambda i: f"local_cpu {float(batch.local_cpu[i])!r} divided by cycles_per_bit x bandwidth overflows float64",
+    )
     usable = _representable(local) & (task / local.clamp(min=TINY) <= DELAY_LIMIT)
     return cpu, torch.where(usable, local, torch.zeros_like(local))
 
 
-def _canonical_gains(batch: Batch, task: torch.Tensor, cpu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _canonical_gains(
+    batch: Batch, task: torch.Tensor, cpu: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(gain [E], usable [E] bool, alone_transmission [E]): canonical gains, which links can
     serve a task at all, and the whole-task transmission delay alone at full power."""
     scenario = batch.link_scenario
     gain = _times(batch.gain, (batch.p_max[scenario],), (batch.noise_power[scenario],))
-    _raise_first(torch.isinf(gain), "link", "gain", scenario, batch.link_offsets,
-                 lambda e: f"gain {float(batch.gain[e])!r} x p_max / noise_power overflows float64 (an SNR above 1e308)")
+    _raise_first(
+        torch.isinf(gain),
+        "link",
+        "gain",
+        scenario,
+        batch.link_offsets,
+        lambda e: f"gain {float(batch.gain[e])!r} x p_max / noise_power overflows float64 (an SNR above 1e308)",
+    )
     own_task = task[batch.link_user]
     alone_transmission = own_task / (torch.log1p(gain) / LN2)
     alone = alone_transmission + own_task / cpu[batch.link_server]
@@ -251,16 +299,45 @@ def normalise(batch: Batch) -> tuple[Batch, Scale]:
     kept = torch.nonzero(keep).flatten()
     servers = batch.link_server[kept]
     total = segment_sum(gain[kept], servers, batch.num_servers)
-    _raise_first(torch.isinf(total), "server", "gain", batch.server_scenario, batch.server_offsets,
-                 lambda j: "its canonical gains (full-power SNRs) sum to more than float64 holds")
+    _raise_first(
+        torch.isinf(total),
+        "server",
+        "gain",
+        batch.server_scenario,
+        batch.server_offsets,
+        lambda j: "its canonical gains (full-power SNRs) sum to more than float64 holds",
+    )
     ones = torch.ones(scenarios, dtype=torch.float64)
-    canonical = Batch(task, cpu, local, batch.link_user[kept], servers, gain[kept], batch.user_scenario,
-                      batch.server_scenario, batch.link_scenario[kept], ones, ones.clone(), ones.clone(),
-                      ones.clone(), batch.user_offsets, batch.server_offsets,
-                      _subset_offsets(keep, batch.link_scenario, scenarios))
+    canonical = Batch(
+        task,
+        cpu,
+        local,
+        batch.link_user[kept],
+        servers,
+        gain[kept],
+        batch.user_scenario,
+        batch.server_scenario,
+        batch.link_scenario[kept],
+        ones,
+        ones.clone(),
+        ones.clone(),
+        ones.clone(),
+        batch.user_offsets,
+        batch.server_offsets,
+        _subset_offsets(keep, batch.link_scenario, scenarios),
+    )
     _check_users(batch, canonical, kept, alone_transmission)
-    scale = Scale(peak, mean_ratio, batch.bandwidth, batch.cycles_per_bit, batch.p_max, kept,
-                  canonical.link_scenario, batch.link_offsets, batch.num_links)
+    scale = Scale(
+        peak,
+        mean_ratio,
+        batch.bandwidth,
+        batch.cycles_per_bit,
+        batch.p_max,
+        kept,
+        canonical.link_scenario,
+        batch.link_offsets,
+        batch.num_links,
+    )
     return canonical, scale
 
 
@@ -268,8 +345,12 @@ def _check_users(batch: Batch, canonical: Batch, kept: torch.Tensor, alone_trans
     """Raise for the first user of the canonical batch without a safe option."""
     transmission, computing, local = worst_case_delays(canonical)
     users = batch.num_users
-    safe = segment_max(((transmission + computing) <= DELAY_LIMIT).to(torch.float64), canonical.link_user,
-                       users, empty=0.0) > 0
+    safe = (
+        segment_max(
+            ((transmission + computing) <= DELAY_LIMIT).to(torch.float64), canonical.link_user, users, empty=0.0
+        )
+        > 0
+    )
     hopeless = ~(safe | (local <= DELAY_LIMIT))
     if not bool(hopeless.any()):
         return
@@ -280,10 +361,12 @@ def _check_users(batch: Batch, canonical: Batch, kept: torch.Tensor, alone_trans
     linked = segment_max(torch.ones_like(batch.gain), batch.link_user, users, empty=0.0) > 0
     index = int(torch.nonzero(hopeless).flatten()[0])
     quantity = "local_cpu" if not bool(linked[index]) else "cpu" if bool(any_transmits[index]) else "gain"
-    reason = {"local_cpu": "it has no link and its local CPU is too slow for float64",
-              "cpu": "every link's computing delay exceeds 1e300 canonical units and it has no usable local CPU",
-              "gain": "every link's rate is too low for float64 (the delay would exceed 1e300 canonical units "
-                      "even at full power, under full-power interference) and it has no usable local CPU"}[quantity]
+    reason = {
+        "local_cpu": "it has no link and its local CPU is too slow for float64",
+        "cpu": "every link's computing delay exceeds 1e300 canonical units and it has no usable local CPU",
+        "gain": "every link's rate is too low for float64 (the delay would exceed 1e300 canonical units "
+        "even at full power, under full-power interference) and it has no usable local CPU",
+    }[quantity]
     _raise_at(index, "user", quantity, batch.user_scenario, batch.user_offsets, reason)
 
 
@@ -297,16 +380,23 @@ def denormalise(allocation: Allocation, scale: Scale) -> Allocation:
     scenario = scale.link_scenario
     offload = allocation.offload.detach().to(torch.float64)
     power = _times(allocation.power.detach().to(torch.float64), (scale.p_max[scenario],))
-    cpu = _times(allocation.cpu_share.detach().to(torch.float64),
-                 (scale.cycles_per_bit[scenario], scale.bandwidth[scenario]))
+    cpu = _times(
+        allocation.cpu_share.detach().to(torch.float64), (scale.cycles_per_bit[scenario], scale.bandwidth[scenario])
+    )
     for name, canonical, value in (("power", allocation.power, power), ("cpu", allocation.cpu_share, cpu)):
         lost = _first((canonical > 0) & ~((value > 0) & torch.isfinite(value)))
         if lost is not None:
             owner = int(scenario[lost])
             index = int(scale.link_index[lost] - scale.link_offsets[owner])
-            raise NumericalRangeError("link", index, name, f"link {index} of scenario {owner}: {name} "
-                                      f"{float(canonical[lost])!r} in canonical units is {float(value[lost])!r} "
-                                      "in the cell's own units", owner)
+            raise NumericalRangeError(
+                "link",
+                index,
+                name,
+                f"link {index} of scenario {owner}: {name} "
+                f"{float(canonical[lost])!r} in canonical units is {float(value[lost])!r} "
+                "in the cell's own units",
+                owner,
+            )
 
     def spread(values: torch.Tensor) -> torch.Tensor:
         out = torch.zeros(scale.num_links, dtype=torch.float64)

@@ -49,13 +49,21 @@ class TrainConfig:
             raise ValueError(f"unknown families {unknown}; known: {sorted(FAMILIES)}")
 
     def mixture(self) -> Mixture:
-        return Mixture(weights=self.families, target_links=self.target_links, min_cells=min(2, self.batch_size),
-                       max_cells=self.batch_size)
+        return Mixture(
+            weights=self.families,
+            target_links=self.target_links,
+            min_cells=min(2, self.batch_size),
+            max_cells=self.batch_size,
+        )
 
     def validation_set(self) -> list[Scenario]:
         """``held_out`` fixed cells of every family in the mix (the same on every run)."""
-        return [cell for name, weight in self.families.items() if weight > 0
-                for cell in reference_set(name, self.held_out, seed=HELD_OUT_SEED)]
+        return [
+            cell
+            for name, weight in self.families.items()
+            if weight > 0
+            for cell in reference_set(name, self.held_out, seed=HELD_OUT_SEED)
+        ]
 
     @classmethod
     def from_dict(cls, values: dict) -> TrainConfig:
