@@ -1,92 +1,130 @@
-"""``lognn bench quality``: the learned allocator's delay and speed on fresh paper instances.
+"""``lognn bench quality``: the learned allocator's delay and speed, by scenario family.
 
-For every size it reports the mean delay per user (averaged over the instances) of each
-post-processing pipeline on one forward pass, beside the paper's Table IV LOGNN row (SPEC
-section 2), the equal-split allocation and, as the reference, the ``local-search``
-solver. A second table gives the median wall time of one scenario's forward pass plus
-feasible output at N = 90, M = 30, single-threaded and with the default threads.
+Part 1, by family. For every scenario family (docs/MODEL.md, "Scenario families") it solves
+the family's fixed reference cells with ``lognn`` (the default pipeline and the safety
+floor), ``lognn-refine``, the floor alone and ``local-search``, and reports per family:
+the mean and the worst-cell ratio of each solver's mean delay to local-search's, the mean
+delay itself, each solver's median time, and the time ratio to local-search.
+
+Part 2, the paper's draw. For every M of the paper's Table IV, at N = 3M and N = 2M, the
+mean delay of each post-processing pipeline (without the floor, to show what each step
+buys), of the default ``lognn`` answer and of local-search, beside the paper's LOGNN row.
+
+Part 3, speed: the median time of one scenario at N = 90, M = 30 per pipeline.
+
+Results go to stdout as markdown; progress goes to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
+import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
 
 from model_store import DEFAULT_ROOT
-from service.bench.harness import run_entry
-from service.core.data import paper_instances
+from service.bench.harness import Entry, run_entry
+from service.core.data import FAMILIES, paper_instances, reference_set
+from service.core.evaluation import model_allocator
 from service.core.model import LOGNN
-from service.core.postprocess import DEFAULT_PIPELINE, PIPELINES, allocate
-from service.core.problem import Scenario, collate, evaluate
-from service.solvers.equal_split import equal_split_allocation
+from service.core.postprocess import DEFAULT_PIPELINE, PIPELINES, allocate, floor_allocation
+from service.core.problem import Allocation, Scenario, collate, denormalise, evaluate, normalise
 from service.solvers.local_search import local_search
+from service.solvers.refine import refine
 from service.storage import model_from_checkpoint, open_store
 
-# Paper Table IV, LOGNN row: mean delay per user by M (SPEC section 2).
+# Paper Table IV, LOGNN row: mean delay per user by M (docs/PAPER.md).
 PAPER_LOGNN = {2: 6.48, 3: 7.80, 4: 6.08, 5: 6.39, 6: 7.13, 7: 6.08, 15: 5.15, 20: 5.15, 25: 5.01, 30: 5.17}
-FULL_SERVERS = tuple(range(2, 8)) + tuple(range(15, 21)) + tuple(range(25, 31))
+FULL_SERVERS = (2, 3, 4, 5, 6, 7, 15, 20, 25, 30)
 QUICK_SERVERS = (2, 5, 15, 30)
-GENERALISATION = (180, 60)
 TIMING_SIZE = (90, 30)
 BENCH_SEED = 777
+# The reference cells' seed for this bench: not the training validation seed.
+FAMILY_SEED = 424242
+SOLVERS = ("lognn", "lognn-refine", "floor", "local-search")
 
 
-def pipeline_delays(model: LOGNN, scenarios: Sequence[Scenario]) -> dict[str, float]:
-    """Mean over ``scenarios`` (all one size) of the exact mean delay, per pipeline."""
-    batch = collate(scenarios)
-    delays = {}
-    for pipeline in PIPELINES:
-        allocation = allocate(model, batch, pipeline)
-        values = [evaluate(s, allocation.scenario(batch, i)).mean for i, s in enumerate(scenarios)]
-        delays[pipeline] = statistics.mean(values)
-    return delays
+def floor_only(scenario: Scenario) -> Allocation:
+    """The safety floor's answer alone (best-SNR start, the default pipeline's moves)."""
+    canonical, scale = normalise(scenario.as_batch())
+    return denormalise(floor_allocation(canonical), scale).scenario(scenario.as_batch(), 0)
 
 
-def reference_delays(scenarios: Sequence[Scenario], local_search_budget_s: float | None) -> dict[str, float]:
-    equal = run_entry(lambda scenario, seed: equal_split_allocation(scenario), scenarios)
-    rows = {"equal-split": statistics.mean(equal.delays)}
-    if local_search_budget_s is not None:
-        search = run_entry(
-            lambda scenario, seed: local_search(scenario, time_budget_s=local_search_budget_s, seed=0), scenarios
-        )
-        rows["local-search"] = statistics.mean(search.delays)
-        rows["local_search_ms"] = 1e3 * statistics.median(search.seconds)
-        rows["local_search_cpu_ms"] = 1e3 * search.median_cpu_seconds
-    return rows
+def family_solvers(model: LOGNN, search_budget_s: float) -> dict[str, Callable[[Scenario, int], Allocation]]:
+    network = model_allocator(model)
+    return {
+        "lognn": lambda cell, _: network(cell),
+        "lognn-refine": lambda cell, _: refine(model, cell),
+        "floor": lambda cell, _: floor_only(cell),
+        "local-search": lambda cell, _: local_search(cell, time_budget_s=search_budget_s, seed=0),
+    }
 
 
-def size_row(
-    model: LOGNN, users: int, servers: int, count: int, seed: int, local_search_budget_s: float | None
-) -> dict:
-    scenarios = paper_instances(users, servers, count, seed * 1_000_003 + users * 1_000 + servers)
-    row = {"users": users, "servers": servers, "instances": count, "paper_lognn": PAPER_LOGNN.get(servers)}
-    row.update(pipeline_delays(model, scenarios))
-    row.update(reference_delays(scenarios, local_search_budget_s))
+def family_row(model: LOGNN, family: str, count: int, seed: int, search_budget_s: float) -> dict:
+    """One family's figures on its reference cells (see the module docstring)."""
+    cells = reference_set(family, count, seed=seed)
+    with torch.no_grad():
+        entries = {
+            name: run_entry(solve, cells, warm_up=True)
+            for name, solve in family_solvers(model, search_budget_s).items()
+        }
+    reference = entries["local-search"]
+    row: dict = {"family": family, "cells": len(cells), "links": statistics.median(c.num_links for c in cells)}
+    for name, entry in entries.items():
+        ratios = entry.ratios_to(reference)
+        row[name] = {
+            "mean_ratio": statistics.fmean(ratios),
+            "worst_ratio": max(ratios),
+            "mean_delay": entry.mean_delay,
+            "median_ms": 1e3 * statistics.median(entry.seconds),
+            "time_ratio": statistics.median(entry.seconds) / statistics.median(reference.seconds),
+            "infeasible": entry.infeasible,
+            "infinite": sum(not math.isfinite(delay) for delay in entry.delays),
+        }
     return row
 
 
-def median_ms(model: LOGNN, scenario: Scenario, pipeline: str, threads: int, repeats: int) -> tuple[float, float]:
-    """Median wall and CPU milliseconds of normalise + forward + post-processing for one scenario.
+def pipeline_delays(model: LOGNN, scenarios: Sequence[Scenario]) -> dict[str, float]:
+    """Mean over ``scenarios`` of the exact mean delay, per pipeline without the floor, and
+    of the default answer (``lognn``: the default pipeline with the floor)."""
+    batch = collate(scenarios)
+    delays = {}
+    for name, pipeline, floor in [*((p, p, False) for p in PIPELINES), ("lognn", DEFAULT_PIPELINE, True)]:
+        allocation = allocate(model, batch, pipeline, floor)
+        delays[name] = statistics.fmean(
+            evaluate(s, allocation.scenario(batch, i)).mean for i, s in enumerate(scenarios)
+        )
+    return delays
 
-    The CPU time is the process's own, so it stays meaningful on a machine shared with
-    other jobs, where the wall time also counts the waits for a core.
-    """
+
+def paper_row(model: LOGNN, users: int, servers: int, count: int, seed: int, search_budget_s: float) -> dict:
+    scenarios = paper_instances(users, servers, count, seed * 1_000_003 + users * 1_000 + servers)
+    row: dict = {"users": users, "servers": servers, "instances": count, "paper_lognn": PAPER_LOGNN.get(servers)}
+    row.update(pipeline_delays(model, scenarios))
+    search: Entry = run_entry(lambda cell, _: local_search(cell, time_budget_s=search_budget_s, seed=0), scenarios)
+    row["local-search"] = search.mean_delay
+    row["local_search_ms"] = 1e3 * statistics.median(search.seconds)
+    return row
+
+
+def median_ms(model: LOGNN, scenario: Scenario, pipeline: str, floor: bool, repeats: int) -> tuple[float, float]:
+    """Median wall and CPU ms of normalise + forward + post-processing of one scenario, 1 thread."""
     previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
+    torch.set_num_threads(1)
     try:
         batch = scenario.as_batch()
         for _ in range(3):
-            allocate(model, batch, pipeline)
+            allocate(model, batch, pipeline, floor)
         wall, cpu = [], []
         for _ in range(repeats):
             started, started_cpu = time.perf_counter(), time.process_time()
-            allocate(model, batch, pipeline)
+            allocate(model, batch, pipeline, floor)
             wall.append(time.perf_counter() - started)
             cpu.append(time.process_time() - started_cpu)
     finally:
@@ -94,138 +132,163 @@ def median_ms(model: LOGNN, scenario: Scenario, pipeline: str, threads: int, rep
     return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
 
 
-def timing_rows(model: LOGNN, repeats: int, default_threads: int) -> list[dict]:
+def timing_rows(model: LOGNN, repeats: int) -> list[dict]:
     users, servers = TIMING_SIZE
     scenario = paper_instances(users, servers, 1, BENCH_SEED)[0]
     rows = []
-    for pipeline in PIPELINES:
-        wall_1, cpu_1 = median_ms(model, scenario, pipeline, 1, repeats)
-        wall_default, _ = median_ms(model, scenario, pipeline, default_threads, repeats)
-        rows.append(
-            {"pipeline": pipeline, "ms_1_thread": wall_1, "cpu_ms_1_thread": cpu_1, "ms_default_threads": wall_default}
-        )
+    for name, pipeline, floor in [*((p, p, False) for p in PIPELINES), ("lognn", DEFAULT_PIPELINE, True)]:
+        wall, cpu = median_ms(model, scenario, pipeline, floor, repeats)
+        rows.append({"pipeline": name, "ms_1_thread": wall, "cpu_ms_1_thread": cpu})
     return rows
 
 
+def _progress(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
 def run(
-    model: LOGNN, quick: bool, local_search_budget_s: float | None, seed: int = BENCH_SEED, progress: bool = True
+    model: LOGNN,
+    quick: bool,
+    search_budget_s: float,
+    seed: int = BENCH_SEED,
+    families: Sequence[str] = tuple(FAMILIES),
+    progress: Callable[[str], None] = _progress,
 ) -> dict:
-    servers_list = QUICK_SERVERS if quick else FULL_SERVERS
-    count = 5 if quick else 30
+    """Every table of the bench as data (see the module docstring)."""
     model.eval()
+    count = 4 if quick else 12
+    family_rows = []
+    for family in families:
+        family_rows.append(family_row(model, family, count, FAMILY_SEED + seed, search_budget_s))
+        progress(f"  family {family} done")
     tables = {}
     for ratio in (3, 2):
         rows = []
-        for servers in servers_list:
-            rows.append(size_row(model, ratio * servers, servers, count, seed, local_search_budget_s))
-            if progress:
-                print(f"  N={ratio * servers} M={servers} done", flush=True)
+        for servers in QUICK_SERVERS if quick else FULL_SERVERS:
+            rows.append(paper_row(model, ratio * servers, servers, 5 if quick else 30, seed, search_budget_s))
+            progress(f"  paper N={ratio * servers} M={servers} done")
         tables[f"N={ratio}M"] = rows
-    users, servers = GENERALISATION
-    tables["generalisation"] = [size_row(model, users, servers, 3 if quick else 10, seed, local_search_budget_s)]
-    default_threads = torch.get_num_threads()
-    timing = timing_rows(model, 10 if quick else 50, default_threads)
     return {
-        "tables": tables,
-        "timing": timing,
-        "default_threads": default_threads,
+        "families": family_rows,
+        "paper": tables,
+        "timing": timing_rows(model, 10 if quick else 50),
         "quick": quick,
-        "local_search_budget_s": local_search_budget_s,
+        "local_search_budget_s": search_budget_s,
         "load_average": " ".join(f"{value:.2f}" for value in os.getloadavg()),
     }
 
 
-def quality_summary(model: LOGNN, quick: bool = True, local_search_budget_s: float | None = 0.3) -> dict:
+def quality_summary(model: LOGNN, quick: bool = True, search_budget_s: float = 0.3) -> dict:
     """The figures a model store manifest records about a model (see docs/BENCHMARKS.md)."""
-    result = run(model, quick, local_search_budget_s, progress=False)
-    summary = {"quick": quick, "pipeline": DEFAULT_PIPELINE, "n3m": {}, "n2m": {}}
-    for key, name in (("N=3M", "n3m"), ("N=2M", "n2m")):
-        for row in result["tables"][key]:
-            entry = {"mean_delay": round(row[DEFAULT_PIPELINE], 4)}
-            if "local-search" in row:
-                entry["local_search"] = round(row["local-search"], 4)
-                entry["ratio_to_local_search"] = round(row[DEFAULT_PIPELINE] / row["local-search"], 4)
-            summary[name][f"M={row['servers']}"] = entry
-    timing = next(row for row in result["timing"] if row["pipeline"] == DEFAULT_PIPELINE)
-    summary["ms_90x30_1_thread"] = round(timing["ms_1_thread"], 3)
-    summary["cpu_ms_90x30_1_thread"] = round(timing["cpu_ms_1_thread"], 3)
+    result = run(model, quick, search_budget_s, progress=lambda message: None)
+    summary: dict = {"quick": quick, "pipeline": DEFAULT_PIPELINE, "families": {}}
+    for row in result["families"]:
+        summary["families"][row["family"]] = {name: round(row[name]["mean_ratio"], 4) for name in SOLVERS}
+    lognn = next(row for row in result["timing"] if row["pipeline"] == "lognn")
+    summary["ms_90x30_1_thread"] = round(lognn["ms_1_thread"], 3)
     return summary
 
 
-def _format(value) -> str:
+def _number(value: float | None) -> str:
     if value is None:
         return "-"
-    if isinstance(value, float):
-        return f"{value:.3f}"
-    return str(value)
+    if not math.isfinite(value):
+        return "inf"
+    return f"{value:.3g}" if abs(value) < 1e4 else f"{value:.3e}"
+
+
+def family_markdown(rows: list[dict]) -> str:
+    lines = [
+        "### By family: ratio of mean delay to local-search (mean / worst cell), and median time",
+        "",
+        "| family | cells | median links | "
+        + " | ".join(f"{name} ratio" for name in SOLVERS[:-1])
+        + " | local-search mean delay | "
+        + " | ".join(f"{name} ms" for name in SOLVERS)
+        + " | lognn time / local-search |",
+        "|" + "---|" * (4 + 2 * len(SOLVERS)),
+    ]
+    for row in rows:
+        ratios = [f"{row[name]['mean_ratio']:.3f} / {_number(row[name]['worst_ratio'])}" for name in SOLVERS[:-1]]
+        times = [f"{row[name]['median_ms']:.1f}" for name in SOLVERS]
+        lines.append(
+            f"| {row['family']} | {row['cells']} | {row['links']:.0f} | "
+            + " | ".join(ratios)
+            + f" | {_number(row['local-search']['mean_delay'])} | "
+            + " | ".join(times)
+            + f" | {row['lognn']['time_ratio']:.3f} |"
+        )
+    worst = max(row["lognn"]["worst_ratio"] for row in rows)
+    means = [row["lognn"]["mean_ratio"] for row in rows]
+    infeasible = sum(row[name]["infeasible"] for row in rows for name in SOLVERS)
+    infinite = sum(row[name]["infinite"] for row in rows for name in SOLVERS)
+    lines += [
+        "",
+        f"lognn / local-search: mean ratio per family {min(means):.3f}..{max(means):.3f}, "
+        f"worst cell {worst:.3f}; infeasible answers {infeasible}, infinite delays {infinite}.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def paper_markdown(tables: dict) -> str:
+    names = [*PIPELINES, "lognn", "local-search"]
+    lines = []
+    for title, rows in tables.items():
+        lines += [
+            f"### Paper draw, mean delay per user, {title} (pipelines without the floor)",
+            "",
+            "| M | N | paper LOGNN | " + " | ".join(names) + " | lognn / local-search | local-search ms |",
+            "|" + "---|" * (len(names) + 5),
+        ]
+        for row in rows:
+            cells = [_number(row[name]) for name in names]
+            lines.append(
+                f"| {row['servers']} | {row['users']} | {_number(row['paper_lognn'])} | "
+                + " | ".join(cells)
+                + f" | {row['lognn'] / row['local-search']:.3f} | "
+                f"{row['local_search_ms']:.1f} |"
+            )
+        ratios = [row["lognn"] / row["local-search"] for row in rows]
+        lines += ["", f"lognn / local-search: mean {statistics.fmean(ratios):.3f}, worst {max(ratios):.3f}", ""]
+    return "\n".join(lines)
 
 
 def markdown(result: dict) -> str:
-    has_reference = any("local-search" in row for rows in result["tables"].values() for row in rows)
-    columns = ["servers", "users", "paper_lognn", "equal-split", *PIPELINES]
-    if has_reference:
-        columns.append("local-search")
-    lines = []
-    for title, rows in result["tables"].items():
-        lines += [f"### Mean delay per user, {title}", ""]
-        header = ["M", "N", "paper LOGNN", "equal-split", *PIPELINES]
-        if has_reference:
-            header += ["local-search", f"{DEFAULT_PIPELINE} / local-search", "local-search median wall / CPU ms"]
-        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        for row in rows:
-            cells = [_format(row.get(name)) for name in columns]
-            if has_reference:
-                cells += [
-                    f"{row[DEFAULT_PIPELINE] / row['local-search']:.3f}",
-                    f"{row['local_search_ms']:.1f} / {row['local_search_cpu_ms']:.1f}",
-                ]
-            lines.append("| " + " | ".join(cells) + " |")
-        if has_reference:
-            ratios = [row[DEFAULT_PIPELINE] / row["local-search"] for row in rows]
-            lines += [
-                "",
-                f"{DEFAULT_PIPELINE} / local-search: mean {statistics.mean(ratios):.3f}, worst {max(ratios):.3f}",
-            ]
-        lines.append("")
     users, servers = TIMING_SIZE
-    threads = result["default_threads"]
-    lines += [
-        f"### Median time of one scenario (normalise + forward + feasible output), N={users}, M={servers}",
+    lines = [
+        family_markdown(result["families"]),
+        paper_markdown(result["paper"]),
+        f"### Median time of one scenario (normalise + forward + post-processing), N={users}, M={servers}, 1 thread",
         "",
-        f"| pipeline | wall ms, 1 thread | CPU ms, 1 thread | wall ms, {threads} threads |",
-        "|---|---|---|---|",
+        "| pipeline | wall ms | CPU ms |",
+        "|---|---|---|",
     ]
-    for row in result["timing"]:
-        lines.append(
-            f"| {row['pipeline']} | {row['ms_1_thread']:.2f} | {row['cpu_ms_1_thread']:.2f} | "
-            f"{row['ms_default_threads']:.2f} |"
-        )
+    lines += [
+        f"| {row['pipeline']} | {row['ms_1_thread']:.2f} | {row['cpu_ms_1_thread']:.2f} |" for row in result["timing"]
+    ]
     lines += ["", f"load average while timing: {result['load_average']}"]
     return "\n".join(lines) + "\n"
 
 
-def register(kinds) -> None:
+def register(kinds: argparse._SubParsersAction) -> None:
     parser = kinds.add_parser(
-        "quality", help="delay of the learned allocator per size, beside the paper and local search"
+        "quality",
+        help="delay of the learned allocator by scenario family, beside local search and the paper",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument(
-        "--quick", action="store_true", help="5 instances at M in {2, 5, 15, 30} instead of 30 at 18 sizes"
-    )
+    parser.add_argument("--quick", action="store_true", help="4 cells per family and 4 paper sizes, 5 instances each")
     parser.add_argument("--model-store", type=Path, help="model store directory (default: the shipped one)")
     parser.add_argument("--version", help="model version (default: the active one)")
     parser.add_argument("--checkpoint", type=Path, help="a training run's best.pt instead of a store version")
+    parser.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES), help="families to run")
     parser.add_argument(
         "--local-search-budget",
         type=float,
         default=0.3,
         help="time budget per instance of the local-search reference, in seconds",
     )
-    parser.add_argument("--no-local-search", action="store_true", help="skip the local-search reference")
-    parser.add_argument("--seed", type=int, default=BENCH_SEED)
+    parser.add_argument("--seed", type=int, default=BENCH_SEED, help="instance seed")
     parser.add_argument("--out", type=Path, help="also write the markdown tables to this file")
-    parser.add_argument(
-        "--layout", action="store_true", help="also time one attention layer in the dense and the edge-list layout"
-    )
     parser.set_defaults(handler=run_quality)
 
 
@@ -242,20 +305,15 @@ def load_model(args: argparse.Namespace) -> tuple[LOGNN, str]:
 
 def run_quality(args: argparse.Namespace) -> int:
     model, source = load_model(args)
-    budget = None if args.no_local_search else args.local_search_budget
     started = time.perf_counter()
     load_before = " ".join(f"{value:.2f}" for value in os.getloadavg())
-    result = run(model, args.quick, budget, args.seed)
+    result = run(model, args.quick, args.local_search_budget, args.seed, args.families)
     text = (
-        f"## lognn bench quality{' --quick' if args.quick else ''} ({source}, "
-        f"default pipeline {DEFAULT_PIPELINE}, local-search budget {budget} s)\n\n"
+        f"## lognn bench quality{' --quick' if args.quick else ''} ({source}, default pipeline "
+        f"{DEFAULT_PIPELINE}, local-search budget {args.local_search_budget} s)\n\n"
         + markdown(result)
         + f"\nwall time {time.perf_counter() - started:.0f} s; load average at the start {load_before}\n"
     )
-    if args.layout:
-        from service.bench.layout import layout_markdown, layout_rows
-
-        text += "\n" + layout_markdown(layout_rows())
     print(text)
     if args.out is not None:
         args.out.write_text(text)

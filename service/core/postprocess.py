@@ -160,32 +160,40 @@ class Decision:
     source: list[str]
 
 
-def floor_allocation(canonical: Batch, pipeline: str = DEFAULT_PIPELINE) -> Allocation:
+def floor_allocation(canonical: Batch) -> Allocation:
     """The safety floor in canonical units: every user on its best-SNR option
-    (:func:`service.core.problem.best_snr_choice`) at full power, through the same one-hot
-    post-processing as the network's answer (so the floor also gets its improving moves)."""
-    if pipeline not in ONE_HOT_PIPELINES:
-        pipeline = "associate"
-    return polish(canonical, best_snr_choice(canonical), canonical.per_link(canonical.p_max), pipeline)
+    (:func:`service.core.problem.best_snr_choice`) at full power, the power filled per server
+    and the CPU split by KKT. Cheap, deterministic, and never starving a user that has a
+    usable option: a lone user on a server is at full power, and no choice depends on the model."""
+    return polish(canonical, best_snr_choice(canonical), canonical.per_link(canonical.p_max), "associate")
 
 
 def safe_decision(canonical: Batch, allocation: Allocation, pipeline: str) -> tuple[Allocation, list[str]]:
-    """``allocation`` per scenario, unless the floor's exact delay is lower there: then the floor's."""
-    floor = floor_allocation(canonical, pipeline)
+    """``allocation`` per scenario, unless the floor's exact delay is lower there: then the
+    floor's association, polished by the same pipeline's moves (still no worse than the floor)."""
+    floor = floor_allocation(canonical)
     network_delay = user_delays(canonical, allocation).mean()
     floor_delay = user_delays(canonical, floor).mean()
     use_floor = ~(network_delay <= floor_delay)
     if not bool(use_floor.any()):
         return allocation, [NETWORK] * canonical.num_scenarios
-    per_link = use_floor[canonical.link_scenario]
-    per_user = use_floor[canonical.user_scenario]
-    merged = Allocation(
-        torch.where(per_link, floor.offload, allocation.offload),
-        torch.where(per_link, floor.power, allocation.power),
-        torch.where(per_link, floor.cpu_share, allocation.cpu_share),
-        torch.where(per_user, floor.local_offload, allocation.local_offload),
+    if pipeline in ("improve", "power-control"):
+        polished = polish(canonical, best_snr_choice(canonical), canonical.per_link(canonical.p_max), pipeline)
+        better = user_delays(canonical, polished).mean() <= floor_delay
+        floor = _merge(canonical, better, polished, floor)
+    return _merge(canonical, use_floor, floor, allocation), [FLOOR if flag else NETWORK for flag in use_floor.tolist()]
+
+
+def _merge(canonical: Batch, take: torch.Tensor, first: Allocation, second: Allocation) -> Allocation:
+    """``first`` in the scenarios where ``take`` [B] is True, ``second`` elsewhere."""
+    per_link = take[canonical.link_scenario]
+    per_user = take[canonical.user_scenario]
+    return Allocation(
+        torch.where(per_link, first.offload, second.offload),
+        torch.where(per_link, first.power, second.power),
+        torch.where(per_link, first.cpu_share, second.cpu_share),
+        torch.where(per_user, first.local_offload, second.local_offload),
     )
-    return merged, [FLOOR if flag else NETWORK for flag in use_floor.tolist()]
 
 
 def decide(model: LOGNN, batch: Batch, pipeline: str = DEFAULT_PIPELINE, floor: bool = True) -> Decision:

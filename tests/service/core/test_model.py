@@ -11,18 +11,43 @@ import torch
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from service.core.model import (
+    COUNT_BOUND,
+    COUNT_SCALE,
+    LOG_BOUND,
+    LOG_SCALE,
+    LOGNN,
+    SNR_FLOOR,
+    LinkOutputs,
+    LOGNNConfig,
+    feature_sizes,
+    features,
+    link_graph,
+    server_max,
+    server_sums,
+    user_max,
+    user_min,
+    weighted_sum,
+)
 from service.core.problem.types import Params, Scenario, collate
-from service.core.model import (COUNT_BOUND, COUNT_SCALE, LOG_BOUND, LOG_SCALE, LOGNN, SNR_FLOOR, LinkOutputs, LOGNNConfig,
-                         feature_sizes, features, link_graph, server_max, server_sums, user_max, user_min,
-                         weighted_sum)
 
 CANONICAL = Params(bandwidth=1.0, noise_power=1.0, cycles_per_bit=1.0, p_max=1.0)
-CONFIGS = [LOGNNConfig(), LOGNNConfig(link_messages=not LOGNNConfig().link_messages),
-           LOGNNConfig(features="minimal", layers=1), LOGNNConfig(layers=3, hidden=16)]
+CONFIGS = [
+    LOGNNConfig(),
+    LOGNNConfig(link_messages=not LOGNNConfig().link_messages),
+    LOGNNConfig(features="minimal", layers=1),
+    LOGNNConfig(layers=3, hidden=16),
+]
 
 
-def random_cell(users: int, servers: int, generator: torch.Generator, density: float = 1.0,
-                local_share: float = 0.0, params: Params = CANONICAL) -> Scenario:
+def random_cell(
+    users: int,
+    servers: int,
+    generator: torch.Generator,
+    density: float = 1.0,
+    local_share: float = 0.0,
+    params: Params = CANONICAL,
+) -> Scenario:
     """A canonical-unit cell: SNRs log-uniform in 1e-3..1e9, CPUs in 0.03..30, some links
     dropped (every user keeps at least one) and some users with a local CPU."""
     snr = 10 ** (torch.rand(users, servers, generator=generator, dtype=torch.float64) * 12 - 3)
@@ -30,8 +55,11 @@ def random_cell(users: int, servers: int, generator: torch.Generator, density: f
     keep[torch.arange(users), torch.randint(servers, (users,), generator=generator)] = True
     task = torch.rand(users, generator=generator, dtype=torch.float64) + 0.05
     cpu = 10 ** (torch.rand(servers, generator=generator, dtype=torch.float64) * 3 - 1.5)
-    local = torch.where(torch.rand(users, generator=generator) < local_share,
-                        torch.rand(users, generator=generator, dtype=torch.float64) + 0.1, torch.zeros(users, dtype=torch.float64))
+    local = torch.where(
+        torch.rand(users, generator=generator) < local_share,
+        torch.rand(users, generator=generator, dtype=torch.float64) + 0.1,
+        torch.zeros(users, dtype=torch.float64),
+    )
     return Scenario.from_dense(task / (2 * task.mean()), cpu, snr * keep, params=params, local_cpu=local)
 
 
@@ -41,6 +69,7 @@ def model(config: LOGNNConfig = LOGNNConfig(), seed: int = 0) -> LOGNN:
 
 
 # --- graph structures and reductions ------------------------------------------------------
+
 
 def test_link_graph_block_entries_name_each_target_its_links():
     # 2 users, 2 servers, links (0,0), (0,1), (1,1): user 0 has links 0, 1; user 1 link 2;
@@ -60,8 +89,9 @@ def test_link_graph_indices_do_not_overflow_the_narrow_sort_key():
     # 40000 users on 3 servers: node-table rows of servers reach 40002 > int16's 32767, while
     # the sort by server runs on int16 keys.
     users = 40_000
-    batch = Scenario.from_links(torch.ones(users), torch.ones(3), torch.arange(users), torch.arange(users) % 3,
-                                torch.ones(users), CANONICAL).as_batch()
+    batch = Scenario.from_links(
+        torch.ones(users), torch.ones(3), torch.arange(users), torch.arange(users) % 3, torch.ones(users), CANONICAL
+    ).as_batch()
     graph = link_graph(batch)
     server_side = graph.block_targets[users:]
     assert server_side.min().item() == 2 * users and server_side.max().item() == 2 * (users + 2)
@@ -108,6 +138,7 @@ def test_block_weighted_sum_matches_plain_loops(users, servers, seed):
 
 # --- features -----------------------------------------------------------------------------
 
+
 def reference_features(scenario: Scenario) -> tuple[list[list[float]], list[list[float]], list[list[float]]]:
     """SPEC's quantities with plain loops, straight from the docstring of regime_features:
     (user rows, server rows, link rows), each row a node's or link's feature list."""
@@ -137,10 +168,18 @@ def reference_features(scenario: Scenario) -> tuple[list[list[float]], list[list
         crowding = 1 + 2 * load / math.sqrt(d[u])
         sinr = max(snr[e] / (1 + best_interference), SNR_FLOOR)
         estimate.append(1 / (p.bandwidth * math.log2(1 + sinr)) + crowding * tc[e])
-        rows.append([math.log(snr[e]), math.log(snr[e] / max(snr[k] for k in mine[u])),
-                     math.log(snr[e] / max(snr[k] for k in theirs[j])), math.log(tx[e] / tc[e]),
-                     math.log(snr[e] / (1 + interference)), math.log(sinr), math.log(t[e] / least[u]),
-                     math.log(crowding)])
+        rows.append(
+            [
+                math.log(snr[e]),
+                math.log(snr[e] / max(snr[k] for k in mine[u])),
+                math.log(snr[e] / max(snr[k] for k in theirs[j])),
+                math.log(tx[e] / tc[e]),
+                math.log(snr[e] / (1 + interference)),
+                math.log(sinr),
+                math.log(t[e] / least[u]),
+                math.log(crowding),
+            ]
+        )
     for e, (u, _, _) in enumerate(links):
         rows[e].append(math.log(estimate[e] / min(estimate[k] for k in mine[u])))
 
@@ -150,15 +189,29 @@ def reference_features(scenario: Scenario) -> tuple[list[list[float]], list[list
     for i in range(n):
         local = _log((p.cycles_per_bit / loc[i]) / least[i]) if loc[i] > 0 else 0.0
         best_snr = max((snr[e] for e in mine[i]), default=0.0)
-        users.append([math.log(d[i] / mean_d), local, _log(best_snr), math.log(p.bandwidth * least[i]),
-                      float(loc[i] > 0), math.log(1 + len(mine[i]))])
+        users.append(
+            [
+                math.log(d[i] / mean_d),
+                local,
+                _log(best_snr),
+                math.log(p.bandwidth * least[i]),
+                float(loc[i] > 0),
+                math.log(1 + len(mine[i])),
+            ]
+        )
     servers = []
     for j in range(m):
         chosen = [e for e in theirs[j] if best[e]]
-        servers.append([math.log(f[j] / (sum(f) / m)), math.log(f[j] / (p.cycles_per_bit * p.bandwidth)),
-                        _log(max((snr[e] for e in theirs[j]), default=0.0)), math.log(1 + len(theirs[j])),
-                        math.log(1 + len(chosen)),
-                        math.log(1 + sum(math.sqrt(d[links[e][0]]) for e in chosen) / mean_root)])
+        servers.append(
+            [
+                math.log(f[j] / (sum(f) / m)),
+                math.log(f[j] / (p.cycles_per_bit * p.bandwidth)),
+                _log(max((snr[e] for e in theirs[j]), default=0.0)),
+                math.log(1 + len(theirs[j])),
+                math.log(1 + len(chosen)),
+                math.log(1 + sum(math.sqrt(d[links[e][0]]) for e in chosen) / mean_root),
+            ]
+        )
     return _scale(users, 4), _scale(servers, 3), _scale(rows, 6)
 
 
@@ -171,6 +224,7 @@ def _scale(rows: list[list[float]], logs: int) -> list[list[float]]:
         if k < logs:
             return min(max(x / LOG_SCALE, -LOG_BOUND), LOG_BOUND)
         return min(max(x / COUNT_SCALE, 0.0), COUNT_BOUND)
+
     return [[one(k, x) for k, x in enumerate(row)] for row in rows]
 
 
@@ -229,10 +283,15 @@ def test_features_are_unit_free(feature_set):
     # their mean) all cancel in every feature.
     generator = torch.Generator().manual_seed(3)
     base = random_cell(6, 3, generator, 0.7, 0.5)
-    scaled = Scenario.from_links(base.task_size * 1e6, base.cpu * 3e6 * 700, base.link_user, base.link_server,
-                                 base.gain * 1e-11, Params(bandwidth=3e6, noise_power=1e-11 * 0.2,
-                                                           cycles_per_bit=700.0, p_max=0.2),
-                                 local_cpu=base.local_cpu * 3e6 * 700)
+    scaled = Scenario.from_links(
+        base.task_size * 1e6,
+        base.cpu * 3e6 * 700,
+        base.link_user,
+        base.link_server,
+        base.gain * 1e-11,
+        Params(bandwidth=3e6, noise_power=1e-11 * 0.2, cycles_per_bit=700.0, p_max=0.2),
+        local_cpu=base.local_cpu * 3e6 * 700,
+    )
     one, other = (features(s.as_batch(), link_graph(s.as_batch()), feature_set) for s in (base, scaled))
     for a, b in zip(one, other):
         torch.testing.assert_close(a, b, atol=3e-6, rtol=1e-5)
@@ -243,8 +302,14 @@ def extreme_batch():
     CPUs from 1e-6 to 1e6, a user with only a local CPU and no link, a server with no link,
     and a cell with one server."""
     edges = Scenario.from_links(
-        task_size=[1e-6, 1.0, 0.5, 0.5], cpu=[1e-6, 1e6, 1.0], link_user=[0, 0, 1, 1, 2], link_server=[0, 1, 0, 1, 1],
-        gain=[1e-12, 1e15, 1e15, 1e-12, 1.0], params=CANONICAL, local_cpu=[0.0, 1e-6, 0.0, 1e6])
+        task_size=[1e-6, 1.0, 0.5, 0.5],
+        cpu=[1e-6, 1e6, 1.0],
+        link_user=[0, 0, 1, 1, 2],
+        link_server=[0, 1, 0, 1, 1],
+        gain=[1e-12, 1e15, 1e15, 1e-12, 1.0],
+        params=CANONICAL,
+        local_cpu=[0.0, 1e-6, 0.0, 1e6],
+    )
     single = Scenario.from_links([0.3, 1.7], [1.0], [0, 1], [0, 0], [1e9, 1e8], CANONICAL, local_cpu=[1.0, 0.0])
     return collate([edges, single])
 
@@ -261,10 +326,15 @@ def test_features_finite_and_bounded_on_extreme_inputs(feature_set):
 
 # --- the network --------------------------------------------------------------------------
 
+
 def mixed_batch():
     generator = torch.Generator().manual_seed(1)
-    return [random_cell(7, 3, generator, 1.0), random_cell(5, 4, generator, 0.5, 0.6), random_cell(3, 1, generator),
-            random_cell(9, 5, generator, 0.3, 0.3)]
+    return [
+        random_cell(7, 3, generator, 1.0),
+        random_cell(5, 4, generator, 0.5, 0.6),
+        random_cell(3, 1, generator),
+        random_cell(9, 5, generator, 0.3, 0.3),
+    ]
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=str)
@@ -300,16 +370,25 @@ def test_permuting_users_and_servers_permutes_the_outputs(config):
     base = random_cell(8, 4, generator, 0.6, 0.5)
     user_order, server_order = torch.randperm(8, generator=generator), torch.randperm(4, generator=generator)
     # Old user i becomes user_order[i]; the links are re-sorted by from_links.
-    moved = Scenario.from_links(torch.empty(8, dtype=torch.float64).index_copy_(0, user_order, base.task_size),
-                                torch.empty(4, dtype=torch.float64).index_copy_(0, server_order, base.cpu),
-                                user_order[base.link_user], server_order[base.link_server], base.gain, CANONICAL,
-                                torch.empty(8, dtype=torch.float64).index_copy_(0, user_order, base.local_cpu))
+    moved = Scenario.from_links(
+        torch.empty(8, dtype=torch.float64).index_copy_(0, user_order, base.task_size),
+        torch.empty(4, dtype=torch.float64).index_copy_(0, server_order, base.cpu),
+        user_order[base.link_user],
+        server_order[base.link_server],
+        base.gain,
+        CANONICAL,
+        torch.empty(8, dtype=torch.float64).index_copy_(0, user_order, base.local_cpu),
+    )
     net = model(config)
     with torch.no_grad():
         before, after = net(base.as_batch()), net(moved.as_batch())
     position = {(u, s): e for e, (u, s) in enumerate(zip(moved.link_user.tolist(), moved.link_server.tolist()))}
-    where = torch.tensor([position[(int(user_order[u]), int(server_order[s]))]
-                          for u, s in zip(base.link_user.tolist(), base.link_server.tolist())])
+    where = torch.tensor(
+        [
+            position[(int(user_order[u]), int(server_order[s]))]
+            for u, s in zip(base.link_user.tolist(), base.link_server.tolist())
+        ]
+    )
     for name in ("offload", "power", "cpu"):
         torch.testing.assert_close(getattr(after, name)[where], getattr(before, name), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(after.local[user_order], before.local, atol=1e-5, rtol=1e-5)
@@ -318,8 +397,9 @@ def test_permuting_users_and_servers_permutes_the_outputs(config):
 def test_scores_depend_on_the_link():
     # Two servers equal in every node feature; only the links' SNRs differ, so the user's two
     # offload scores must differ (the head sees the link, not just the two node states).
-    batch = Scenario.from_links([1.0, 1.0], [1.0, 1.0], [0, 0, 1, 1], [0, 1, 0, 1], [1e3, 1e6, 1e6, 1e3],
-                                CANONICAL).as_batch()
+    batch = Scenario.from_links(
+        [1.0, 1.0], [1.0, 1.0], [0, 0, 1, 1], [0, 1, 0, 1], [1e3, 1e6, 1e6, 1e3], CANONICAL
+    ).as_batch()
     with torch.no_grad():
         out = model()(batch)
     assert abs(out.offload[0] - out.offload[1]) > 1e-6
@@ -340,7 +420,9 @@ def test_gradients_match_finite_differences_in_float64():
     batch = collate(mixed_batch()[:2])
     net = model(LOGNNConfig(link_messages=True)).double()
     generator = torch.Generator().manual_seed(0)
-    directions = {name: torch.randn(p.shape, generator=generator, dtype=torch.float64) for name, p in net.named_parameters()}
+    directions = {
+        name: torch.randn(p.shape, generator=generator, dtype=torch.float64) for name, p in net.named_parameters()
+    }
     weights = [torch.randn(t.shape[0], generator=generator, dtype=torch.float64) for t in net(batch)]
 
     def loss():
@@ -391,6 +473,7 @@ def test_float64_batch_and_float32_batch_agree():
 @pytest.mark.parametrize("link_messages", [False, True])
 def test_attention_round_matches_a_plain_loop_softmax(link_messages):
     from service.core.model import BipartiteAttention
+
     generator = torch.Generator().manual_seed(2)
     scenario = random_cell(4, 3, generator, 0.7)
     batch = scenario.as_batch()
@@ -409,10 +492,16 @@ def test_attention_round_matches_a_plain_loop_softmax(link_messages):
         target_term, source_term = attention.score.weight
         expected = []
         for t in range(users + 3):
-            entries = [(users + int(batch.link_server[e]), e, user_side[e]) if t < users else
-                       (int(batch.link_user[e]), e, server_side[e])
-                       for e in range(links) if (int(batch.link_user[e]) if t < users else users + int(batch.link_server[e])) == t]
-            logits = [float(target_term @ nodes[t] + source_term @ nodes[n] + extra_logit) for n, _, extra_logit in entries]
+            entries = [
+                (users + int(batch.link_server[e]), e, user_side[e])
+                if t < users
+                else (int(batch.link_user[e]), e, server_side[e])
+                for e in range(links)
+                if (int(batch.link_user[e]) if t < users else users + int(batch.link_server[e])) == t
+            ]
+            logits = [
+                float(target_term @ nodes[t] + source_term @ nodes[n] + extra_logit) for n, _, extra_logit in entries
+            ]
             weights = [math.exp(min(max(x if x > 0 else 0.2 * x, -30.0), 30.0)) for x in logits]
             pooled = torch.zeros(hidden + (width if link_messages else 0), dtype=torch.float64)
             for (n, e, _), w in zip(entries, weights):

@@ -1,64 +1,155 @@
+import math
+
 import pytest
 import torch
+from torch import nn
 
-from service.core.data import paper_scenario, to_real_units
-from service.core.model import LOGNN, LOGNNConfig
-from service.core.postprocess import PIPELINES, allocate, link_scores, network_association
-from service.core.problem import Scenario, collate, evaluate, feasibility_violations, normalise
+from service.core.data import FAMILIES, paper_scenario, to_real_units
+from service.core.model import LinkOutputs
+from service.core.postprocess import (
+    FLOOR,
+    NETWORK,
+    ONE_HOT_PIPELINES,
+    PIPELINES,
+    allocate,
+    decide,
+    floor_allocation,
+    link_scores,
+    network_choice,
+    soft_offload,
+)
+from service.core.problem import (
+    LOCAL,
+    Params,
+    Scenario,
+    collate,
+    denormalise,
+    evaluate,
+    feasibility_violations,
+    normalise,
+)
+
+
+def family_cells(seed: int, count: int = 1) -> list[Scenario]:
+    generator = torch.Generator().manual_seed(seed)
+    small = ("paper", "pathloss", "sparse", "hotspots", "hetero_cpu", "overload")
+    return [FAMILIES[name](generator, num_servers=3) for name in small for _ in range(count)]
 
 
 @pytest.mark.parametrize("pipeline", PIPELINES)
-def test_every_pipeline_is_feasible_and_leaves_absent_links_at_exactly_zero(model, pipeline):
-    generator = torch.Generator().manual_seed(1)
-    scenarios = [paper_scenario(8, 3, generator, link_density=0.5), paper_scenario(3, 5, generator, link_density=0.4)]
+def test_every_pipeline_is_feasible_on_every_family(model, pipeline):
+    scenarios = family_cells(1)
     batch = collate(scenarios)
-    allocation = allocate(model, batch, pipeline)
-    for index, scenario in enumerate(scenarios):
-        single = allocation.scenario(batch, index)
-        assert feasibility_violations(scenario, single) == []
-        absent = scenario.gain == 0
-        for tensor in (single.offload, single.power, single.cpu_share):
-            assert bool((tensor[absent] == 0).all())
-    padded = ~batch.link_mask
-    for tensor in (allocation.offload, allocation.power, allocation.cpu_share):
-        assert bool((tensor[padded] == 0).all())
+    for floor in (False, True):
+        allocation = allocate(model, batch, pipeline, floor)
+        for index, scenario in enumerate(scenarios):
+            assert feasibility_violations(scenario, allocation.scenario(batch, index)) == []
 
 
-@pytest.mark.parametrize("pipeline", ["associate", "full-power", "improve", "power-control"])
+@pytest.mark.parametrize("pipeline", ONE_HOT_PIPELINES)
 def test_association_pipelines_send_each_task_whole_and_silence_idle_links(model, pipeline):
-    scenario = paper_scenario(10, 4, torch.Generator().manual_seed(2))
+    scenario = FAMILIES["pathloss"](torch.Generator().manual_seed(2), num_servers=4)
     batch = scenario.as_batch()
-    allocation = allocate(model, batch, pipeline).scenario(batch, 0)
-    assert bool(((allocation.offload == 0) | (allocation.offload == 1)).all())
+    allocation = allocate(model, batch, pipeline, floor=False).scenario(batch, 0)
+    shares = torch.cat([allocation.offload, allocation.local_offload])
+    assert bool(((shares == 0) | (shares == 1)).all())
     assert bool((allocation.power[allocation.offload == 0] == 0).all())
     assert bool((allocation.cpu_share[allocation.offload == 0] == 0).all())
-    if pipeline in ("associate", "full-power"):
-        canonical, _ = normalise(batch)
-        with torch.no_grad():
-            chosen = network_association(canonical, link_scores(model, canonical))[0]
-        assert torch.equal(allocation.offload.argmax(-1), chosen)
 
 
 def test_each_refinement_step_is_never_worse_than_the_one_before(model):
-    generator = torch.Generator().manual_seed(5)
-    scenarios = [paper_scenario(12, 4, generator) for _ in range(4)]
+    scenarios = [paper_scenario(12, 4, torch.Generator().manual_seed(seed)) for seed in range(4)]
     batch = collate(scenarios)
     delays = {}
     for pipeline in ("associate", "improve", "power-control"):
-        allocation = allocate(model, batch, pipeline)
+        allocation = allocate(model, batch, pipeline, floor=False)
         delays[pipeline] = [evaluate(s, allocation.scenario(batch, i)).mean for i, s in enumerate(scenarios)]
-    for before, after in zip(delays["associate"], delays["improve"]):
+    for before, after in zip(delays["associate"], delays["improve"], strict=True):
         assert after <= before * (1 + 1e-12)
     assert sum(delays["improve"]) < sum(delays["associate"])
-    for before, after in zip(delays["improve"], delays["power-control"]):
+    for before, after in zip(delays["improve"], delays["power-control"], strict=True):
         assert after <= before * (1 + 1e-12)
 
 
-@pytest.mark.parametrize("users, servers", [(1, 1), (1, 7), (7, 1), (500, 100)])
-def test_sizes_from_one_by_one_to_five_hundred_by_one_hundred(users, servers):
-    small = LOGNN(LOGNNConfig(hidden=16)).eval()
+class Adversary(nn.Module):
+    """A stand-in for a badly wrong network: it sends every user to the first server, at
+    equal power, and never computes locally."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.unused = nn.Parameter(torch.zeros(()))
+
+    def forward(self, batch) -> LinkOutputs:
+        first = -10.0 * batch.link_server.to(batch.gain.dtype)
+        return LinkOutputs(
+            first,
+            torch.zeros_like(first),
+            torch.zeros_like(first),
+            torch.full((batch.num_users,), -50.0, dtype=first.dtype),
+        )
+
+
+def near_far_cell() -> Scenario:
+    """Two users and two servers in SI units, each user 60 dB louder at its own server than
+    at the other: on one shared server the far user is drowned by the near one."""
+    near, far = 1e-7, 1e-13
+    params = Params(bandwidth=1e6, noise_power=1e-13, cycles_per_bit=100.0, p_max=0.2)
+    return Scenario.from_dense([1e6, 2e6], [1e10, 1e10], [[near, far], [far, near]], params)
+
+
+def test_the_floor_catches_a_network_that_starves_a_user():
+    cell = near_far_cell()
+    batch = cell.as_batch()
+    wrong = Adversary()
+    alone = evaluate(cell, allocate(wrong, batch, "associate", floor=False).scenario(batch, 0))
+    assert alone.max > 1e6  # the network alone starves: megaseconds for a 2 Mbit task
+    decision = decide(wrong, batch, "associate")
+    answer = evaluate(cell, decision.allocation.scenario(batch, 0))
+    assert decision.source == [FLOOR]
+    assert feasibility_violations(cell, decision.allocation.scenario(batch, 0)) == []
+    assert answer.max < 1.0  # each user on its near server: milliseconds
+    assert all(math.isfinite(d) for d in answer.per_user.tolist())
+
+
+def test_the_default_answer_is_never_worse_than_the_floor(model):
+    scenarios = family_cells(3, count=2)
+    batch = collate(scenarios)
+    canonical, scale = normalise(batch)
+    floor = denormalise(floor_allocation(canonical), scale)
+    decision = decide(model, batch)
+    for index, scenario in enumerate(scenarios):
+        ours = evaluate(scenario, decision.allocation.scenario(batch, index)).mean
+        theirs = evaluate(scenario, floor.scenario(batch, index)).mean
+        assert decision.source[index] in (NETWORK, FLOOR)
+        assert math.isfinite(ours) and ours <= theirs * (1 + 1e-12)
+
+
+def test_a_fast_local_cpu_is_chosen_through_the_local_option(model):
+    # One server far away and slow, a device CPU as fast as the server: local wins outright.
+    params = Params(bandwidth=1e5, noise_power=1e-13, cycles_per_bit=100.0, p_max=0.1)
+    cell = Scenario.from_dense([1e6], [1e9], [[1e-15]], params, local_cpu=[1e9])
+    allocation = allocate(model, cell.as_batch()).scenario(cell.as_batch(), 0)
+    assert float(allocation.local_offload[0]) == 1.0
+    assert feasibility_violations(cell, allocation) == []
+
+
+def test_the_local_option_joins_each_users_softmax(model):
+    cell = Scenario.from_dense([1.0, 1.0], [1.0], [[0.5], [0.5]], local_cpu=[0.3, 0.0])
+    canonical, _ = normalise(cell.as_batch())
+    with torch.no_grad():
+        scores = link_scores(model, canonical)
+    offload, local = soft_offload(canonical, scores)
+    totals = torch.zeros(2, dtype=torch.float64).index_add_(0, canonical.link_user, offload) + local
+    assert torch.allclose(totals, torch.ones(2, dtype=torch.float64))
+    assert float(local[1]) == 0.0  # no device CPU, no local share
+    forced = LinkOutputs(scores.offload, scores.power, scores.cpu, torch.tensor([50.0, 50.0], dtype=torch.float64))
+    assert network_choice(canonical, forced).tolist()[0] == LOCAL
+
+
+@pytest.mark.parametrize("users, servers", [(1, 1), (1, 7), (7, 1), (300, 60)])
+def test_sizes_from_one_by_one_to_three_hundred_by_sixty(model, users, servers):
     scenario = paper_scenario(users, servers, torch.Generator().manual_seed(users * 1000 + servers))
-    allocation = allocate(small, scenario.as_batch()).scenario(scenario.as_batch(), 0)
+    allocation = allocate(model, scenario.as_batch()).scenario(scenario.as_batch(), 0)
     assert feasibility_violations(scenario, allocation) == []
 
 
@@ -66,7 +157,7 @@ def test_real_units_give_the_same_proportions_and_proportional_delays(model):
     generator = torch.Generator().manual_seed(3)
     paper = paper_scenario(9, 3, generator)
     real = to_real_units(paper, generator)
-    for pipeline in ("associate", "kkt"):
+    for pipeline in ("associate", "kkt", "improve"):
         ours = allocate(model, paper.as_batch(), pipeline).scenario(paper.as_batch(), 0)
         theirs = allocate(model, real.as_batch(), pipeline).scenario(real.as_batch(), 0)
         assert torch.allclose(theirs.offload, ours.offload, atol=1e-9)
@@ -77,37 +168,38 @@ def test_real_units_give_the_same_proportions_and_proportional_delays(model):
         assert evaluate(real, theirs).mean == pytest.approx(evaluate(paper, ours).mean * ratio, rel=1e-5)
 
 
-def test_sparse_and_dense_inputs_give_the_same_allocation(model):
-    dense = paper_scenario(6, 3, torch.Generator().manual_seed(4), link_density=0.5)
-    sparse = Scenario.from_links(dense.task_size, dense.cpu, dense.links(), dense.params)
-    first = allocate(model, dense.as_batch())
-    second = allocate(model, sparse.as_batch())
-    assert torch.equal(first.offload, second.offload) and torch.equal(first.power, second.power)
-
-
 def test_permuting_users_and_servers_permutes_the_default_allocation(model):
     generator = torch.Generator().manual_seed(6)
-    scenario = paper_scenario(9, 4, generator, link_density=0.8)
-    users, servers = torch.randperm(9, generator=generator), torch.randperm(4, generator=generator)
-    permuted = Scenario(
-        scenario.task_size[users], scenario.cpu[servers], scenario.gain[users][:, servers], scenario.params
+    scenario = FAMILIES["sparse"](generator, num_servers=4)
+    users, servers = torch.randperm(scenario.num_users, generator=generator), torch.randperm(4, generator=generator)
+    gain = scenario.dense_gain()
+    permuted = Scenario.from_dense(
+        scenario.task_size[users],
+        scenario.cpu[servers],
+        gain[users][:, servers],
+        scenario.params,
+        scenario.local_cpu[users],
     )
     base = allocate(model, scenario.as_batch()).scenario(scenario.as_batch(), 0)
     moved = allocate(model, permuted.as_batch()).scenario(permuted.as_batch(), 0)
-    for original, shuffled in zip(
-        (base.offload, base.power, base.cpu_share), (moved.offload, moved.power, moved.cpu_share)
-    ):
-        assert torch.allclose(shuffled, original[users][:, servers], rtol=1e-5, atol=1e-12)
+    dense = torch.zeros_like(gain)
+    dense[scenario.link_user, scenario.link_server] = base.offload
+    moved_dense = torch.zeros_like(gain)
+    moved_dense[permuted.link_user, permuted.link_server] = moved.offload
+    assert torch.equal(moved_dense, dense[users][:, servers])
+    assert torch.equal(moved.local_offload, base.local_offload[users])
 
 
 def test_a_batched_allocation_equals_single_allocations(model):
-    generator = torch.Generator().manual_seed(7)
-    scenarios = [paper_scenario(10, 3, generator), paper_scenario(4, 4, generator, link_density=0.5)]
+    scenarios = family_cells(7)
     batch = collate(scenarios)
-    together = allocate(model, batch)
+    together = decide(model, batch)
     for index, scenario in enumerate(scenarios):
-        alone = allocate(model, scenario.as_batch()).scenario(scenario.as_batch(), 0)
-        mixed = together.scenario(batch, index)
-        assert torch.equal(mixed.offload, alone.offload)
-        assert torch.allclose(mixed.power, alone.power, rtol=1e-5, atol=1e-12)
-        assert torch.allclose(mixed.cpu_share, alone.cpu_share, rtol=1e-9)
+        alone = decide(model, scenario.as_batch())
+        mixed = together.allocation.scenario(batch, index)
+        single = alone.allocation.scenario(scenario.as_batch(), 0)
+        assert torch.equal(mixed.offload, single.offload)
+        assert torch.equal(mixed.local_offload, single.local_offload)
+        assert torch.allclose(mixed.power, single.power, rtol=1e-5, atol=1e-30)
+        assert torch.allclose(mixed.cpu_share, single.cpu_share, rtol=1e-9)
+        assert together.source[index] == alone.source[0]

@@ -9,7 +9,6 @@ import time
 import pytest
 import torch
 
-from service.core.problem.types import Params, Scenario
 from service.core.data import (
     FAMILIES,
     REFERENCE_COUNT,
@@ -30,6 +29,7 @@ from service.core.data.radio import (
     nlos_loss_db,
     thermal_noise_w,
 )
+from service.core.problem.types import Params, Scenario
 
 torch.set_num_threads(1)
 
@@ -49,7 +49,8 @@ def stats_of(cells: list[Scenario]) -> list[dict]:
 def same(a: Scenario, b: Scenario) -> bool:
     tensors = ("task_size", "cpu", "link_user", "link_server", "gain", "local_cpu")
     return a.params == b.params and all(
-        getattr(a, t).shape == getattr(b, t).shape and torch.equal(getattr(a, t), getattr(b, t)) for t in tensors)
+        getattr(a, t).shape == getattr(b, t).shape and torch.equal(getattr(a, t), getattr(b, t)) for t in tensors
+    )
 
 
 def is_si(cell: Scenario) -> bool:
@@ -57,6 +58,7 @@ def is_si(cell: Scenario) -> bool:
 
 
 # Reproducibility and validity -------------------------------------------------------------
+
 
 @pytest.mark.parametrize("name", NAMES)
 def test_same_seed_same_cell_and_other_seed_another(name):
@@ -102,6 +104,7 @@ def test_sizes_come_from_the_family_range(name):
 
 # What each family covers -------------------------------------------------------------------
 
+
 def test_paper_draw_is_the_papers_distribution(references):
     cells = references["paper"]
     ratios = {cell.num_users / cell.num_servers for cell in cells}
@@ -131,7 +134,7 @@ def test_pathloss_cells_are_in_si_units(references):
     for cell in references["pathloss"]:
         p = cell.params
         assert 1e5 <= p.bandwidth <= 2e7 and 0.05 <= p.p_max <= 1 and 100 <= p.cycles_per_bit <= 2000
-        assert kt * 10 ** 0.5 <= p.noise_power / p.bandwidth <= kt * 10 ** 0.9
+        assert kt * 10**0.5 <= p.noise_power / p.bandwidth <= kt * 10**0.9
         assert bool((cell.task_size >= 1e4).all() and (cell.task_size <= 1e7).all())
         assert bool((cell.cpu >= 1e9).all() and (cell.cpu <= 5e10).all())
         assert bool((cell.gain < 1).all())
@@ -162,8 +165,7 @@ def test_neighbour_rule_nearest_k_keeps_the_best_link():
 
 def test_neighbour_rule_radius_adds_the_best_link_when_there_is_room():
     # Radius 1.5 x spacing 1 m covers server 0 only; the best (server 2) is added, server 1 stays out.
-    rule = NeighbourLinks(radius_probability=1.0, radius_spacings=(1.5, 1.5), nearest=(1, 1), max_links=2,
-                          candidates=3)
+    rule = NeighbourLinks(radius_probability=1.0, radius_spacings=(1.5, 1.5), nearest=(1, 1), max_links=2, candidates=3)
     distance = torch.tensor([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]], dtype=torch.float64)
     gain = torch.tensor([[0.1, 0.5, 1.0], [1.0, 0.5, 0.1]], dtype=torch.float64)
     assert rule.select(distance, gain, 1.0, torch.Generator()).tolist() == [[True, False, True], [True, False, False]]
@@ -205,6 +207,7 @@ def test_registry_sizes_span_one_to_hundreds_of_servers(references):
 
 # Local CPUs ---------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("name", NAMES)
 def test_local_fraction_zero_disables_and_positive_enables(name):
     off = FAMILIES[name].with_local_fraction(0.0)
@@ -225,6 +228,7 @@ def test_default_mixes_cells_with_and_without_local_cpus(references):
 
 
 # Mixture -------------------------------------------------------------------------------------
+
 
 def test_mixture_groups_are_one_family_and_size_with_about_equal_links():
     mixture = Mixture()
@@ -253,6 +257,7 @@ def test_mixture_is_reproducible_and_respects_weights():
 
 # describe() and the radio formulas, checked by hand ------------------------------------------------
 
+
 def test_describe_two_users_sharing_one_server():
     # SNRs g p_max / sigma2 = 10 and 100 (10 dB, 20 dB); both pick server 0, so each hears the
     # other: INR 100 (20 dB) and 10 (10 dB), median 15 dB > 3 dB: interference-limited.
@@ -267,8 +272,9 @@ def test_describe_two_users_sharing_one_server():
 def test_describe_lone_user_is_noise_limited_with_its_spread():
     # One user, SNRs 0.1 (-10 dB) and 100 (20 dB): spread 30 dB, half the links below 0 dB,
     # and nobody else sends, so the interference is 0: noise-limited.
-    cell = Scenario.from_links([1.0], [1.0, 1.0], [0, 0], [0, 1], [1e-10, 1e-7], Params(noise_power=1e-9),
-                               local_cpu=[0.5])
+    cell = Scenario.from_links(
+        [1.0], [1.0, 1.0], [0, 0], [0, 1], [1e-10, 1e-7], Params(noise_power=1e-9), local_cpu=[0.5]
+    )
     s = describe(cell)
     assert s["spread_db_max"] == pytest.approx(30.0) and s["snr_below_0db_fraction"] == 0.5
     assert s["best_snr_db_median"] == pytest.approx(20.0) and s["local_fraction"] == 1.0
@@ -278,7 +284,8 @@ def test_describe_lone_user_is_noise_limited_with_its_spread():
 def test_radio_formulas_by_hand():
     # Free space: 20 log10(4 pi d f / c); at 1 m and 1 GHz that is 32.44 dB.
     assert float(free_space_loss_db(torch.tensor(1.0), 1.0)) == pytest.approx(
-        20 * math.log10(4 * math.pi * 1e9 / 299_792_458.0), abs=0.01)
+        20 * math.log10(4 * math.pi * 1e9 / 299_792_458.0), abs=0.01
+    )
     # UMi breakpoint at 3.5 GHz: 4 x 9 x 0.5 x 3.5e9 / c = 210.1 m.
     assert breakpoint_m(10.0, 3.5) == pytest.approx(210.1, abs=0.1)
     # UMi LOS at d3 = 100 m, 3.5 GHz (below the breakpoint): 32.4 + 21 x 2 + 20 log10(3.5) = 85.28 dB.

@@ -6,7 +6,13 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.core.problem.feasibility import allocation_from_choice, fallback_choice, feasibility_violations, make_feasible, safe_options
+from service.core.problem.feasibility import (
+    allocation_from_choice,
+    fallback_choice,
+    feasibility_violations,
+    make_feasible,
+    safe_options,
+)
 from service.core.problem.objective import evaluate, kkt_cpu_split, user_delays
 from service.core.problem.types import LOCAL, Allocation, Params, Scenario
 from tests.service.core.problem.cells import random_batch
@@ -27,18 +33,23 @@ def changed(**values) -> Allocation:
     return Allocation(**fields)
 
 
-@pytest.mark.parametrize("allocation, expected", [
-    (Allocation(tensor(1, 0, 1), tensor(1, 0, 1, 0), tensor(2, 0, 1, 0), tensor(0, 0, 1)),
-     "offload has shape (3,), expected (4,)"),
-    (changed(power=(1, NAN)), "power has non-finite values"),
-    (changed(cpu_share=(1, -0.5)), "cpu_share has negative values"),
-    (changed(offload=(0, 0.5)), "user 0 offload sums to 0.5, expected 1"),
-    (changed(power=(2, 1.5)), "user 1 power sums to 1.5 > p_max 1.0"),
-    (changed(cpu_share=(1, 0.5)), "server 0 cpu sums to 2.5 > capacity 2.0"),
-    # u0: half local (it has no local CPU) and half on e0.
-    (changed(offload=(0, 0.5), local_offload=(0, 0.5)), "user 0 has a local share but no local CPU"),
-    (changed(power=(2, 0.0)), "user 1 has delay inf"),
-])
+@pytest.mark.parametrize(
+    "allocation, expected",
+    [
+        (
+            Allocation(tensor(1, 0, 1), tensor(1, 0, 1, 0), tensor(2, 0, 1, 0), tensor(0, 0, 1)),
+            "offload has shape (3,), expected (4,)",
+        ),
+        (changed(power=(1, NAN)), "power has non-finite values"),
+        (changed(cpu_share=(1, -0.5)), "cpu_share has negative values"),
+        (changed(offload=(0, 0.5)), "user 0 offload sums to 0.5, expected 1"),
+        (changed(power=(2, 1.5)), "user 1 power sums to 1.5 > p_max 1.0"),
+        (changed(cpu_share=(1, 0.5)), "server 0 cpu sums to 2.5 > capacity 2.0"),
+        # u0: half local (it has no local CPU) and half on e0.
+        (changed(offload=(0, 0.5), local_offload=(0, 0.5)), "user 0 has a local share but no local CPU"),
+        (changed(power=(2, 0.0)), "user 1 has delay inf"),
+    ],
+)
 def test_each_violation_is_named(allocation, expected):
     problems = feasibility_violations(hand_cell(), allocation)
     assert any(problem.startswith(expected) for problem in problems), problems
@@ -59,8 +70,9 @@ def test_many_offenders_are_counted_not_listed():
 def garbage(rng: random.Random, size: int, extreme: bool = True) -> torch.Tensor:
     """[size] network-like output with NaN, infinities, negatives and (if ``extreme``) huge and tiny values."""
     pool = [NAN, INF, -INF, -1.0, 0.0, 0.0] + ([1e-320, 1e-300, 1e300, 1e308] if extreme else [])
-    return torch.tensor([rng.choice(pool) if rng.random() < 0.4 else rng.uniform(0.0, 2.0) for _ in range(size)],
-                        dtype=torch.float64)
+    return torch.tensor(
+        [rng.choice(pool) if rng.random() < 0.4 else rng.uniform(0.0, 2.0) for _ in range(size)], dtype=torch.float64
+    )
 
 
 @PROPERTY
@@ -69,8 +81,9 @@ def test_make_feasible_repairs_any_output(seed, scenarios, with_cpu):
     batch = random_batch(seed, scenarios)
     rng = random.Random(seed + 4)
     cpu = garbage(rng, batch.num_links) if with_cpu else None
-    allocation = make_feasible(batch, garbage(rng, batch.num_links), garbage(rng, batch.num_users),
-                               garbage(rng, batch.num_links), cpu)
+    allocation = make_feasible(
+        batch, garbage(rng, batch.num_links), garbage(rng, batch.num_users), garbage(rng, batch.num_links), cpu
+    )
     for b in range(batch.num_scenarios):
         assert feasibility_violations(batch.scenario(b), allocation.scenario(batch, b)) == []
     # No power is wasted on links that carry nothing.
@@ -111,17 +124,17 @@ def test_make_feasible_drops_links_that_cannot_finish():
     batch = hand_cell().as_batch()
     # u1 offloads [.5, .5] but has no power on e2: e2 is dropped, e1 gets the whole task.
     # u2 has nothing usable and a local CPU: it goes local (its fallback) rather than to e3.
-    allocation = make_feasible(batch, tensor(1, .5, .5, 0), tensor(0, 0, 0), tensor(1, 1, 0, 0))
+    allocation = make_feasible(batch, tensor(1, 0.5, 0.5, 0), tensor(0, 0, 0), tensor(1, 1, 0, 0))
     assert allocation.offload.tolist() == [1.0, 1.0, 0.0, 0.0]
     assert allocation.local_offload.tolist() == [0.0, 0.0, 1.0]
 
 
 def test_given_cpu_is_scaled_to_capacity_and_starved_links_filled_by_kkt():
     batch = hand_cell().as_batch()
-    offload, local, power = tensor(1, .5, .5, 0), tensor(0, 0, 1), tensor(1, .5, .5, 0)
+    offload, local, power = tensor(1, 0.5, 0.5, 0), tensor(0, 0, 1), tensor(1, 0.5, 0.5, 0)
     # s0: given [1, 0.5] sums to 1.5 < 2: scaled up by 4/3 to [4/3, 2/3].
     # s1: e2 carries with no CPU: filled by KKT (its whole capacity 1), nothing to scale.
-    allocation = make_feasible(batch, offload, local, power, tensor(1, .5, 0, 7))
+    allocation = make_feasible(batch, offload, local, power, tensor(1, 0.5, 0, 7))
     assert allocation.cpu_share.tolist() == pytest.approx([4 / 3, 2 / 3, 1.0, 0.0], rel=1e-15)
     # A huge given share next to a starved link: the starved one keeps at least half its KKT share.
     allocation = make_feasible(batch, offload, local, power, tensor(1e308, 0, 1, 0))

@@ -37,12 +37,12 @@ def brute_totals(batch: Batch, choice: list[int], power: list[float]) -> list[fl
         for server, links in members.items():
             received = [power[link] * float(batch.gain[link]) for link in links]
             for k, link in enumerate(links):
-                interference = math.fsum(received[:k] + received[k + 1:])
+                interference = math.fsum(received[:k] + received[k + 1 :])
                 nats = math.log1p(received[k] / (interference + params.noise_power))
                 task = float(batch.task_size[int(batch.link_user[link])])
                 total += math.inf if nats == 0 else task * LN2 / (params.bandwidth * nats)
             roots = math.fsum(math.sqrt(float(batch.task_size[int(batch.link_user[link])])) for link in links)
-            total += params.cycles_per_bit * roots ** 2 / float(batch.cpu[server])
+            total += params.cycles_per_bit * roots**2 / float(batch.cpu[server])
         totals.append(total)
     return totals
 
@@ -73,17 +73,15 @@ def random_scenario(rng: random.Random, regime: str, density: float, local_share
 @st.composite
 def cells(draw):
     """(batch, choice, link_power): 1-3 random scenarios of up to 6 users and 4 servers."""
-    rng = random.Random(draw(st.integers(0, 2 ** 32 - 1)))
+    rng = random.Random(draw(st.integers(0, 2**32 - 1)))
     regime = draw(st.sampled_from(["paper", "path-loss", "noise"]))
     density = draw(st.sampled_from([1.0, 0.6, 0.3]))
     local_share = draw(st.sampled_from([0.0, 0.5, 1.0]))
-    batch = collate([random_scenario(rng, regime, density, local_share)
-                     for _ in range(draw(st.integers(1, 3)))])
+    batch = collate([random_scenario(rng, regime, density, local_share) for _ in range(draw(st.integers(1, 3)))])
     options: list[list[int]] = [[] for _ in range(batch.num_users)]
     for link, user in enumerate(batch.link_user.tolist()):
         options[user].append(link)
-    choice = [rng.choice(links + ([LOCAL] if batch.local_cpu[user] > 0 else []))
-              for user, links in enumerate(options)]
+    choice = [rng.choice(links + ([LOCAL] if batch.local_cpu[user] > 0 else [])) for user, links in enumerate(options)]
     p_max = batch.per_link(batch.p_max).tolist()
     power = [p * rng.choice([1.0, rng.uniform(0.01, 1.0), 1e-4]) for p in p_max]
     # An idle link may be silent: joining on it has rate 0.
@@ -106,16 +104,18 @@ def test_hand_checked_moves():
     # (1 + 1)^2 / 1 = 4, total 2 ln2 / ln1.5 + 4. Either user alone on server 1: two lone
     # users at 1 + 1 each, total 4, delta -2 ln2 / ln1.5. User 1 local: server 0 costs 2,
     # local 1 / 0.25 = 4, total 6, delta 2 - 2 ln2 / ln1.5.
-    scenario = Scenario.from_dense([1.0, 1.0], [1.0, 1.0], [[1.0, 1.0], [1.0, 1.0]], Params(noise_power=1.0),
-                                   local_cpu=[0.0, 0.25])
+    scenario = Scenario.from_dense(
+        [1.0, 1.0], [1.0, 1.0], [[1.0, 1.0], [1.0, 1.0]], Params(noise_power=1.0), local_cpu=[0.0, 0.25]
+    )
     choice = torch.tensor([0, 2])
     link_delta, local_delta = single_move_deltas(scenario.as_batch(), choice, torch.ones(4, dtype=torch.float64))
     stay = 2 * LN2 / math.log(1.5)
     assert link_delta.tolist() == pytest.approx([math.inf, -stay, math.inf, -stay], rel=1e-14)
     assert local_delta.tolist() == pytest.approx([math.inf, 2 - stay], rel=1e-14)
     # From local back to server 0 is the reverse move.
-    back, local_again = single_move_deltas(scenario.as_batch(), torch.tensor([0, LOCAL]),
-                                           torch.ones(4, dtype=torch.float64))
+    back, local_again = single_move_deltas(
+        scenario.as_batch(), torch.tensor([0, LOCAL]), torch.ones(4, dtype=torch.float64)
+    )
     assert back[2] == pytest.approx(stay - 2, rel=1e-14)
     assert local_again.tolist() == [math.inf, math.inf]
 
@@ -204,11 +204,11 @@ def test_batch_deltas_equal_the_deltas_of_each_scenario_alone():
     link_delta, local_delta = single_move_deltas(batch, choice, power)
     for index, scenario in enumerate(scenarios):
         u0, e0, e1 = int(batch.user_offsets[index]), int(batch.link_offsets[index]), int(batch.link_offsets[index + 1])
-        own = choice[u0:u0 + scenario.num_users]
+        own = choice[u0 : u0 + scenario.num_users]
         own = torch.where(own == LOCAL, own, own - e0)
         alone_link, alone_local = single_move_deltas(scenario.as_batch(), own, power[e0:e1])
         assert torch.equal(alone_link, link_delta[e0:e1])
-        assert torch.equal(alone_local, local_delta[u0:u0 + scenario.num_users])
+        assert torch.equal(alone_local, local_delta[u0 : u0 + scenario.num_users])
 
 
 def test_best_snr_choice_prefers_an_obviously_better_local_cpu():
@@ -223,8 +223,9 @@ def test_best_snr_choice_prefers_an_obviously_better_local_cpu():
 def test_best_snr_choice_with_no_links_at_all():
     scenario = Scenario.from_dense([1.0, 2.0], [1.0], [[0.0], [0.0]], local_cpu=[1.0, 2.0])
     assert best_snr_choice(scenario.as_batch()).tolist() == [LOCAL, LOCAL]
-    assert improve(scenario.as_batch(), torch.tensor([LOCAL, LOCAL]), torch.zeros(0, dtype=torch.float64),
-                   rounds=3).tolist() == [LOCAL, LOCAL]
+    assert improve(
+        scenario.as_batch(), torch.tensor([LOCAL, LOCAL]), torch.zeros(0, dtype=torch.float64), rounds=3
+    ).tolist() == [LOCAL, LOCAL]
 
 
 @settings(max_examples=30, deadline=None)
@@ -233,6 +234,7 @@ def test_totals_and_deltas_agree_with_the_objective_module(cell):
     objective = importlib.import_module("service.core.problem.objective")
     from service.core.problem.power import one_hot
     from service.core.problem.types import Allocation
+
     batch, choice, power = cell
 
     def totals(association: torch.Tensor) -> torch.Tensor:
@@ -244,10 +246,15 @@ def test_totals_and_deltas_agree_with_the_objective_module(cell):
     base = totals(choice)
     assert torch.allclose(table.total, base, rtol=1e-12, atol=0)
     moved = improve(batch, choice, power, rounds=1)
-    applied = [float(table.local_delta[user] if int(moved[user]) == LOCAL else table.link_delta[moved[user]])
-               for user in range(batch.num_users)]
+    applied = [
+        float(table.local_delta[user] if int(moved[user]) == LOCAL else table.link_delta[moved[user]])
+        for user in range(batch.num_users)
+    ]
     change = totals(moved) - base
     for scenario in range(batch.num_scenarios):
-        mine = math.fsum(value for user, value in enumerate(applied)
-                         if int(batch.user_scenario[user]) == scenario and moved[user] != choice[user])
+        mine = math.fsum(
+            value
+            for user, value in enumerate(applied)
+            if int(batch.user_scenario[user]) == scenario and moved[user] != choice[user]
+        )
         assert_close(float(change[scenario]), mine, float(base[scenario]))

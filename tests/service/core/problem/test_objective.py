@@ -30,9 +30,15 @@ PROPERTY = settings(max_examples=60, deadline=None)
 def hand_cell() -> Scenario:
     """sigma2 = 1, b = 2, c = 1, p_max = 1; d = [4, 2, 3], f = [2, 1], u2 has f_loc = 1.5.
     Links in (user, server) order: e0 = (0, 0) g 3, e1 = (1, 0) g 1, e2 = (1, 1) g 7, e3 = (2, 1) g 15."""
-    return Scenario.from_links([4.0, 2.0, 3.0], [2.0, 1.0], [0, 1, 1, 2], [0, 0, 1, 1], [3.0, 1.0, 7.0, 15.0],
-                               Params(bandwidth=2.0, noise_power=1.0, cycles_per_bit=1.0, p_max=1.0),
-                               local_cpu=[0.0, 0.0, 1.5])
+    return Scenario.from_links(
+        [4.0, 2.0, 3.0],
+        [2.0, 1.0],
+        [0, 1, 1, 2],
+        [0, 0, 1, 1],
+        [3.0, 1.0, 7.0, 15.0],
+        Params(bandwidth=2.0, noise_power=1.0, cycles_per_bit=1.0, p_max=1.0),
+        local_cpu=[0.0, 0.0, 1.5],
+    )
 
 
 def tensor(*values: float) -> torch.Tensor:
@@ -42,7 +48,9 @@ def tensor(*values: float) -> torch.Tensor:
 # Allocation A: u0 whole on e0, u1 whole on e2, u2 whole local; idle links silent.
 ALLOCATION_A = Allocation(tensor(1, 0, 1, 0), tensor(1, 0, 1, 0), tensor(2, 0, 1, 0), tensor(0, 0, 1))
 # Allocation B: u1 half on each server, u2 half local and half on e3 at power 1/15 (received 1).
-ALLOCATION_B = Allocation(tensor(1, .5, .5, .5), tensor(1, .5, .5, 1 / 15), tensor(1.5, .5, .6, .4), tensor(0, 0, .5))
+ALLOCATION_B = Allocation(
+    tensor(1, 0.5, 0.5, 0.5), tensor(1, 0.5, 0.5, 1 / 15), tensor(1.5, 0.5, 0.6, 0.4), tensor(0, 0, 0.5)
+)
 
 
 def test_hand_cell_without_interference():
@@ -65,8 +73,9 @@ def test_hand_cell_with_interference_and_split_shares():
     assert rates.tolist() == pytest.approx(expected, rel=1e-14)
     transmission, computing = link_delays(batch, ALLOCATION_B)
     # Bits: 4, 1, 1, 1.5; computing c d x / f: 4/1.5, 1/0.5, 1/0.6, 1.5/0.4.
-    assert transmission.tolist() == pytest.approx([4 / r for r in expected[:1]] + [1 / expected[1], 1 / expected[2],
-                                                                                   1.5 / expected[3]], rel=1e-14)
+    assert transmission.tolist() == pytest.approx(
+        [4 / r for r in expected[:1]] + [1 / expected[1], 1 / expected[2], 1.5 / expected[3]], rel=1e-14
+    )
     assert computing.tolist() == pytest.approx([8 / 3, 2.0, 5 / 3, 3.75], rel=1e-14)
     # Local: 1 * 3 * 0.5 / 1.5 = 1.
     assert local_delays(batch, ALLOCATION_B).tolist() == pytest.approx([0.0, 0.0, 1.0], rel=1e-15)
@@ -84,7 +93,7 @@ def test_zero_shares_contribute_nothing_and_starved_shares_are_infinite():
     no_cpu = Allocation(tensor(1, 0, 1, 0), tensor(1, 0, 1, 0), tensor(0, 0, 1, 0), tensor(0, 0, 1))
     assert link_delays(batch, no_cpu)[1].tolist()[:2] == [INF, 0.0]
     # A local share on a device without a CPU is infinite; a zero local share is 0.
-    local = Allocation(tensor(.5, 0, 1, 0), tensor(1, 0, 1, 0), tensor(2, 0, 1, 0), tensor(.5, 0, 1))
+    local = Allocation(tensor(0.5, 0, 1, 0), tensor(1, 0, 1, 0), tensor(2, 0, 1, 0), tensor(0.5, 0, 1))
     assert local_delays(batch, local).tolist() == [INF, 0.0, 2.0]
 
 
@@ -92,9 +101,12 @@ def test_per_scenario_summaries_follow_the_offsets():
     # Second cell: d = 1, f = 1, g = 1, sigma2 = 1, b = 1: r = log2 2 = 1, D = 1/1 + 1/1 = 2.
     single = Scenario.from_links([1.0], [1.0], [0], [0], [1.0], Params(noise_power=1.0))
     batch = collate([hand_cell(), single])
-    allocation = Allocation(torch.cat([ALLOCATION_A.offload, tensor(1)]), torch.cat([ALLOCATION_A.power, tensor(1)]),
-                            torch.cat([ALLOCATION_A.cpu_share, tensor(1)]),
-                            torch.cat([ALLOCATION_A.local_offload, tensor(0)]))
+    allocation = Allocation(
+        torch.cat([ALLOCATION_A.offload, tensor(1)]),
+        torch.cat([ALLOCATION_A.power, tensor(1)]),
+        torch.cat([ALLOCATION_A.cpu_share, tensor(1)]),
+        torch.cat([ALLOCATION_A.local_offload, tensor(0)]),
+    )
     delays = user_delays(batch, allocation)
     assert delays.total().tolist() == pytest.approx([22 / 3, 2.0], rel=1e-15)
     assert delays.mean().tolist() == pytest.approx([22 / 9, 2.0], rel=1e-15)
@@ -107,10 +119,12 @@ def test_kkt_split_and_server_delay_by_hand():
     # s1 roots 1 and sqrt(1.5), f = 1 -> 1 / (1 + sqrt 1.5), sqrt 1.5 / (1 + sqrt 1.5).
     root = math.sqrt(1.5)
     assert kkt_cpu_split(batch, ALLOCATION_B.offload).tolist() == pytest.approx(
-        [4 / 3, 2 / 3, 1 / (1 + root), root / (1 + root)], rel=1e-15)
+        [4 / 3, 2 / 3, 1 / (1 + root), root / (1 + root)], rel=1e-15
+    )
     # c (sum roots)^2 / f: (2 + 1)^2 / 2 = 4.5 and (1 + sqrt 1.5)^2 / 1.
-    assert server_computing_delay(batch, ALLOCATION_B.offload).tolist() == pytest.approx([4.5, (1 + root) ** 2],
-                                                                                         rel=1e-15)
+    assert server_computing_delay(batch, ALLOCATION_B.offload).tolist() == pytest.approx(
+        [4.5, (1 + root) ** 2], rel=1e-15
+    )
     # Idle links get nothing; a server without load gives nothing.
     assert kkt_cpu_split(batch, tensor(1, 0, 0, 0)).tolist() == [2.0, 0.0, 0.0, 0.0]
 
@@ -168,8 +182,12 @@ def reference_user_delays(scenario: Scenario, allocation: Allocation) -> list[fl
 def test_user_delays_match_the_loop_reference(seed, scenarios):
     batch = random_batch(seed, scenarios)
     rng = random.Random(seed + 1)
-    allocation = Allocation(random_shares(rng, batch.num_links), random_shares(rng, batch.num_links),
-                            random_shares(rng, batch.num_links), random_shares(rng, batch.num_users, 0.5))
+    allocation = Allocation(
+        random_shares(rng, batch.num_links),
+        random_shares(rng, batch.num_links),
+        random_shares(rng, batch.num_links),
+        random_shares(rng, batch.num_users, 0.5),
+    )
     delays = user_delays(batch, allocation).per_user
     for b in range(batch.num_scenarios):
         u0, u1 = int(batch.user_offsets[b]), int(batch.user_offsets[b + 1])
@@ -199,7 +217,8 @@ def test_lower_bound_holds_on_random_feasible_allocations(seed, scenarios):
     stranded = (torch.zeros(batch.num_users, dtype=torch.float64).index_add_(0, batch.link_user, offload) + local) == 0
     local = torch.where(stranded & batch.has_local, torch.ones_like(local), local)
     first = torch.full((batch.num_users,), -1, dtype=torch.int64).scatter_reduce_(
-        0, batch.link_user, torch.arange(batch.num_links), "amax", include_self=True)
+        0, batch.link_user, torch.arange(batch.num_links), "amax", include_self=True
+    )
     fix = stranded & ~batch.has_local
     offload[first[fix]] = 1.0
     row = torch.zeros(batch.num_users, dtype=torch.float64).index_add_(0, batch.link_user, offload) + local
@@ -215,8 +234,10 @@ def test_lower_bound_holds_on_random_feasible_allocations(seed, scenarios):
 
 def exact_at_choice(batch, choice, power):
     allocation = allocation_from_choice(batch, choice)
-    return allocation, user_delays(batch, Allocation(allocation.offload, power * allocation.offload,
-                                                     allocation.cpu_share, allocation.local_offload))
+    return allocation, user_delays(
+        batch,
+        Allocation(allocation.offload, power * allocation.offload, allocation.cpu_share, allocation.local_offload),
+    )
 
 
 @PROPERTY
@@ -238,17 +259,22 @@ def test_relaxation_weights_interference_by_offload():
     # Conditional powers [1, .5, .5, 1/15] receive [3, .5, 3.5, 1]; weighted by offload
     # [1, .5, .5, .5] they are heard as [3, .25, 1.75, .5]. e0 hears 0.25: SINR 3 / 1.25.
     batch = hand_cell().as_batch()
-    relaxed = relaxed_user_delays(batch, ALLOCATION_B.offload, ALLOCATION_B.local_offload, ALLOCATION_B.power,
-                                  0.0, 0.0)
+    relaxed = relaxed_user_delays(batch, ALLOCATION_B.offload, ALLOCATION_B.local_offload, ALLOCATION_B.power, 0.0, 0.0)
     # u0: 4 / (2 log2 3.4) + c 4 / f, f = KKT 4/3 (see the KKT hand test): 3.
     assert float(relaxed.per_user[0]) == pytest.approx(2 / math.log2(3.4) + 3.0, rel=1e-14)
 
 
 def test_relaxation_gradients_stay_finite_where_links_starve():
     # A carrying link without power, an idle link, a 1e-14 gain and a tiny task.
-    batch = Scenario.from_links([1e-9, 0.5, 0.3], [0.4, 0.9], [0, 0, 1, 2, 2], [0, 1, 0, 0, 1],
-                                [0.3, 1e-14, 0.6, 0.2, 0.8], Params(noise_power=1.0),
-                                local_cpu=[0.0, 0.0, 0.5]).as_batch()
+    batch = Scenario.from_links(
+        [1e-9, 0.5, 0.3],
+        [0.4, 0.9],
+        [0, 0, 1, 2, 2],
+        [0, 1, 0, 0, 1],
+        [0.3, 1e-14, 0.6, 0.2, 0.8],
+        Params(noise_power=1.0),
+        local_cpu=[0.0, 0.0, 0.5],
+    ).as_batch()
     scores = torch.tensor([0.2, -1.0, 0.0, 0.4, 0.1], dtype=torch.float64, requires_grad=True)
     raw_power = torch.tensor([0.0, 0.5, 1.0, 0.3, 0.7], dtype=torch.float64, requires_grad=True)
     local_score = torch.tensor([0.0, 0.0, 0.3], dtype=torch.float64, requires_grad=True)

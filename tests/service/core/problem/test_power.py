@@ -22,7 +22,7 @@ def brute_group_delay(task: list[float], snr: list[float], fraction: list[float]
     received = [s * f for s, f in zip(snr, fraction)]
     total = 0.0
     for k, (bits, own) in enumerate(zip(task, received)):
-        nats = math.log1p(own / (math.fsum(received[:k] + received[k + 1:]) + 1.0))
+        nats = math.log1p(own / (math.fsum(received[:k] + received[k + 1 :]) + 1.0))
         total += math.inf if nats == 0 else bits * LN2 / (bandwidth * nats)
     return total
 
@@ -42,21 +42,28 @@ def brute_server_transmission(batch: Batch, choice: list[int], power: list[float
 @st.composite
 def associations(draw):
     """(batch, choice, power): 1-3 random scenarios of up to 8 users and 3 servers, power <= p_max."""
-    rng = random.Random(draw(st.integers(0, 2 ** 32 - 1)))
+    rng = random.Random(draw(st.integers(0, 2**32 - 1)))
     noise = draw(st.sampled_from([1e-9, 1e-3, 1.0]))
     density = draw(st.sampled_from([1.0, 0.5]))
     local_share = draw(st.sampled_from([0.0, 0.5]))
     scenarios = []
     for _ in range(draw(st.integers(1, 3))):
         users, servers = rng.randint(1, 8), rng.randint(1, 3)
-        gain = [[rng.uniform(0.01, 1.0) if rng.random() < density else 0.0 for _ in range(servers)]
-                for _ in range(users)]
+        gain = [
+            [rng.uniform(0.01, 1.0) if rng.random() < density else 0.0 for _ in range(servers)] for _ in range(users)
+        ]
         for row in gain:
             row[rng.randrange(servers)] = rng.uniform(0.01, 1.0)
         local = [rng.uniform(0.1, 1.0) if rng.random() < local_share else 0.0 for _ in range(users)]
-        scenarios.append(Scenario.from_dense([rng.uniform(0.05, 1.0) for _ in range(users)],
-                                             [rng.uniform(0.1, 1.0) for _ in range(servers)], gain,
-                                             Params(noise_power=noise, p_max=rng.choice([1.0, 0.2])), local))
+        scenarios.append(
+            Scenario.from_dense(
+                [rng.uniform(0.05, 1.0) for _ in range(users)],
+                [rng.uniform(0.1, 1.0) for _ in range(servers)],
+                gain,
+                Params(noise_power=noise, p_max=rng.choice([1.0, 0.2])),
+                local,
+            )
+        )
     batch = collate(scenarios)
     options: list[list[int]] = [[] for _ in range(batch.num_users)]
     for link, user in enumerate(batch.link_user.tolist()):
@@ -67,8 +74,9 @@ def associations(draw):
 
 
 def test_one_hot_marks_the_chosen_links_and_the_local_users():
-    scenario = Scenario.from_dense([1.0, 1.0, 1.0], [1.0, 1.0], [[1.0, 1.0], [0.0, 1.0], [1.0, 0.0]],
-                                   local_cpu=[0.0, 0.0, 1.0])
+    scenario = Scenario.from_dense(
+        [1.0, 1.0, 1.0], [1.0, 1.0], [[1.0, 1.0], [0.0, 1.0], [1.0, 0.0]], local_cpu=[0.0, 0.0, 1.0]
+    )
     offload, local = one_hot(scenario.as_batch(), torch.tensor([1, 2, LOCAL]))
     assert offload.tolist() == [0.0, 1.0, 1.0, 0.0]
     assert local.tolist() == [0.0, 0.0, 1.0]
@@ -109,8 +117,9 @@ def test_exclusive_sum_leaves_a_lone_or_loud_member_exact_interference():
 
 
 def test_a_lone_member_sends_at_full_power():
-    fraction, delay = server_power_control(torch.tensor([2.0], dtype=torch.float64),
-                                           torch.tensor([1e9], dtype=torch.float64), torch.tensor([0]), 1)
+    fraction, delay = server_power_control(
+        torch.tensor([2.0], dtype=torch.float64), torch.tensor([1e9], dtype=torch.float64), torch.tensor([0]), 1
+    )
     assert fraction.tolist() == [1.0]
     assert float(delay) == pytest.approx(2 / math.log2(1 + 1e9), rel=1e-14)
 
@@ -120,8 +129,13 @@ def test_two_members_reach_the_grid_optimum():
     task, snr = [0.4, 0.9], [0.8e9, 0.05e9]
     levels = torch.logspace(-8, 0, 2001, dtype=torch.float64).tolist()
     best = min(brute_group_delay(task, snr, pair) for level in levels for pair in ((level, 1.0), (1.0, level)))
-    _, delay = server_power_control(torch.tensor(task, dtype=torch.float64), torch.tensor(snr, dtype=torch.float64),
-                                    torch.tensor([0, 0]), 1, steps=60)
+    _, delay = server_power_control(
+        torch.tensor(task, dtype=torch.float64),
+        torch.tensor(snr, dtype=torch.float64),
+        torch.tensor([0, 0]),
+        1,
+        steps=60,
+    )
     assert best * (1 - 1e-3) <= float(delay) <= best * (1 + 1e-4)
     assert best < brute_group_delay(task, snr, [1.0, 1.0]) / 2  # full power is far off
 
@@ -129,17 +143,23 @@ def test_two_members_reach_the_grid_optimum():
 @st.composite
 def groups(draw):
     """(task, snr, group, count, bandwidth, initial): flat members of 1-4 groups."""
-    rng = random.Random(draw(st.integers(0, 2 ** 32 - 1)))
+    rng = random.Random(draw(st.integers(0, 2**32 - 1)))
     count = rng.randint(1, 4)
     members = rng.randint(1, 10)
-    group = sorted(rng.randrange(count) for _ in range(members)) if rng.random() < 0.5 else \
-        [rng.randrange(count) for _ in range(members)]
+    group = (
+        sorted(rng.randrange(count) for _ in range(members))
+        if rng.random() < 0.5
+        else [rng.randrange(count) for _ in range(members)]
+    )
     snr_scale = draw(st.sampled_from([1e9, 1e3, 1.0]))
-    return (torch.tensor([rng.uniform(0.05, 1.0) for _ in range(members)], dtype=torch.float64),
-            torch.tensor([rng.uniform(0.01, 1.0) * snr_scale for _ in range(members)], dtype=torch.float64),
-            torch.tensor(group, dtype=torch.int64), count,
-            torch.tensor([rng.choice([1.0, 2.0]) for _ in range(count)], dtype=torch.float64),
-            torch.tensor([rng.uniform(0.0, 1.0) for _ in range(members)], dtype=torch.float64))
+    return (
+        torch.tensor([rng.uniform(0.05, 1.0) for _ in range(members)], dtype=torch.float64),
+        torch.tensor([rng.uniform(0.01, 1.0) * snr_scale for _ in range(members)], dtype=torch.float64),
+        torch.tensor(group, dtype=torch.int64),
+        count,
+        torch.tensor([rng.choice([1.0, 2.0]) for _ in range(count)], dtype=torch.float64),
+        torch.tensor([rng.uniform(0.0, 1.0) for _ in range(members)], dtype=torch.float64),
+    )
 
 
 @settings(max_examples=60, deadline=None)

@@ -6,16 +6,33 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.core.problem.feasibility import allocation_from_choice, fallback_choice, feasibility_violations, make_feasible
+from service.core.problem.feasibility import (
+    allocation_from_choice,
+    fallback_choice,
+    feasibility_violations,
+    make_feasible,
+)
 from service.core.problem.objective import user_delays
 from service.core.problem.types import Allocation, Batch, Params, Scenario, collate
 from service.core.problem.units import TINY, NumericalRangeError, _times, denormalise, normalise
 from tests.service.core.problem.cells import log_uniform, random_batch, random_scenario
+
 from .test_feasibility import garbage
 
 PROPERTY = settings(max_examples=40, deadline=None)
-CANONICAL_FIELDS = ("task_size", "cpu", "local_cpu", "gain", "link_user", "link_server", "bandwidth",
-                    "noise_power", "cycles_per_bit", "p_max", "link_offsets")
+CANONICAL_FIELDS = (
+    "task_size",
+    "cpu",
+    "local_cpu",
+    "gain",
+    "link_user",
+    "link_server",
+    "bandwidth",
+    "noise_power",
+    "cycles_per_bit",
+    "p_max",
+    "link_offsets",
+)
 
 
 def test_canonical_units_by_hand():
@@ -34,8 +51,12 @@ def test_canonical_units_by_hand():
     assert scale.task_unit.tolist() == [4.0]
     assert scale.delay_unit.tolist() == pytest.approx([4e-6], rel=1e-15)
     # Canonical power 0.5 -> 0.25 W; canonical cpu 10 -> 1e9 cycles/s.
-    back = denormalise(Allocation(torch.tensor([1.0, 1.0]), torch.tensor([0.5, 1.0]), torch.tensor([10.0, 10.0]),
-                                  torch.tensor([0.0, 0.0])), scale)
+    back = denormalise(
+        Allocation(
+            torch.tensor([1.0, 1.0]), torch.tensor([0.5, 1.0]), torch.tensor([10.0, 10.0]), torch.tensor([0.0, 0.0])
+        ),
+        scale,
+    )
     assert back.power.tolist() == [0.25, 0.5]
     assert back.cpu_share.tolist() == pytest.approx([1e9, 1e9], rel=1e-15)
 
@@ -45,11 +66,22 @@ def real_units(cell: Scenario, rng: random.Random) -> tuple[Scenario, float]:
     bits, gain_factor = log_uniform(rng, 1e3, 1e7), log_uniform(rng, 1e-14, 1e-8)
     bandwidth, cycles, p_max = log_uniform(rng, 1e5, 1e7), log_uniform(rng, 10.0, 1e3), log_uniform(rng, 0.01, 1.0)
     p = cell.params
-    params = Params(bandwidth=p.bandwidth * bandwidth, noise_power=p.noise_power * gain_factor,
-                    cycles_per_bit=p.cycles_per_bit * cycles, p_max=p.p_max * p_max)
+    params = Params(
+        bandwidth=p.bandwidth * bandwidth,
+        noise_power=p.noise_power * gain_factor,
+        cycles_per_bit=p.cycles_per_bit * cycles,
+        p_max=p.p_max * p_max,
+    )
     cycle_rate = cycles * bandwidth
-    real = Scenario(cell.task_size * bits, cell.cpu * cycle_rate, cell.link_user, cell.link_server,
-                    cell.gain * gain_factor / p_max, cell.local_cpu * cycle_rate, params)
+    real = Scenario(
+        cell.task_size * bits,
+        cell.cpu * cycle_rate,
+        cell.link_user,
+        cell.link_server,
+        cell.gain * gain_factor / p_max,
+        cell.local_cpu * cycle_rate,
+        params,
+    )
     return real, bits
 
 
@@ -62,51 +94,80 @@ def test_real_units_give_the_same_canonical_cell(seed):
     canonical, _ = normalise(cell.as_batch())
     canonical_real, _ = normalise(real.as_batch())
     for name in CANONICAL_FIELDS:
-        assert getattr(canonical_real, name).tolist() == pytest.approx(getattr(canonical, name).tolist(),
-                                                                       rel=1e-12), name
+        assert getattr(canonical_real, name).tolist() == pytest.approx(getattr(canonical, name).tolist(), rel=1e-12), (
+            name
+        )
 
 
 @PROPERTY
 @given(seed=st.integers(0, 2**31), factor=st.floats(-100, 100))
 def test_scaling_per_spec_leaves_canonical_cells_unchanged(seed, factor):
     cell = random_scenario(random.Random(seed), 4, 3, 0.7, 0.5)
-    a = 10.0 ** factor
+    a = 10.0**factor
     p = cell.params
     cases = {
         # Every d by a: every delay by a, proportions unchanged.
-        "tasks": Scenario(cell.task_size * a, cell.cpu, cell.link_user, cell.link_server, cell.gain,
-                          cell.local_cpu, p),
+        "tasks": Scenario(cell.task_size * a, cell.cpu, cell.link_user, cell.link_server, cell.gain, cell.local_cpu, p),
         # f and f_loc by a scale computing by 1/a; with c by a as well, nothing changes.
-        "cpus": Scenario(cell.task_size, cell.cpu * a, cell.link_user, cell.link_server, cell.gain,
-                         cell.local_cpu * a, Params(p.bandwidth, p.noise_power, p.cycles_per_bit * a, p.p_max)),
+        "cpus": Scenario(
+            cell.task_size,
+            cell.cpu * a,
+            cell.link_user,
+            cell.link_server,
+            cell.gain,
+            cell.local_cpu * a,
+            Params(p.bandwidth, p.noise_power, p.cycles_per_bit * a, p.p_max),
+        ),
         # h and sigma2 together: the SINR is unchanged.
-        "channel": Scenario(cell.task_size, cell.cpu, cell.link_user, cell.link_server, cell.gain * a,
-                            cell.local_cpu, Params(p.bandwidth, p.noise_power * a, p.cycles_per_bit, p.p_max)),
+        "channel": Scenario(
+            cell.task_size,
+            cell.cpu,
+            cell.link_user,
+            cell.link_server,
+            cell.gain * a,
+            cell.local_cpu,
+            Params(p.bandwidth, p.noise_power * a, p.cycles_per_bit, p.p_max),
+        ),
         # p_max by a with h by 1/a: the same full-power SNRs.
-        "power": Scenario(cell.task_size, cell.cpu, cell.link_user, cell.link_server, cell.gain / a,
-                          cell.local_cpu, Params(p.bandwidth, p.noise_power, p.cycles_per_bit, p.p_max * a)),
+        "power": Scenario(
+            cell.task_size,
+            cell.cpu,
+            cell.link_user,
+            cell.link_server,
+            cell.gain / a,
+            cell.local_cpu,
+            Params(p.bandwidth, p.noise_power, p.cycles_per_bit, p.p_max * a),
+        ),
     }
     reference, _ = normalise(cell.as_batch())
     for case, scaled in cases.items():
         canonical, _ = normalise(scaled.as_batch())
         for name in CANONICAL_FIELDS:
-            assert getattr(canonical, name).tolist() == pytest.approx(getattr(reference, name).tolist(),
-                                                                      rel=1e-13), (case, name)
+            assert getattr(canonical, name).tolist() == pytest.approx(getattr(reference, name).tolist(), rel=1e-13), (
+                case,
+                name,
+            )
 
 
 @PROPERTY
 @given(seed=st.integers(0, 2**31), scenarios=st.integers(1, 3))
 def test_the_canonical_objective_is_the_true_one_in_delay_units(seed, scenarios):
     rng = random.Random(seed)
-    cells = [real_units(random_scenario(rng, rng.randint(1, 4), rng.randint(1, 3), 0.6, 0.5), rng)[0]
-             for _ in range(scenarios)]
+    cells = [
+        real_units(random_scenario(rng, rng.randint(1, 4), rng.randint(1, 3), 0.6, 0.5), rng)[0]
+        for _ in range(scenarios)
+    ]
     batch = collate(cells)
     canonical, scale = normalise(batch)
     # No extreme outputs here: 1e300 next to 1 leaves a 1e-300 power, and times a 1e-14 gain
     # that is subnormal in watts, so the true-unit objective could not be evaluated precisely.
-    allocation = make_feasible(canonical, *(garbage(rng, size, extreme=False) for size in
-                                            (canonical.num_links, canonical.num_users, canonical.num_links,
-                                             canonical.num_links)))
+    allocation = make_feasible(
+        canonical,
+        *(
+            garbage(rng, size, extreme=False)
+            for size in (canonical.num_links, canonical.num_users, canonical.num_links, canonical.num_links)
+        ),
+    )
     true = denormalise(allocation, scale)
     for b, cell in enumerate(cells):
         assert feasibility_violations(cell, true.scenario(batch, b)) == []
@@ -118,8 +179,9 @@ def test_the_canonical_objective_is_the_true_one_in_delay_units(seed, scenarios)
 
 def test_denormalise_restores_dropped_links_as_zero():
     # Link e1 has SNR 1e-320 / 1 (subnormal): dropped. u1 keeps e2.
-    cell = Scenario.from_links([1.0, 1.0], [1.0, 1.0], [0, 1, 1], [0, 0, 1], [1.0, 1e-320, 2.0],
-                               Params(noise_power=1.0))
+    cell = Scenario.from_links(
+        [1.0, 1.0], [1.0, 1.0], [0, 1, 1], [0, 0, 1], [1.0, 1e-320, 2.0], Params(noise_power=1.0)
+    )
     canonical, scale = normalise(cell.as_batch())
     assert canonical.link_user.tolist() == [0, 1] and canonical.link_server.tolist() == [0, 1]
     assert scale.link_index.tolist() == [0, 2]
@@ -160,42 +222,59 @@ EXTREMES = {
     "p_max 5e-324": (cell([1.0], [1.0], [[1.0]], p_max=5e-324), ("params", None, "p_max", 0)),
     "noise 5e-324": (cell([1.0], [1.0], [[1e-320]], noise_power=5e-324), ("params", None, "noise_power", 0)),
     "bandwidth 1e-310": (cell([1.0], [1.0], [[1.0]], bandwidth=1e-310), ("params", None, "bandwidth", 0)),
-    "cycles per bit 1e-320": (cell([1.0], [1.0], [[1.0]], cycles_per_bit=1e-320),
-                              ("params", None, "cycles_per_bit", 0)),
+    "cycles per bit 1e-320": (
+        cell([1.0], [1.0], [[1.0]], cycles_per_bit=1e-320),
+        ("params", None, "cycles_per_bit", 0),
+    ),
     "bandwidth 1e-300 (cpu 1e300 canonical)": (cell([1.0], [1.0], [[1.0]], bandwidth=1e-300), None),
     "bandwidth 1e300, c 1e-300": (cell([1.0], [1.0], [[1.0]], bandwidth=1e300, cycles_per_bit=1e-300), None),
     "c 1e300 with cpu 1e300": (cell([1.0], [1e300], [[1.0]], cycles_per_bit=1e300), None),
     "cpu 1e308 over b 1e-10": (cell([1.0], [1e308], [[1.0]], bandwidth=1e-10), ("server", 0, "cpu", 0)),
     "subnormal cpu": (cell([1.0, 1.0], [1.0, 5e-324], [[1.0, 1.0], [1.0, 0.0]]), ("server", 1, "cpu", 0)),
-    "cpu 1e-305: computing delay over 1e300": (cell([1.0], [1e-305], [[1.0]], noise_power=1.0),
-                                               ("user", 0, "cpu", 0)),
+    "cpu 1e-305: computing delay over 1e300": (cell([1.0], [1e-305], [[1.0]], noise_power=1.0), ("user", 0, "cpu", 0)),
     "cpu 1e308": (cell([1.0], [1e308], [[1.0]]), None),
     "gain 1e308 over noise 1e-9": (cell([1.0], [1.0], [[1e308]]), ("link", 0, "gain", 0)),
-    "two SNRs of 1e308 on one server": (cell([1.0, 1.0], [1.0], [[1e308], [1e308]], noise_power=1.0),
-                                        ("server", 0, "gain", 0)),
-    "gain 5e-324: the link underflows": (cell([1.0, 1.0], [1.0, 1.0], [[1.0, 0.0], [0.0, 5e-324]]),
-                                         ("user", 1, "gain", 0)),
+    "two SNRs of 1e308 on one server": (
+        cell([1.0, 1.0], [1.0], [[1e308], [1e308]], noise_power=1.0),
+        ("server", 0, "gain", 0),
+    ),
+    "gain 5e-324: the link underflows": (
+        cell([1.0, 1.0], [1.0, 1.0], [[1.0, 0.0], [0.0, 5e-324]]),
+        ("user", 1, "gain", 0),
+    ),
     "gain 5e-324 with a local CPU": (cell([1.0, 1.0], [1.0, 1.0], [[1.0, 0.0], [0.0, 5e-324]], [0.0, 0.5]), None),
-    "noise 1e308: SNR 1e-308 is subnormal": (cell([1.0], [1.0], [[1.0]], noise_power=1e308),
-                                             ("user", 0, "gain", 0)),
+    "noise 1e308: SNR 1e-308 is subnormal": (cell([1.0], [1.0], [[1.0]], noise_power=1e308), ("user", 0, "gain", 0)),
     "SNR 1e-300: delay 3.5e299": (cell([1.0], [1.0], [[1e-300]], noise_power=1.0), None),
     "SNR 1e-301: delay 3.5e300": (cell([1.0], [1.0], [[1e-301]], noise_power=1.0), ("user", 0, "gain", 0)),
     "SNRs 1e-100 and 1e100": (cell([1.0, 2.0], [1.0, 1.0], [[1e-100, 0.0], [0.0, 1e100]], noise_power=1.0), None),
     "local-only user": (cell([1.0, 1.0], [1.0], [[1.0], [0.0]], [0.0, 1e-5]), None),
-    "local-only user with a subnormal CPU": (cell([1.0, 1.0], [1.0], [[1.0], [0.0]], [0.0, 5e-324]),
-                                             ("user", 1, "local_cpu", 0)),
-    "local CPU 1e308 over b 1e-10": (cell([1.0], [1.0], [[1.0]], [1e308], bandwidth=1e-10),
-                                     ("user", 0, "local_cpu", 0)),
-    "drowned by a 1e200 SNR": (Scenario.from_links([0.5, 0.5], [1.0], [0, 1], [0, 0], [1e200, 1e-110],
-                                                   Params(noise_power=1.0)), ("user", 1, "gain", 0)),
-    "drowned but a quiet server": (Scenario.from_links([0.5, 0.5], [1.0, 1.0], [0, 1, 1], [0, 0, 1],
-                                                       [1e200, 1e-110, 1e-200], Params(noise_power=1.0)), None),
-    "infinite task": (Scenario.from_links([1.0, math.inf], [1.0], [0, 1], [0, 0], [1.0, 1.0]),
-                      ("user", 1, "task_size", 0)),
+    "local-only user with a subnormal CPU": (
+        cell([1.0, 1.0], [1.0], [[1.0], [0.0]], [0.0, 5e-324]),
+        ("user", 1, "local_cpu", 0),
+    ),
+    "local CPU 1e308 over b 1e-10": (
+        cell([1.0], [1.0], [[1.0]], [1e308], bandwidth=1e-10),
+        ("user", 0, "local_cpu", 0),
+    ),
+    "drowned by a 1e200 SNR": (
+        Scenario.from_links([0.5, 0.5], [1.0], [0, 1], [0, 0], [1e200, 1e-110], Params(noise_power=1.0)),
+        ("user", 1, "gain", 0),
+    ),
+    "drowned but a quiet server": (
+        Scenario.from_links(
+            [0.5, 0.5], [1.0, 1.0], [0, 1, 1], [0, 0, 1], [1e200, 1e-110, 1e-200], Params(noise_power=1.0)
+        ),
+        None,
+    ),
+    "infinite task": (
+        Scenario.from_links([1.0, math.inf], [1.0], [0, 1], [0, 0], [1.0, 1.0]),
+        ("user", 1, "task_size", 0),
+    ),
     "second scenario hopeless": ([cell(**PAPER), cell([1e308, 1e-300], **ONE_LINK)], ("user", 1, "task_size", 1)),
-    "extremes next to the paper draw": ([cell(**PAPER), cell([1e308, 1.5e308], [1e-200, 1e300], [[1e-100, 1e100],
-                                                                                              [1e50, 0.0]],
-                                                             noise_power=1.0)], None),
+    "extremes next to the paper draw": (
+        [cell(**PAPER), cell([1e308, 1.5e308], [1e-200, 1e300], [[1e-100, 1e100], [1e50, 0.0]], noise_power=1.0)],
+        None,
+    ),
 }
 
 
@@ -212,8 +291,12 @@ def assert_canonical_is_sound(batch: Batch, canonical: Batch) -> None:
     best = allocation_from_choice(canonical, fallback_choice(canonical))
     assert bool(torch.isfinite(user_delays(canonical, best).per_user).all())
     rng = random.Random(0)
-    repaired = make_feasible(canonical, garbage(rng, canonical.num_links), garbage(rng, canonical.num_users),
-                             garbage(rng, canonical.num_links))
+    repaired = make_feasible(
+        canonical,
+        garbage(rng, canonical.num_links),
+        garbage(rng, canonical.num_users),
+        garbage(rng, canonical.num_links),
+    )
     for b in range(canonical.num_scenarios):
         assert feasibility_violations(canonical.scenario(b), repaired.scenario(canonical, b)) == []
 
@@ -251,14 +334,17 @@ def test_random_cells_normalise_without_dropping_anything(seed, scenarios):
     assert (mean / counts).tolist() == pytest.approx([0.5] * batch.num_scenarios, rel=1e-14)
 
 
-@pytest.mark.parametrize("value, factors, divisors, expected", [
-    (1e308, [1e308], [1e308], 1e308),  # the direct product overflows
-    (1e-300, [1e-300], [1e-300], 1e-300),  # the direct product underflows
-    (3.0, [2.0 ** 1023], [2.0 ** 1023], 3.0),
-    (5e-324, [2.0 ** 1000], [], 2.0 ** -74),  # a subnormal times a huge power of two
-    (1e308, [10.0], [], math.inf),  # beyond float64: inf, as exact arithmetic would round
-    (1e-308, [1e-20], [], 0.0),
-])
+@pytest.mark.parametrize(
+    "value, factors, divisors, expected",
+    [
+        (1e308, [1e308], [1e308], 1e308),  # the direct product overflows
+        (1e-300, [1e-300], [1e-300], 1e-300),  # the direct product underflows
+        (3.0, [2.0**1023], [2.0**1023], 3.0),
+        (5e-324, [2.0**1000], [], 2.0**-74),  # a subnormal times a huge power of two
+        (1e308, [10.0], [], math.inf),  # beyond float64: inf, as exact arithmetic would round
+        (1e-308, [1e-20], [], 0.0),
+    ],
+)
 def test_products_are_formed_from_mantissas_and_exponents(value, factors, divisors, expected):
     as_tensor = lambda x: torch.tensor([x], dtype=torch.float64)  # noqa: E731
     result = _times(as_tensor(value), [as_tensor(f) for f in factors], [as_tensor(d) for d in divisors])
@@ -271,5 +357,4 @@ def test_delay_units_beyond_float64_still_convert_small_delays():
     _, scale = normalise(cell([1e308, 1.5e308, 1e308], PAPER["cpu"], PAPER["gain"]).as_batch())
     assert scale.task_unit.tolist() == [math.inf]
     expected = 2e-10 * (1e308 / 3 + 1.5e308 / 3 + 1e308 / 3)
-    assert scale.true_delay(torch.tensor([1e-10], dtype=torch.float64)).tolist() == pytest.approx([expected],
-                                                                                                 rel=1e-14)
+    assert scale.true_delay(torch.tensor([1e-10], dtype=torch.float64)).tolist() == pytest.approx([expected], rel=1e-14)
