@@ -3,6 +3,14 @@ move caches, in canonical units.
 
 :mod:`service.solvers.local_search` drives it: a search starts from an association, asks
 for the best improving moves, swaps or group exchanges, applies them and repeats.
+
+The search works on a DENSE [N, M'] view of one canonical cell (:class:`CanonicalCell`), built
+from the canonical edge-list batch: the M real servers first, then one PRIVATE server per user
+with a local CPU (M' = M + L). Only its owner links to a private server; its transmission delay
+is exactly 0 and its computing cost is c d / f_loc, which is what the objective charges a task
+computed on the device. So "compute locally" is one more server to the generic move and swap
+machinery, with two special cases kept explicit: a private server is never handed to power
+control (no infinite SNR), and group exchanges only ever pair real servers.
 """
 
 from __future__ import annotations
@@ -12,7 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-from service.core.problem import Batch, server_power_control
+from service.core.problem import LN2, LOCAL, Batch, server_power_control
 
 # Power-control iterations when scoring candidates.
 SEARCH_STEPS = 8
@@ -24,20 +32,47 @@ MOVE_CANDIDATES = 512
 
 @dataclass(frozen=True)
 class CanonicalCell:
-    """One scenario in canonical units (bandwidth 1, cycles per bit 1, p_max 1)."""
+    """One canonical scenario (bandwidth, cycles per bit, p_max and noise all 1) as dense
+    tensors over its M real servers and L private servers (M' = M + L columns, real first).
+
+    ``link`` [N, M] maps a (user, real server) pair to its canonical link index (-1: no link);
+    ``private_server`` [N] is each user's private server (M + k, or -1 without a usable local
+    CPU) and ``owner`` [L] the user of each private server.
+    """
 
     task: torch.Tensor  # [N]
     root: torch.Tensor  # [N] sqrt(task)
-    cpu: torch.Tensor  # [M]
-    snr: torch.Tensor  # [N, M] h p_max / sigma2 at full power, 0 where there is no link
-    present: torch.Tensor  # [N, M] bool
+    cpu: torch.Tensor  # [M'] server CPUs, then the owners' local CPUs
+    snr: torch.Tensor  # [N, M'] full-power SNR of real links; 0 without a link and on private servers
+    present: torch.Tensor  # [N, M'] bool: the user may use the server (its own private one included)
+    alone: torch.Tensor  # [N, M'] lone-user transmission delay: d / log2(1 + SNR), 0 on private, inf absent
+    private: torch.Tensor  # [M'] bool
+    link: torch.Tensor  # [N, M] int64
+    private_server: torch.Tensor  # [N] int64
+    owner: torch.Tensor  # [L] int64
 
     @classmethod
     def from_canonical(cls, canonical: Batch) -> CanonicalCell:
-        present = canonical.link_mask[0]
-        snr = canonical.gain[0] * canonical.p_max[0] / canonical.noise_power[0] * present
-        task = canonical.task_size[0]
-        return cls(task, task.sqrt(), canonical.cpu[0], snr, present)
+        """The dense view of a canonical batch of ONE scenario (``problem.normalise``'s output)."""
+        users, servers = canonical.num_users, canonical.num_servers
+        owner = torch.nonzero(canonical.local_cpu > 0).reshape(-1)
+        width = servers + owner.shape[0]
+        task = canonical.task_size.to(torch.float64)
+        snr = torch.zeros(users, width, dtype=torch.float64)
+        present = torch.zeros(users, width, dtype=torch.bool)
+        # Canonical gains are full-power SNRs (p_max = noise = 1).
+        snr[canonical.link_user, canonical.link_server] = canonical.gain.to(torch.float64)
+        present[canonical.link_user, canonical.link_server] = True
+        private_server = torch.full((users,), -1, dtype=torch.int64)
+        private_server[owner] = servers + torch.arange(owner.shape[0])
+        present[owner, private_server[owner]] = True
+        private = torch.arange(width) >= servers
+        alone = torch.where(present, task.unsqueeze(-1) * LN2 / torch.log1p(snr), math.inf)
+        alone = torch.where(present & private.unsqueeze(0), 0.0, alone)
+        link = torch.full((users, servers), -1, dtype=torch.int64)
+        link[canonical.link_user, canonical.link_server] = torch.arange(canonical.num_links)
+        cpu = torch.cat([canonical.cpu, canonical.local_cpu[owner]]).to(torch.float64)
+        return cls(task, task.sqrt(), cpu, snr, present, alone, private, link, private_server, owner)
 
     @property
     def num_users(self) -> int:
@@ -45,14 +80,36 @@ class CanonicalCell:
 
     @property
     def num_servers(self) -> int:
+        """M': real and private servers."""
         return int(self.cpu.shape[0])
+
+    @property
+    def num_real(self) -> int:
+        """M: the real servers (columns 0 .. M - 1)."""
+        return int(self.link.shape[1])
+
+    def choice(self, association: torch.Tensor) -> torch.Tensor:
+        """[N] association (a column per user) → canonical choice: link index, or LOCAL for a
+        private server."""
+        real = association < self.num_real
+        choice = torch.full_like(association, LOCAL)
+        users = torch.nonzero(real).reshape(-1)
+        choice[users] = self.link[users, association[users]]
+        return choice
+
+    def association(self, choice: torch.Tensor, link_server: torch.Tensor) -> torch.Tensor:
+        """[N] canonical choice (link index or LOCAL; ``link_server`` [E'] of the canonical batch)
+        → association, -1 where the choice is LOCAL but the user has no private server."""
+        local = choice == LOCAL
+        association = torch.where(local, self.private_server, link_server[choice.clamp(min=0)])
+        return association
 
 
 def members_of(association: torch.Tensor, num_servers: int) -> torch.Tensor:
-    """[M, K] the users of every server, padded with -1 (K = largest server load)."""
+    """[M', K] the users of every server, padded with -1 (K = largest server load)."""
     order = torch.argsort(association, stable=True)
     counts = torch.bincount(association, minlength=num_servers)
-    width = max(int(counts.max()), 1)
+    width = max(int(counts.max()), 1) if counts.numel() else 1
     offsets = torch.cumsum(counts, 0) - counts
     server = association[order]
     rank = torch.arange(order.shape[0]) - offsets[server]
@@ -70,38 +127,54 @@ def _variants(
     return torch.where(slots == without.unsqueeze(-1), torch.full_like(slots, -1), slots)
 
 
-def group_delays(cell: CanonicalCell, groups: torch.Tensor, server: torch.Tensor) -> torch.Tensor:
+def group_delays(
+    cell: CanonicalCell, groups: torch.Tensor, server: torch.Tensor, steps: int = SEARCH_STEPS
+) -> torch.Tensor:
     """[P] transmission delay of user group ``groups[p]`` ([P, K], -1 pads) on server
-    ``server[p]`` under power control."""
-    real = groups >= 0
-    users = groups.clamp(min=0)
-    _, delay = server_power_control(
-        cell.task[users] * real, cell.snr[users, server.unsqueeze(-1)] * real, real, steps=SEARCH_STEPS
-    )
+    ``server[p]`` under power control; exactly 0 on a private server (never power-controlled)
+    and for an empty group."""
+    count = groups.shape[0]
+    real = (groups >= 0) & ~cell.private[server].unsqueeze(-1)
+    rows = torch.arange(count).unsqueeze(-1).expand_as(groups)[real]
+    users = groups[real]
+    _, delay = server_power_control(cell.task[users], cell.snr[users, server[rows]], rows, count, steps=steps)
     return delay
+
+
+def member_power(cell: CanonicalCell, association: torch.Tensor, steps: int) -> torch.Tensor:
+    """[N] each user's power as a fraction of p_max after every real server's power control
+    (``steps`` iterations); 0 for users on their private server."""
+    users = torch.nonzero(association < cell.num_real).reshape(-1)
+    servers = association[users]
+    fraction, _ = server_power_control(cell.task[users], cell.snr[users, servers], servers, cell.num_real, steps=steps)
+    power = torch.zeros_like(cell.task)
+    power[users] = fraction
+    return power
 
 
 class Search:
     """Association local search state with lazily filled per-server caches (canonical units).
 
-    ``transmission`` [M] is each server's transmission delay under power control. For each
-    user, ``removal`` [N] is that delay of its server without it, and ``insertion`` [N, M]
-    that of each other server with it added. A cache entry is either exact (solved by
-    power control) or a lower bound (up to power control's own accuracy): no user's rate
-    beats its interference-free rate, and the others' delays can only grow when a user
-    joins. A move's change computed from the caches is therefore exact or a lower bound, and
-    a move whose bound already loses to the best exact move never needs power control.
-    ``removal_guess`` and ``insertion_guess`` are rough estimates (equal received power,
-    calibrated by each server's own power control) that only decide which candidates are
-    solved first.
+    ``transmission`` [M'] is each server's transmission delay under power control (0 on
+    private servers). For each user, ``removal`` [N] is that delay of its server without it,
+    and ``insertion`` [N, M'] that of each other server with it added. A cache entry is
+    either exact (solved by power control) or a lower bound (up to power control's own
+    accuracy): no user's rate beats its interference-free rate, and the others' delays can
+    only grow when a user joins. A move's change computed from the caches is therefore exact
+    or a lower bound, and a move whose bound already loses to the best exact move never needs
+    power control. ``removal_guess`` and ``insertion_guess`` are rough estimates (equal
+    received power, calibrated by each server's own power control) that only decide which
+    candidates are solved first.
+
+    Private servers need no special case here: only their owner may join one, it joins an
+    empty server (its bound, 0, is exact) and leaves a server of one (its bound, 0, is exact).
     """
 
     def __init__(self, cell: CanonicalCell, association: torch.Tensor) -> None:
         self.cell = cell
         self.association = association.clone()
         num_users, num_servers = cell.num_users, cell.num_servers
-        alone = cell.task.unsqueeze(-1) / torch.log2(1 + cell.snr).clamp(min=1e-300)
-        self.alone = torch.where(cell.present, alone, torch.full_like(alone, math.inf))
+        self.alone = cell.alone
         servers = torch.arange(num_servers)
         self.transmission = group_delays(cell, members_of(self.association, num_servers), servers)
         self.removal = torch.zeros(num_users, dtype=cell.task.dtype)
@@ -111,7 +184,7 @@ class Search:
         self._invalidate(servers, torch.arange(num_users))
 
     def load(self) -> torch.Tensor:
-        """[M] sum of sqrt(d_i) over each server's users."""
+        """[M'] sum of sqrt(d_i) over each server's users."""
         return torch.zeros_like(self.cell.cpu).index_add_(0, self.association, self.cell.root)
 
     def objective(self) -> float:
@@ -169,8 +242,8 @@ class Search:
         self.insertion_exact[users, servers] = True
 
     def move_changes(self, removal: torch.Tensor | None = None, insertion: torch.Tensor | None = None) -> torch.Tensor:
-        """[N, M] change of the objective if user i moved to server j, from the caches (or the
-        given ``removal`` [N] and ``insertion`` [N, M] figures): exact where both cache
+        """[N, M'] change of the objective if user i moved to server j, from the caches (or the
+        given ``removal`` [N] and ``insertion`` [N, M'] figures): exact where both cache
         entries are, a lower bound otherwise (inf where not allowed)."""
         cell, home = self.cell, self.association
         removal = self.removal if removal is None else removal
@@ -200,7 +273,7 @@ class Search:
             changes = self.move_changes()
             exact = self.removal_exact.unsqueeze(-1) & self.insertion_exact
             exact_changes = changes.masked_fill(~exact, math.inf)
-            best = float(exact_changes.min())
+            best = float(exact_changes.min()) if exact_changes.numel() else math.inf
             pending = ~exact & (changes < min(threshold, best))
             count = int(pending.sum())
             if count == 0 or (solved and best < threshold):
@@ -233,7 +306,9 @@ class Search:
 
     def best_swaps(self, threshold: float) -> list[tuple[int, int, torch.Tensor]]:
         """Improving swaps on pairwise disjoint servers among the most promising pairs, the
-        best first: (user, user, the two servers' new transmission delays) each."""
+        best first: (user, user, the two servers' new transmission delays) each.
+
+        Users on private servers never swap: nobody else links to their server."""
         cell, home = self.cell, self.association
         load = self.load()
         root = cell.root
@@ -280,41 +355,116 @@ class Search:
             users += [first, second]
         self._invalidate(torch.tensor(servers), torch.tensor(users))
 
-    def best_exchanges(self, threshold: float) -> list[tuple[int, int, torch.Tensor]]:
-        """Improving exchanges of two servers' whole user groups (one may be empty) on
-        pairwise disjoint servers, among the most promising pairs, the best first:
-        (server, server, their new transmission delays) each."""
+    def best_displacements(self, threshold: float) -> list[tuple[int, int, torch.Tensor]]:
+        """Improving displacements on pairwise disjoint servers among the most promising
+        pairs, the best first: user i, on a real server j, moves to its own CPU and user k
+        (on another server h, real or private) takes its place on j; (i, k, the new
+        transmission delays of j and h) each.
+
+        Local computing breaks the symmetry that group exchanges repair for real servers: a
+        user that should go local can be blocked by the one that should take its server
+        (each step alone makes things worse), so this pair move joins swaps and exchanges.
+        A cell without local CPUs has no displacement."""
         cell, home = self.cell, self.association
-        num_servers = cell.num_servers
+        mover = torch.nonzero((cell.private_server >= 0) & (home < cell.num_real)).reshape(-1)
+        if mover.numel() == 0:
+            return []
+        server = home[mover]  # [A] j
+        allowed = cell.present[:, server].T & (home.unsqueeze(0) != server.unsqueeze(-1))  # [A, N]
+        if not allowed.any():
+            return []
         load = self.load()
-        missing = torch.zeros(num_servers, num_servers, dtype=cell.task.dtype).index_add_(
-            0, home, (~cell.present).to(cell.task.dtype)
+        root = cell.root
+        private = cell.private_server[mover]
+        leave = self.removal[mover] - self.transmission[server] + root[mover].square() / cell.cpu[private]
+        join = self.insertion[:, server].T - self.transmission[server].unsqueeze(-1)  # [A, N]: k joins j
+        other = home  # [N] h
+        leave_other = self.removal - self.transmission[other]
+        load_j, cpu_j = load[server].unsqueeze(-1), cell.cpu[server].unsqueeze(-1)
+        shifted = load_j - root[mover].unsqueeze(-1) + root.unsqueeze(0)
+        computing = (shifted.square() - load_j.square()) / cpu_j + (
+            (load[other] - root).square() - load[other].square()
+        ).unsqueeze(0) / cell.cpu[other].unsqueeze(0)
+        estimate = (leave.unsqueeze(-1) + join + leave_other.unsqueeze(0) + computing).masked_fill(~allowed, math.inf)
+        count = min(SWAP_CANDIDATES, int(allowed.sum()))
+        flat = torch.topk(estimate.flatten(), count, largest=False).indices
+        row, second = flat // cell.num_users, flat % cell.num_users
+        first, here, there = mover[row], server[row], home[flat % cell.num_users]
+        none = torch.full_like(first, -1)
+        groups = _variants(
+            members_of(home, cell.num_servers),
+            torch.cat([here, there]),
+            without=torch.cat([first, second]),
+            added=torch.cat([second, none]),
+        )
+        delay = group_delays(cell, groups, torch.cat([here, there])).reshape(2, count)
+        change = (
+            delay[0]
+            - self.transmission[here]
+            + delay[1]
+            - self.transmission[there]
+            + computing[row, second]
+            + root[first].square() / cell.cpu[cell.private_server[first]]
+        )
+        picked = _disjoint(change, here, there, threshold)
+        return [(int(first[k]), int(second[k]), delay[:, k]) for k in picked]
+
+    def apply_displacements(self, displacements: list[tuple[int, int, torch.Tensor]]) -> None:
+        servers, users = [], []
+        for first, second, delays in displacements:
+            here, there = int(self.association[first]), int(self.association[second])
+            private = int(self.cell.private_server[first])
+            self.transmission[here], self.transmission[there] = delays[0], delays[1]
+            self.association[first], self.association[second] = private, here
+            servers += [here, there, private]
+            users += [first, second]
+        self._invalidate(torch.tensor(servers), torch.tensor(users))
+
+    def best_exchanges(self, threshold: float) -> list[tuple[int, int, torch.Tensor]]:
+        """Improving exchanges of two REAL servers' whole user groups (one may be empty) on
+        pairwise disjoint servers, among the most promising pairs, the best first:
+        (server, server, their new transmission delays) each.
+
+        Private servers take no part: no other user may join one, and its owner moving to an
+        empty real server is a single move."""
+        cell, home = self.cell, self.association
+        num_real = cell.num_real
+        if num_real < 2:
+            return []
+        on_real = torch.nonzero(home < num_real).reshape(-1)
+        real_home = home[on_real]
+        present = cell.present[on_real, :num_real]
+        load = self.load()[:num_real]
+        cpu = cell.cpu[:num_real]
+        transmission = self.transmission[:num_real]
+        missing = torch.zeros(num_real, num_real, dtype=cell.task.dtype).index_add_(
+            0, real_home, (~present).to(cell.task.dtype)
         )  # [j, k]: users of j without a link to k
-        occupied = torch.bincount(home, minlength=num_servers) > 0
+        occupied = torch.bincount(real_home, minlength=num_real) > 0
         allowed = torch.triu(
             (missing == 0) & (missing.T == 0) & (occupied.unsqueeze(-1) | occupied.unsqueeze(0)), diagonal=1
         )
         if not allowed.any():
             return []
-        alone = torch.where(cell.present, self.alone, torch.zeros_like(self.alone))
-        bound = torch.zeros_like(missing).index_add_(0, home, alone)  # [j, k]: group of j alone on k
+        alone = torch.where(present, self.alone[on_real, :num_real], 0.0)
+        bound = torch.zeros_like(missing).index_add_(0, real_home, alone)  # [j, k]: group of j alone on k
         square = load.square()
         computing = (
-            square.unsqueeze(-1) / cell.cpu.unsqueeze(0)
-            + square.unsqueeze(0) / cell.cpu.unsqueeze(-1)
-            - (square / cell.cpu).unsqueeze(-1)
-            - (square / cell.cpu).unsqueeze(0)
+            square.unsqueeze(-1) / cpu.unsqueeze(0)
+            + square.unsqueeze(0) / cpu.unsqueeze(-1)
+            - (square / cpu).unsqueeze(-1)
+            - (square / cpu).unsqueeze(0)
         )
-        estimate = bound + bound.T - self.transmission.unsqueeze(-1) - self.transmission.unsqueeze(0) + computing
+        estimate = bound + bound.T - transmission.unsqueeze(-1) - transmission.unsqueeze(0) + computing
         estimate = estimate.masked_fill(~allowed, math.inf)
         count = min(SWAP_CANDIDATES, int(allowed.sum()))
         flat = torch.topk(estimate.flatten(), count, largest=False).indices
-        first, second = flat // num_servers, flat % num_servers
-        members = members_of(home, num_servers)
+        first, second = flat // num_real, flat % num_real
+        members = members_of(home, cell.num_servers)
         delay = group_delays(cell, torch.cat([members[second], members[first]]), torch.cat([first, second])).reshape(
             2, count
         )  # [0]: on first, [1]: on second
-        change = delay[0] + delay[1] - self.transmission[first] - self.transmission[second] + computing[first, second]
+        change = delay[0] + delay[1] - transmission[first] - transmission[second] + computing[first, second]
         picked = _disjoint(change, first, second, threshold)
         return [(int(first[k]), int(second[k]), delay[:, k]) for k in picked]
 

@@ -4,18 +4,25 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from service.core.model import LOGNN
 from service.core.problem import Allocation, Scenario
+
+if TYPE_CHECKING:  # the model stack is imported only by the solvers that run it
+    from service.core.model import LOGNN
 
 
 @dataclass(frozen=True)
 class SolverContext:
-    """What a solver may use besides the scenario: the active model, a seed, a time budget."""
+    """What a solver may use besides the scenario: the active model, a seed, a time budget,
+    and a warm start: the previous slot's association, per user a server index, -1 for its
+    own CPU or None for no preference (see :func:`service.solvers.local_search.choice_from_servers`;
+    iterative solvers start from it and never end worse than it)."""
 
     model: LOGNN | None = None
     seed: int = 0
     time_budget_s: float | None = None
+    warm_start: tuple[int | None, ...] | None = None
 
 
 SolveFn = Callable[[Scenario, SolverContext], Allocation]

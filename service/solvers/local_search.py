@@ -1,29 +1,35 @@
 """``local-search``: the classical solver built on the structure of SPEC section 1.
 
-Some optimum sends every task whole to one server, and once the association is fixed the
-servers decouple: each needs only its own power control, and the CPU split has a closed
-form. So the search is over associations alone, in canonical units (problem.normalise),
-with the exact objective split per server,
+Some optimum sends every task whole to one server (or to the device), and once the
+association is fixed the servers decouple: each needs only its own power control, and the
+CPU split has a closed form. So the search is over associations alone, in canonical units
+(problem.normalise), with the exact objective split per server,
 
     cost_j = T_j(S_j) + c (sum_{i in S_j} sqrt(d_i))^2 / f_j,
 
 where T_j is the transmission delay of server j's users S_j under per-server power
-control (problem.server_power_control). A move touches only two servers, so every
+control (problem.server_power_control). **Local computing** is one more server per user
+with a local CPU: a private server that only its owner links to, with T_j = 0 and
+f_j = f_i^loc, so its cost is exactly c d_i / f_i^loc (see
+:mod:`service.solvers.association_search`). A move touches only two servers, so every
 candidate is scored from cached per-server figures:
 
 - start: users in decreasing task size (a seeded random order for seeds other than 0)
-  each join the server whose estimated cost rises least;
+  each join the server (or their own CPU) whose estimated cost rises least;
 - single-user moves: the transmission delay of every server without each of its users,
   and with each other user added, is cached -- exactly, or as the interference-free lower
-  bound until a candidate needs it -- so all N x M moves are scored in one tensor
+  bound until a candidate needs it -- so all N x M' moves are scored in one tensor
   expression; the best moves on pairwise disjoint servers are applied together, and only
   the cache entries of the touched servers are reset;
-- pair swaps, when no move improves, and whole-group exchanges between two servers, when
-  no swap improves: every pair's change is estimated from the caches, the most promising
-  ones are evaluated exactly, and the improving ones on disjoint servers are applied;
+- pair swaps, when no move improves; displacements (one user goes local, another takes
+  its server), when no swap improves; whole-group exchanges between two real servers, when
+  no displacement improves: every pair's change is estimated from the caches, the most
+  promising ones are evaluated exactly, and the improving ones on disjoint servers are
+  applied;
 - it stops at a local optimum, after ``max_rounds`` moves, or before a round that would
   overrun the time budget; the powers are then polished and the CPU split by KKT
-  (problem.kkt_cpu_split).
+  (problem.kkt_cpu_split). From a given start, the answer is compared exactly with that
+  start (at full power, KKT CPU) and the better one is returned, so it is never worse.
 
 Every step is deterministic, so a seed fixes the answer whenever the search ends before
 its time budget does. docs/SOLVERS.md has the details and measured figures.
@@ -33,21 +39,27 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 
 import torch
 
 from service.core.problem import (
+    LOCAL,
     Allocation,
+    Batch,
+    Scale,
     Scenario,
+    allocation_from_choice,
+    best_snr_choice,
     denormalise,
     evaluate,
     kkt_cpu_split,
     normalise,
-    one_hot_association,
-    server_power_control,
+    one_hot,
 )
+from service.core.problem.segment import segment_argmax
 
-from .association_search import SEARCH_STEPS, CanonicalCell, Search, members_of
+from .association_search import SEARCH_STEPS, CanonicalCell, Search, member_power
 from .base import SolverContext, SolverSpec
 
 DEFAULT_TIME_BUDGET_S = 0.3
@@ -58,47 +70,101 @@ POLISH_STEPS = 40
 MIN_RELATIVE_IMPROVEMENT = 1e-9
 
 
-def polished_power(cell: CanonicalCell, association: torch.Tensor) -> torch.Tensor:
-    """[N] each user's power fraction: every server's power control run for POLISH_STEPS.
+def choice_from_servers(scenario: Scenario, servers: Sequence[int | None] | torch.Tensor) -> torch.Tensor:
+    """[N] int64 choice (a link index into ``scenario``'s links, or LOCAL) from a warm start
+    that names SERVERS: ``servers[i]`` is user i's server index in the previous slot, -1
+    (LOCAL) when it computed on its device, or None when there is no preference.
 
-    Its first SEARCH_STEPS iterates are those the search scored, and the best iterate is
-    kept, so it never ends worse than the search believed.
+    This is how a previous slot's association (``"warm_start"`` of SPEC 3b, ids already
+    mapped to indices) becomes a start for :func:`local_search`. A user keeps the named
+    option when it still exists: a link from it to that server, or a local CPU for -1. Every
+    other user (None, an unknown index, a server it has no link to, -1 without a local CPU)
+    is ignored and gets the default choice of :func:`problem.best_snr_choice`: its strongest
+    link, or its own CPU when that beats the strongest link's lone-user delay.
+    ``servers`` must have one entry per user.
     """
-    members = members_of(association, cell.num_servers)
-    real = members >= 0
-    users = members.clamp(min=0)
-    servers = torch.arange(cell.num_servers).unsqueeze(-1)
-    fraction, _ = server_power_control(
-        cell.task[users] * real, cell.snr[users, servers] * real, real, steps=POLISH_STEPS
-    )
-    power = torch.zeros_like(cell.task)
-    power[members[real]] = fraction[real]
-    return power
+    users, num_servers = scenario.num_users, scenario.num_servers
+    if len(servers) != users:
+        raise ValueError(f"a warm start needs one entry per user: got {len(servers)} for {users} users")
+    if isinstance(servers, torch.Tensor):
+        named = servers.to(torch.int64).reshape(-1)
+    else:
+        named = torch.tensor([-2 if s is None else int(s) for s in servers], dtype=torch.int64)
+    choice = best_snr_choice(scenario.as_batch())
+    if scenario.num_links:
+        # Links are sorted by (user, server) without repeats, so their keys are sorted.
+        width = max(num_servers, 1)
+        keys = scenario.link_user * width + scenario.link_server
+        wanted = torch.arange(users) * width + named.clamp(min=0)
+        position = torch.searchsorted(keys, wanted).clamp(max=scenario.num_links - 1)
+        linked = (named >= 0) & (named < num_servers) & (keys[position] == wanted)
+        choice = torch.where(linked, position, choice)
+    local = (named == LOCAL) & (scenario.local_cpu > 0)
+    return torch.where(local, LOCAL, choice)
 
 
-def greedy_association(cell: CanonicalCell, seed: int) -> torch.Tensor:
+def choice_of(scenario: Scenario, allocation: Allocation) -> torch.Tensor:
+    """[N] the choice an allocation makes: each user's largest-offload link, or LOCAL when
+    its local share is at least as large (or it has no link)."""
+    users = scenario.num_users
+    best = segment_argmax(allocation.offload.to(torch.float64), scenario.link_user, users)
+    link_share = torch.where(best >= 0, allocation.offload.to(torch.float64)[best.clamp(min=0)], -1.0)
+    local = (allocation.local_offload.to(torch.float64) >= link_share) & (scenario.local_cpu > 0)
+    return torch.where(local | (best < 0), LOCAL, best)
+
+
+def _checked_choice(scenario: Scenario, choice: torch.Tensor | Sequence[int]) -> torch.Tensor:
+    """``choice`` as an int64 [N] tensor; ValueError unless every user names one of its own
+    links or, with a local CPU, LOCAL."""
+    choice = torch.as_tensor(choice, dtype=torch.int64).reshape(-1)
+    users = scenario.num_users
+    if choice.shape[0] != users:
+        raise ValueError(f"initial_choice has {choice.shape[0]} entries for {users} users")
+    local = choice == LOCAL
+    on_link = (choice >= 0) & (choice < scenario.num_links)
+    owner = scenario.link_user[choice[on_link]]
+    valid = bool((local | on_link).all()) and bool((owner == torch.nonzero(on_link).reshape(-1)).all())
+    if not valid:
+        raise ValueError("initial_choice must give every user one of its own links or LOCAL")
+    if not bool((scenario.local_cpu[local] > 0).all()):
+        raise ValueError("initial_choice puts a user without a local CPU on LOCAL")
+    return choice
+
+
+def greedy_association(cell: CanonicalCell, seed: int, fixed: torch.Tensor | None = None) -> torch.Tensor:
     """[N] start: each user, largest task first (a seeded random order unless seed is 0),
-    joins the server whose estimated cost rises least.
+    joins the server whose estimated cost rises least (its private server included).
 
-    The computing change is exact; the transmission change is estimated with every member
-    of a shared server received at equal power, i.e. each at SINR 1/(n-1) among n users,
-    and a lone user at its full-power SNR.
+    Users with ``fixed[i] >= 0`` ([N], columns of ``cell``) are placed there first; only the
+    others are placed greedily. The computing change is exact; the transmission change is
+    estimated with every member of a shared server received at equal power, i.e. each at
+    SINR 1/(n-1) among n users, and a lone user at its full-power SNR (0 on a private server).
     """
     if seed == 0:
         order = torch.argsort(cell.task, descending=True, stable=True)
     else:
         order = torch.randperm(cell.num_users, generator=torch.Generator().manual_seed(seed))
     num_servers = cell.num_servers
-    association = torch.zeros(cell.num_users, dtype=torch.long)
+    association = torch.full((cell.num_users,), -1, dtype=torch.long)
     count = torch.zeros(num_servers, dtype=cell.task.dtype)
     bits = torch.zeros_like(count)
     load = torch.zeros_like(count)
     estimate = torch.zeros_like(count)
+    if fixed is not None:
+        placed = torch.nonzero(fixed >= 0).reshape(-1)
+        home = fixed[placed]
+        association[placed] = home
+        count.index_add_(0, home, torch.ones_like(cell.task[placed]))
+        bits.index_add_(0, home, cell.task[placed])
+        load.index_add_(0, home, cell.root[placed])
+        lone = torch.zeros_like(count).index_add_(0, home, cell.alone[placed, home])
+        shared = bits / torch.log2(1 + 1 / (count - 1).clamp(min=1))
+        estimate = torch.where(count == 1, lone, torch.where(count > 1, shared, 0.0))
+        order = order[association[order] < 0]
     for user in order.tolist():
-        task, root, snr = cell.task[user], cell.root[user], cell.snr[user]
-        alone = task / torch.log2(1 + snr.clamp(min=1e-300))
+        task, root = cell.task[user], cell.root[user]
         shared = (bits + task) / torch.log2(1 + 1 / count.clamp(min=1))
-        joined = torch.where(count == 0, alone, shared)
+        joined = torch.where(count == 0, cell.alone[user], shared)
         rise = joined - estimate + ((load + root).square() - load.square()) / cell.cpu
         server = int(torch.argmin(rise.masked_fill(~cell.present[user], math.inf)))
         association[user] = server
@@ -112,8 +178,9 @@ def greedy_association(cell: CanonicalCell, seed: int) -> torch.Tensor:
 def search_association(
     cell: CanonicalCell, association: torch.Tensor, deadline: float | None, max_rounds: int | None
 ) -> torch.Tensor:
-    """[N] the association after moves, then swaps when no move improves, then group
-    exchanges when no swap improves, until none improves (a local optimum).
+    """[N] the association after moves, then swaps when no move improves, displacements when
+    no swap improves and group exchanges when no displacement improves, until none improves
+    (a local optimum).
 
     With a ``deadline`` it starts no round that would, judging by the last round, end after
     the deadline minus the time the final power polish will take (about the time the first
@@ -139,17 +206,32 @@ def search_association(
 
 
 def _apply_best(search: Search, threshold: float, left: int | None) -> int:
-    """Apply the best improving moves, else swaps, else group exchanges; the number applied."""
+    """Apply the best improving moves, else swaps, else displacements (one user to its own
+    CPU, another onto its server), else group exchanges; the number applied."""
     if moves := search.best_moves(threshold)[:left]:
         search.apply_moves(moves)
         return len(moves)
     if swaps := search.best_swaps(threshold)[:left]:
         search.apply_swaps(swaps)
         return len(swaps)
+    if displacements := search.best_displacements(threshold)[:left]:
+        search.apply_displacements(displacements)
+        return len(displacements)
     if exchanges := search.best_exchanges(threshold)[:left]:
         search.apply_exchanges(exchanges)
         return len(exchanges)
     return 0
+
+
+def _polished(canonical: Batch, scale: Scale, cell: CanonicalCell, association: torch.Tensor) -> Allocation:
+    """The allocation of ``association`` in the scenario's own units: every real server's
+    power control run for POLISH_STEPS (its first SEARCH_STEPS iterates are those the search
+    scored, and the best iterate is kept, so it never ends worse than the search believed),
+    the CPU split by KKT, local users on their device."""
+    choice = cell.choice(association)
+    offload, local = one_hot(canonical, choice)
+    power = offload * member_power(cell, association, POLISH_STEPS)[canonical.link_user]
+    return denormalise(Allocation(offload, power, kkt_cpu_split(canonical, offload), local), scale)
 
 
 def local_search(
@@ -157,55 +239,88 @@ def local_search(
     *,
     time_budget_s: float | None = DEFAULT_TIME_BUDGET_S,
     seed: int = 0,
-    initial_association: torch.Tensor | None = None,
+    initial_choice: torch.Tensor | Sequence[int] | None = None,
+    warm_start: Sequence[int | None] | None = None,
     max_rounds: int | None = None,
 ) -> Allocation:
     """Exactly feasible allocation of ``scenario`` (in its own units) by association local search.
 
-    ``initial_association`` [N] (server index per user, on present links) replaces the
-    greedy start; ``seed`` picks the greedy start's order (0: largest task first).
-    ``time_budget_s`` bounds the search rounds (None: until a local optimum); the start and
-    the final power polish always run. ``max_rounds`` bounds the number of moves, swaps
-    and exchanges.
+    ``initial_choice`` [N] (per user a link index into ``scenario``'s links, or LOCAL; see
+    :func:`choice_of`) replaces the greedy start; ``warm_start`` does the same from server
+    indices (see :func:`choice_from_servers`; ignored when ``initial_choice`` is given). A
+    start is repaired only where the canonical cell lost the option it names (a link or
+    local CPU too weak for float64, see problem.normalise): those users are placed greedily.
+    From a given start the answer is compared exactly with the start (at full power, the
+    CPU split by KKT: problem.allocation_from_choice) and is never worse. ``seed`` picks the
+    greedy start's order (0: largest task first). ``time_budget_s`` bounds the search rounds
+    (None: until a local optimum); the start and the final power polish always run.
+    ``max_rounds`` bounds the number of moves, swaps, displacements and exchanges.
     """
     started = time.perf_counter()
+    if scenario.num_users == 0:
+        empty = torch.zeros(scenario.num_links, dtype=torch.float64)
+        return Allocation(empty, empty.clone(), empty.clone(), torch.zeros(0, dtype=torch.float64))
+    if initial_choice is None and warm_start is not None:
+        initial_choice = choice_from_servers(scenario, warm_start)
+    start_choice = None if initial_choice is None else _checked_choice(scenario, initial_choice)
     batch = scenario.as_batch()
     canonical, scale = normalise(batch)
     cell = CanonicalCell.from_canonical(canonical)
-    if initial_association is None:
-        association = greedy_association(cell, seed)
-    else:
-        association = _checked_association(cell, initial_association)
+    fixed = None
+    if start_choice is not None:
+        to_canonical = torch.full((scenario.num_links,), -1, dtype=torch.int64)
+        to_canonical[scale.link_index] = torch.arange(canonical.num_links)
+        mapped = torch.where(start_choice == LOCAL, LOCAL, to_canonical[start_choice.clamp(min=0)])
+        dropped = (start_choice != LOCAL) & (mapped < 0)
+        fixed = cell.association(mapped, canonical.link_server)
+        fixed = torch.where(dropped, -1, fixed)
+    association = greedy_association(cell, seed, fixed)
     deadline = None if time_budget_s is None else started + time_budget_s
     if deadline is None or time.perf_counter() < deadline:
         association = search_association(cell, association, deadline, max_rounds)
-    offload = one_hot_association(canonical, association.unsqueeze(0))
-    power = offload * polished_power(cell, association).reshape(1, -1, 1)
-    allocation = Allocation(offload, power, kkt_cpu_split(canonical, offload))
-    return denormalise(allocation, scale).scenario(batch, 0)
+    best = _polished(canonical, scale, cell, association)
+    if start_choice is None:
+        return best
+    # Every applied step lowered the search's figures, and the polish starts from full power
+    # among its starts, so the answer can only lose to the start by rounding (or where the
+    # start named an option the canonical cell dropped): the exact comparison settles it.
+    return _best_of(scenario, [best, allocation_from_choice(batch, start_choice)])
 
 
-def _checked_association(cell: CanonicalCell, association: torch.Tensor) -> torch.Tensor:
-    association = torch.as_tensor(association, dtype=torch.long).reshape(-1)
-    valid = association.shape[0] == cell.num_users and bool(
-        ((association >= 0) & (association < cell.num_servers)).all()
-    )
-    if not valid or not bool(cell.present[torch.arange(cell.num_users), association].all()):
-        raise ValueError("initial_association must give every user a server it has a link to")
-    return association
+def _best_of(scenario: Scenario, allocations: list[Allocation]) -> Allocation:
+    """The allocation with the least exact total delay (the first among equals)."""
+    best, best_total = allocations[0], evaluate(scenario, allocations[0]).total
+    for allocation in allocations[1:]:
+        total = evaluate(scenario, allocation).total
+        if total < best_total or (math.isnan(best_total) and not math.isnan(total)):
+            best, best_total = allocation, total
+    return best
 
 
 def _solve(scenario: Scenario, context: SolverContext) -> Allocation:
     budget = DEFAULT_TIME_BUDGET_S if context.time_budget_s is None else context.time_budget_s
-    return local_search(scenario, time_budget_s=budget, seed=context.seed)
+    return local_search(scenario, time_budget_s=budget, seed=context.seed, warm_start=context.warm_start)
 
 
 SPEC = SolverSpec(
     "local-search",
     _solve,
     needs_model=False,
-    description="association local search with per-server power control and the KKT CPU split",
+    description="association local search (local computing included) with per-server power control and the KKT "
+    "CPU split",
 )
+
+
+def _random_choice(scenario: Scenario, generator: torch.Generator) -> torch.Tensor:
+    """[N] a uniformly random option per user among its links and, with a local CPU, LOCAL."""
+    users = scenario.num_users
+    score = torch.rand(scenario.num_links, generator=generator, dtype=torch.float64)
+    local_score = torch.rand(users, generator=generator, dtype=torch.float64)
+    best = segment_argmax(score, scenario.link_user, users)
+    # Uniform over the k + 1 options: local wins with probability 1 / (k + 1).
+    links = torch.bincount(scenario.link_user, minlength=users).to(torch.float64)
+    local = (scenario.local_cpu > 0) & ((local_score * (links + 1) < 1.0) | (best < 0))
+    return torch.where(local, LOCAL, best)
 
 
 def multi_start(
@@ -213,20 +328,18 @@ def multi_start(
 ) -> Allocation:
     """The long reference run of the local search: the default run, then ``restarts - 1``
     runs each started from the best answer so far with a seeded random tenth of the users
-    (at least two) moved to random servers they link to; the budget is shared equally and
-    the best answer by exact mean delay wins."""
+    (at least two) moved to random options (links or their own CPU); the budget is shared
+    equally and the best answer by exact mean delay wins."""
     generator = torch.Generator().manual_seed(seed)
     share = None if time_budget_s is None else time_budget_s / restarts
     best = local_search(scenario, time_budget_s=share, seed=seed)
     best_delay = evaluate(scenario, best).mean
-    present = scenario.gain > 0
     kicked = max(2, scenario.num_users // 10)
     for _ in range(restarts - 1):
-        association = best.offload.argmax(-1)
+        choice = choice_of(scenario, best)
         users = torch.randperm(scenario.num_users, generator=generator)[:kicked]
-        choice = (torch.rand(present.shape, generator=generator, dtype=torch.float64) * present).argmax(-1)
-        association[users] = choice[users]
-        candidate = local_search(scenario, time_budget_s=share, initial_association=association)
+        choice[users] = _random_choice(scenario, generator)[users]
+        candidate = local_search(scenario, time_budget_s=share, initial_choice=choice)
         delay = evaluate(scenario, candidate).mean
         if delay < best_delay:
             best, best_delay = candidate, delay

@@ -10,15 +10,17 @@ worse than the network alone.
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 import torch
 
-from service.core.model import LOGNN
-from service.core.postprocess import allocate
 from service.core.problem import Allocation, Scenario, evaluate
 
 from .base import SolverContext, SolverSpec, require_model
-from .local_search import local_search
+from .local_search import choice_of, local_search
+
+if TYPE_CHECKING:  # the model stack is imported only when this solver runs
+    from service.core.model import LOGNN
 
 DEFAULT_TIME_BUDGET_S = 0.02
 
@@ -34,12 +36,14 @@ def refine(
     from the network's association: the answer depends only on the input (and, when the
     budget runs out, on the machine's speed).
     """
+    from service.core.postprocess import allocate
+
     started = time.perf_counter()
     batch = scenario.as_batch()
     with torch.no_grad():
         network = allocate(model, batch).scenario(batch, 0)
     remaining = None if time_budget_s is None else max(0.0, time_budget_s - (time.perf_counter() - started))
-    refined = local_search(scenario, time_budget_s=remaining, seed=seed, initial_association=network.offload.argmax(-1))
+    refined = local_search(scenario, time_budget_s=remaining, seed=seed, initial_choice=choice_of(scenario, network))
     if evaluate(scenario, refined).mean < evaluate(scenario, network).mean:
         return refined
     return network
