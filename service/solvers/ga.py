@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
-from service.core.problem import Allocation, Scenario
+from service.core.problem import Scenario
 from service.paper.ga import ga_allocation
 
-from .base import SolverContext, SolverSpec
+from .base import SolverAnswer, SolverContext, SolverSpec
 
 
-def _solve(scenario: Scenario, context: SolverContext) -> Allocation:
-    return ga_allocation(scenario, seed=context.seed, time_budget_s=context.time_budget_s)
+def _solve(scenario: Scenario, context: SolverContext) -> SolverAnswer:
+    return SolverAnswer(ga_allocation(scenario, seed=context.seed, time_budget_s=context.time_budget_s))
 
 
 SPEC = SolverSpec(
-    "ga", _solve, needs_model=False, description="the paper's genetic algorithm (population 200, 500 generations)"
+    "ga",
+    _solve,
+    needs_model=False,
+    iterative=True,
+    description="the paper's genetic algorithm (population 200, 500 generations)",
 )

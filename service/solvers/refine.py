@@ -15,44 +15,54 @@ import torch
 
 from service.core.model import LOGNN
 from service.core.postprocess import allocate
-from service.core.problem import Allocation, Scenario, evaluate
+from service.core.problem import Allocation, Scenario, allocation_from_choice, evaluate
 
-from .base import SolverContext, SolverSpec, require_model
-from .local_search import local_search
+from .base import SolverAnswer, SolverContext, SolverSpec, require_model
+from .local_search import choice_from_servers, choice_of, local_search
 
 DEFAULT_TIME_BUDGET_S = 0.02
 
 
 def refine(
-    model: LOGNN, scenario: Scenario, *, time_budget_s: float | None = DEFAULT_TIME_BUDGET_S, seed: int = 0
+    model: LOGNN,
+    scenario: Scenario,
+    *,
+    time_budget_s: float | None = DEFAULT_TIME_BUDGET_S,
+    seed: int = 0,
+    warm_start: torch.Tensor | None = None,
 ) -> Allocation:
     """Exactly feasible allocation of ``scenario`` (its own units), never worse than
-    ``allocate(model, ...)`` alone.
+    ``allocate(model, ...)`` alone, nor than a given ``warm_start``.
 
-    ``time_budget_s`` covers the network pass and the search (None: search until a local
-    optimum). ``seed`` is handed to the search, which draws nothing from it when it starts
-    from the network's association: the answer depends only on the input (and, when the
-    budget runs out, on the machine's speed).
+    The search starts from the better (exactly) of the network's association and the warm
+    start (server per user, see :func:`choice_from_servers`). ``time_budget_s`` covers the
+    network pass and the search (None: search until a local optimum). ``seed`` is handed to
+    the search, which draws nothing from it from a given start: the answer depends only on
+    the input (and, when the budget runs out, on the machine's speed).
     """
     started = time.perf_counter()
     batch = scenario.as_batch()
     with torch.no_grad():
         network = allocate(model, batch).scenario(batch, 0)
+    candidates = [network]
+    if warm_start is not None:
+        candidates.append(allocation_from_choice(batch, choice_from_servers(scenario, warm_start)))
+    start = min(candidates, key=lambda allocation: evaluate(scenario, allocation).mean)
     remaining = None if time_budget_s is None else max(0.0, time_budget_s - (time.perf_counter() - started))
-    refined = local_search(scenario, time_budget_s=remaining, seed=seed, initial_association=network.offload.argmax(-1))
-    if evaluate(scenario, refined).mean < evaluate(scenario, network).mean:
-        return refined
-    return network
+    refined = local_search(scenario, time_budget_s=remaining, seed=seed, initial_choice=choice_of(scenario, start))
+    return min([*candidates, refined], key=lambda allocation: evaluate(scenario, allocation).mean)
 
 
-def _solve(scenario: Scenario, context: SolverContext) -> Allocation:
+def _solve(scenario: Scenario, context: SolverContext) -> SolverAnswer:
     budget = DEFAULT_TIME_BUDGET_S if context.time_budget_s is None else context.time_budget_s
-    return refine(require_model(context, "lognn-refine"), scenario, time_budget_s=budget, seed=context.seed)
+    model = require_model(context, "lognn-refine")
+    return SolverAnswer(refine(model, scenario, time_budget_s=budget, seed=context.seed, warm_start=context.warm_start))
 
 
 SPEC = SolverSpec(
     "lognn-refine",
     _solve,
     needs_model=True,
+    iterative=True,
     description="LOGNN output as the start of a time-bounded association local search; never worse than lognn",
 )
