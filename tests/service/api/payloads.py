@@ -10,7 +10,7 @@ def dense_body(users: int = 4, servers: int = 2, seed: int = 0, **extra) -> dict
     return {
         "users": [{"id": f"u{i}", "task_size": d} for i, d in enumerate(scenario.task_size.tolist())],
         "servers": [{"id": f"s{j}", "cpu": f} for j, f in enumerate(scenario.cpu.tolist())],
-        "channel_gains": scenario.gain.tolist(),
+        "channel_gains": scenario.dense_gain().tolist(),
         **extra,
     }
 
