@@ -196,45 +196,68 @@ class Service:
     def fallback_solver(self) -> SolverSpec:
         return next(self.solvers[name] for name in FALLBACK_SOLVERS if name in self.solvers)
 
-    def solve(self, scenario: Scenario, solver_name: str) -> Solution:
-        """Run the requested solver (or the fallback while no model is ready); always feasible."""
-        spec = self.solvers[solver_name]
+    def serving_for(self, version: str | None) -> Serving | None:
+        """The model that answers: the serving one, or a pinned version (loaded once, kept in a
+        bounded cache); None while no model is ready. Raises :class:`UnknownModelVersion`."""
         serving = self.serving if self.ready else None
+        if version is None or (serving is not None and serving.version == version):
+            return serving
+        with self._pinned_lock:
+            cached = self._pinned.get(version)
+            if cached is not None:
+                self._pinned.move_to_end(version)
+                return cached
+        try:
+            loaded = self.store.load(version)
+        except StoreError as error:
+            raise UnknownModelVersion(f"the store has no good model version {version!r}: {error}") from None
+        if not isinstance(loaded.model, LOGNN):
+            raise UnknownModelVersion(f"model version {version!r} is not a LOGNN")
+        pinned = Serving(loaded.version, loaded.model.to(self.device).eval(), loaded.manifest)
+        with self._pinned_lock:
+            self._pinned[version] = pinned
+            while len(self._pinned) > self.settings.pinned_models:
+                self._pinned.popitem(last=False)
+        return pinned
+
+    def solve(self, scenario: Scenario, solver_name: str, options: SolveOptions = SolveOptions()) -> Solution:
+        """Run the requested solver (or the fallback while no model is ready), check its answer
+        and fall back when it is infeasible; raises :class:`UnanswerableCell` when even the
+        fallback's answer is not feasible with a finite delay."""
+        spec = self.solvers[solver_name]
+        serving = self.serving_for(options.model_version)
         if spec.needs_model and serving is None:
             spec = self.fallback_solver()
             self.metrics.fallbacks.labels("model_not_ready").inc()
-        solution, problems = self._timed(spec, scenario, serving)
-        if problems or solution is None:
-            log.error(
-                "solver %s returned an infeasible allocation (%s); answering with %s",
-                spec.name,
-                "; ".join(problems[:3]),
-                self.fallback_solver().name,
-            )
-            self.metrics.fallbacks.labels("infeasible").inc()
-            solution, problems = self._timed(self.fallback_solver(), scenario, serving)
-            if solution is None:
-                raise RuntimeError(f"the fallback solver's allocation does not fit the scenario: {problems[0]}")
+        solution, problems = self._timed(spec, scenario, serving, options)
+        if solution is not None:
+            return solution
+        fallback = self.fallback_solver()
+        log.error("solver %s returned an infeasible allocation (%s); answering with %s", spec.name,
+                  "; ".join(problems[:3]), fallback.name)
+        self.metrics.fallbacks.labels("infeasible").inc()
+        solution, problems = self._timed(fallback, scenario, serving, options)
+        if solution is None:
+            raise UnanswerableCell(f"no feasible allocation with a finite delay: {'; '.join(problems[:3])}")
         return solution
 
-    def _timed(
-        self, spec: SolverSpec, scenario: Scenario, serving: Serving | None
-    ) -> tuple[Solution | None, list[str]]:
-        context = SolverContext(
-            model=serving.model if serving else None, time_budget_s=self.settings.solver_time_budgets.get(spec.name)
-        )
+    def _timed(self, spec: SolverSpec, scenario: Scenario, serving: Serving | None,
+               options: SolveOptions) -> tuple[Solution | None, list[str]]:
+        """The solver's checked answer, or None and the constraints it breaks."""
+        budget = options.time_budget_s if spec.iterative else None
+        context = SolverContext(model=serving.model if serving else None,
+                                time_budget_s=budget or self.settings.solver_time_budgets.get(spec.name),
+                                warm_start=options.warm_start if spec.iterative else None)
         started = time.perf_counter()
-        allocation = spec.solve(scenario, context)
+        answer = spec.solve(scenario, context)
         elapsed = time.perf_counter() - started
         self.metrics.inference_time.labels(spec.name).observe(elapsed)
-        exact = Allocation(
-            *(t.detach().to("cpu", torch.float64) for t in (allocation.offload, allocation.power, allocation.cpu_share))
-        )
+        exact = answer.allocation.to(torch.float64)
         report, problems = checked_report(scenario, exact)
-        if report is None:
+        if report is None or problems:
             return None, problems
         version = serving.version if serving and spec.needs_model else self.model_version
-        return Solution(spec.name, version, exact, report, elapsed), problems
+        return Solution(spec.name, version, exact, report, elapsed, answer.pipeline), problems
 
     def solve_lognn_together(
         self, scenarios: list[Scenario], options: list[SolveOptions]

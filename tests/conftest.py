@@ -8,6 +8,7 @@ seeded, untrained LOGNN instead. ``start_service`` runs ``lognn serve`` in a sub
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import socket
@@ -52,12 +53,18 @@ def publish_fresh(
 
 
 def fill_store(root: Path) -> ModelStore:
-    """``root`` holds the shipped versions (or one seeded random model when none is shipped)."""
+    """``root`` holds the shipped active model as version 1 (or one seeded random model when
+    none is shipped), so tests do not depend on the shipped store's numbering."""
     shipped = open_store(DEFAULT_ROOT)
     store = open_store(root)
-    if shipped.version_ids():
-        shutil.copytree(shipped.versions_dir, store.versions_dir, ignore=shutil.ignore_patterns(".tmp-*"))
-        store.activate(shipped.active_version() or shipped.version_ids()[-1])
+    active = shipped.active_version() or (shipped.version_ids() or [None])[-1]
+    if active is not None:
+        target = store.versions_dir / "1"
+        shutil.copytree(shipped.versions_dir / active, target)
+        manifest = json.loads((target / "manifest.json").read_text())
+        manifest.update(version="1", parent=None)
+        (target / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True))
+        store.activate("1")
     else:
         torch.manual_seed(0)
         publish_fresh(store, parent=None, training_data={"source": "seeded random init"}, metrics={})

@@ -14,6 +14,7 @@ from model_store.store import (
     UnknownVersion,
     sha256_of,
 )
+from service.core.data import paper_scenario
 from service.core.model import LOGNN, LOGNNConfig
 
 
@@ -23,13 +24,10 @@ def tiny_model(seed: int) -> LOGNN:
 
 
 def outputs(model: LOGNN) -> torch.Tensor:
-    generator = torch.Generator().manual_seed(0)
-    task = torch.rand(1, 4, generator=generator)
-    cpu = torch.rand(1, 2, generator=generator)
-    gain = torch.rand(1, 4, 2, generator=generator)
+    scenario = paper_scenario(4, 2, torch.Generator().manual_seed(0))
     with torch.no_grad():
-        scores = model(task, cpu, gain, torch.tensor([1e-9]), gain > 0)
-    return torch.stack(list(scores))
+        scores = model(scenario.as_batch())
+    return torch.cat(list(scores))
 
 
 def publish(store: ModelStore, seed: int, parent: str | None = None, activate: bool = True) -> str:

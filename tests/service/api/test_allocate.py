@@ -1,31 +1,9 @@
 import math
 
 import pytest
-import torch
 
-from service.core.problem import Allocation, Params, Scenario, evaluate, feasibility_violations
-from tests.service.api.payloads import dense_body, sparse_from_dense
-
-
-def returned_allocation(body: dict, answer: dict) -> tuple[Scenario, Allocation]:
-    """The scenario of ``body`` and the allocation made of exactly the numbers in ``answer``."""
-    users = {u["id"]: i for i, u in enumerate(body["users"])}
-    servers = {s["id"]: j for j, s in enumerate(body["servers"])}
-    if "channel_gains" in body:
-        gains = body["channel_gains"]
-    else:
-        gains = [[0.0] * len(servers) for _ in users]
-        for link in body["links"]:
-            gains[users[link["user"]]][servers[link["server"]]] = link["gain"]
-    params = Params(**body.get("params", {}))
-    scenario = Scenario.from_dense(
-        [u["task_size"] for u in body["users"]], [s["cpu"] for s in body["servers"]], gains, params
-    )
-    parts = {name: torch.zeros(len(users), len(servers), dtype=torch.float64) for name in ("offload", "power", "cpu")}
-    for link in answer["allocations"]:
-        for name in parts:
-            parts[name][users[link["user"]], servers[link["server"]]] = link[name]
-    return scenario, Allocation(parts["offload"], parts["power"], parts["cpu"])
+from service.core.problem import evaluate, feasibility_violations
+from tests.service.api.payloads import dense_body, returned_allocation, sparse_from_dense
 
 
 @pytest.mark.parametrize("solver", ["lognn", "equal-split", "local-search"])
@@ -39,7 +17,9 @@ def test_answer_is_feasible_and_its_delay_is_the_objective_of_the_returned_numbe
     scenario, allocation = returned_allocation(body, answer)
     assert feasibility_violations(scenario, allocation) == []
     report = evaluate(scenario, allocation)
-    assert answer["predicted_delay"] == {"mean": report.mean, "total": report.total, "max": report.max}
+    expected = {"mean": report.mean, "total": report.total, "max": report.max, "served": scenario.num_users}
+    assert answer["predicted_delay"] == expected
+    assert answer["unserved"] == []
     for user, delay in zip(answer["users"], report.per_user.tolist(), strict=True):
         assert user["delay"] == delay
         assert user["transmission_delay"] + user["computing_delay"] == pytest.approx(delay, rel=1e-12)

@@ -63,10 +63,10 @@ def test_concurrency_limit_answers_429_with_retry_after(make_client):
     release, entered = threading.Event(), threading.Event()
     solve = service.solve
 
-    def slow_solve(parsed, solver):
+    def slow_solve(scenario, solver, options):
         entered.set()
         release.wait(10)
-        return solve(parsed, solver)
+        return solve(scenario, solver, options)
 
     service.solve = slow_solve
     first: dict = {}
@@ -84,7 +84,7 @@ def test_concurrency_limit_answers_429_with_retry_after(make_client):
 
 
 def test_an_unexpected_error_is_a_500_in_the_error_body_with_the_headers(client):
-    def broken(parsed, solver):
+    def broken(scenario, solver, options):
         raise RuntimeError("solver exploded")
 
     client.app.state.service.solve = broken

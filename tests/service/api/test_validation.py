@@ -85,16 +85,22 @@ INVALID = [
         "links[2].gain must be greater than or equal to 0",
     ),
     (
-        "user without a link (dense)",
-        edited(lambda b: set_path(b, ["channel_gains", 1], [0.0, 0.0])),
-        "users[1]",
-        "user 'u1' (users[1]) has no link with positive gain",
+        "every user unserved",
+        edited(lambda b: set_path(b, ["channel_gains"], [[0.0, 0.0] for _ in b["users"]])),
+        "users",
+        "every user of the cell is unserved (no usable link and no local_cpu): u0, u1",
     ),
     (
-        "user without a link (sparse)",
-        sparse_edited(lambda b: b.update(links=b["links"][:2])),
-        "users[1]",
-        "user 'u1' (users[1]) has no link with positive gain",
+        "zero local cpu",
+        edited(lambda b: set_path(b, ["users", 0, "local_cpu"], 0.0)),
+        "users[0].local_cpu",
+        "users[0].local_cpu must be greater than 0",
+    ),
+    (
+        "negative time budget",
+        edited(lambda b: b.update(time_budget_ms=-5)),
+        "time_budget_ms",
+        "time_budget_ms must be greater than 0",
     ),
     (
         "link to an unknown user",
@@ -271,3 +277,16 @@ def test_unknown_route_and_method_use_the_error_body(client):
     assert missing.status_code == 404 and missing.json()["error"]["code"] == "not_found"
     assert wrong_method.status_code == 405 and wrong_method.json()["error"]["code"] == "method_not_allowed"
     assert missing.headers["X-Model-Version"] == wrong_method.headers["X-Model-Version"] == "1"
+
+
+def test_a_user_without_a_link_or_device_cpu_is_unserved_not_rejected(client):
+    dense = edited(lambda b: set_path(b, ["channel_gains", 1], [0.0, 0.0]))
+    sparse = sparse_edited(lambda b: b.update(links=b["links"][:2]))
+    for body in (dense, sparse):
+        response = client.post("/allocate", json=body)
+        assert response.status_code == 200, response.text
+        answer = response.json()
+        assert answer["unserved"] == ["u1"]
+        assert {row["user"] for row in answer["allocations"]} == {"u0"}
+        assert [user["id"] for user in answer["users"]] == ["u0"]
+        assert answer["predicted_delay"]["served"] == 1

@@ -440,7 +440,7 @@ def test_gradients_match_finite_differences_in_float64():
     assert float(analytic) == pytest.approx(float(up - down) / 2e-6, rel=1e-5)
 
 
-@pytest.mark.parametrize("config", CONFIGS + [LOGNNConfig(hidden=8, head_hidden=4, negative_slope=0.1)], ids=str)
+@pytest.mark.parametrize("config", [*CONFIGS, LOGNNConfig(hidden=8, head_hidden=4, negative_slope=0.1)], ids=str)
 def test_config_round_trip_rebuilds_an_identical_model(config):
     stored = config.to_dict()
     assert LOGNNConfig.from_dict({**stored, "from_a_later_version": 1}) == config

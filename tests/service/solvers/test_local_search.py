@@ -355,7 +355,9 @@ def test_choice_from_servers_ignores_unknown_and_unlinked_servers():
     by_servers = local_search(scenario, time_budget_s=None, warm_start=warm)
     by_choice = local_search(scenario, time_budget_s=None, initial_choice=choice_from_servers(scenario, warm))
     assert torch.equal(by_servers.offload, by_choice.offload)
-    solved = get_solver("local-search").solve(scenario, SolverContext(time_budget_s=None, warm_start=tuple(warm)))
+    solved = (
+        get_solver("local-search").solve(scenario, SolverContext(time_budget_s=None, warm_start=tuple(warm))).allocation
+    )
     assert torch.equal(solved.offload, by_choice.offload)
 
 
@@ -372,7 +374,7 @@ def test_registered_as_a_solver():
     spec = get_solver("local-search")
     assert not spec.needs_model
     scenario = random_scenario(9, 3, 9, local=0.5)
-    allocation = spec.solve(scenario, SolverContext(seed=0, time_budget_s=None))
+    allocation = spec.solve(scenario, SolverContext(seed=0, time_budget_s=None)).allocation
     assert feasibility_violations(scenario, allocation) == []
 
 

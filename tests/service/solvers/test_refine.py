@@ -65,7 +65,7 @@ def test_registered_as_a_solver_that_needs_the_model(model):
     spec = get_solver("lognn-refine")
     assert spec.needs_model
     scenario = random_scenario(9, 3, 5)
-    allocation = spec.solve(scenario, SolverContext(model=model, time_budget_s=None))
+    allocation = spec.solve(scenario, SolverContext(model=model, time_budget_s=None)).allocation
     assert feasibility_violations(scenario, allocation) == []
     with pytest.raises(RuntimeError):
         spec.solve(scenario, SolverContext())

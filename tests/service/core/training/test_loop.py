@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from service.commands.train import register
-from service.core.data import PaperDistribution, held_out_set, paper_scenario
+from service.core.data import FAMILIES, paper_scenario
 from service.core.evaluation import model_mean_delay as mean_delay
 from service.core.model import LOGNN, LOGNNConfig
 from service.core.postprocess import allocate
@@ -13,9 +13,8 @@ from service.core.problem import Params, Scenario, collate, evaluate
 from service.core.training import Callback, TrainConfig, fit, training_loss, validation_metrics
 from service.storage import Checkpointing, load_checkpoint, open_store
 
-TINY = dict(
-    batch_size=8, learning_rate=3e-3, min_servers=2, max_servers=4, held_out=6, eval_every=10, equal_links=False
-)
+SMALL_FAMILIES = {"paper": 1.0, "pathloss": 1.0, "hotspots": 1.0}
+TINY = dict(batch_size=8, learning_rate=3e-3, held_out=2, eval_every=10, target_links=200, families=SMALL_FAMILIES)
 
 
 def tiny_model() -> LOGNN:
@@ -26,13 +25,13 @@ def tiny_model() -> LOGNN:
 def test_a_short_training_run_lowers_the_held_out_loss():
     config = TrainConfig(steps=40, **TINY)
     model = tiny_model()
-    validation = held_out_set(config.held_out, distribution=config.distribution())
+    validation = config.validation_set()
     before = validation_metrics(model, validation, config)
-    result = fit(model, config.distribution(), config, validation)
+    result = fit(model, config.mixture(), config, validation)
     model.load_state_dict(result.best_state)
     after = validation_metrics(model, validation, config)
     assert after["loss"] < before["loss"]
-    assert result.best_metrics["mean_delay"] == min(entry["mean_delay"] for entry in result.history)
+    assert result.best_metrics["score"] == min(entry["score"] for entry in result.history)
     assert [entry["step"] for entry in result.history] == [10, 20, 30, 40]
 
 
@@ -75,16 +74,16 @@ class StopAt(Callback):
 
 def test_a_resumed_run_ends_exactly_where_an_uninterrupted_run_does(tmp_path):
     config = TrainConfig(steps=20, **TINY)
-    validation = held_out_set(2, distribution=config.distribution())
+    validation = config.validation_set()[:2]
     straight = tiny_model()
-    fit(straight, config.distribution(), config, validation)
+    fit(straight, config.mixture(), config, validation)
 
     interrupted = tiny_model()
-    fit(interrupted, config.distribution(), config, validation, [Checkpointing(tmp_path, config), StopAt(10)])
+    fit(interrupted, config.mixture(), config, validation, [Checkpointing(tmp_path, config), StopAt(10)])
     checkpoint = load_checkpoint(tmp_path / "checkpoint.pt")
     assert checkpoint["step"] == 10
     resumed = tiny_model()
-    result = fit(resumed, config.distribution(), config, validation, resume=checkpoint)
+    result = fit(resumed, config.mixture(), config, validation, resume=checkpoint)
     for name, tensor in straight.state_dict().items():
         assert torch.equal(tensor, resumed.state_dict()[name]), name
     assert [entry["step"] for entry in result.history] == [10, 20]
@@ -110,7 +109,10 @@ def test_mean_delay_is_the_exact_objective_of_the_allocator():
     model = tiny_model().eval()
     scenarios = [paper_scenario(5, 2, torch.Generator().manual_seed(s)) for s in range(3)]
     expected = (
-        sum(evaluate(s, allocate(model, s.as_batch(), "associate").scenario(s.as_batch(), 0)).mean for s in scenarios)
+        sum(
+            evaluate(s, allocate(model, s.as_batch(), "associate", floor=False).scenario(s.as_batch(), 0)).mean
+            for s in scenarios
+        )
         / 3
     )
     assert mean_delay(model, scenarios, "associate") == pytest.approx(expected, rel=1e-12)
@@ -146,10 +148,25 @@ def test_train_command_writes_a_loadable_best_checkpoint_and_publishes(tmp_path)
     assert loaded.manifest["training_data"]["steps_run"] == 6
 
 
-def test_distribution_groups_are_valid_training_batches():
-    distribution = PaperDistribution(max_servers=4, group_size=3)
-    batch = collate(distribution(torch.Generator().manual_seed(0)))
-    assert batch.size == 3
+def test_mixture_groups_are_valid_training_batches():
+    config = TrainConfig(**TINY)
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        group = config.mixture()(generator)
+        assert 2 <= len(group) <= config.batch_size
+        loss = training_loss(tiny_model(), collate(group), config)
+        assert torch.isfinite(loss)
+
+
+def test_the_validation_set_holds_every_family_of_the_mix():
+    config = TrainConfig(held_out=2, families={name: 1.0 for name in FAMILIES})
+    assert len(config.validation_set()) == 2 * len(FAMILIES)
+    assert [s.num_links for s in config.validation_set()] == [s.num_links for s in config.validation_set()]
+
+
+def test_unknown_families_are_refused():
+    with pytest.raises(ValueError, match="unknown families"):
+        TrainConfig(families={"paper": 1.0, "moon": 1.0})
 
 
 def test_train_init_rebuilds_the_checkpoints_own_architecture(tmp_path):
