@@ -30,6 +30,7 @@ class _Response(BaseModel):
 class User(_Request):
     id: str
     task_size: float
+    local_cpu: float | None = None
 
 
 class Server(_Request):
@@ -50,6 +51,13 @@ class Params(_Request):
     p_max: float = 1.0
 
 
+class WarmStart(_Request):
+    """One user's association in the previous slot; ``server`` None means it computed locally."""
+
+    user: str
+    server: str | None
+
+
 class AllocateRequest(_Request):
     """``POST /allocate``: give exactly one of ``channel_gains`` (dense N×M) or ``links``."""
 
@@ -59,6 +67,25 @@ class AllocateRequest(_Request):
     links: list[Link] | None = None
     params: Params | None = None
     solver: str | None = None
+    model_version: str | None = None
+    time_budget_ms: float | None = None
+    warm_start: list[WarmStart] | None = None
+
+    def body(self) -> dict[str, Any]:
+        """The JSON body; a warm-start entry keeps its ``"server": null`` (computed locally)."""
+        body = super().body()
+        if self.warm_start is not None:
+            body["warm_start"] = [entry.model_dump(mode="json") for entry in self.warm_start]
+        return body
+
+
+class BatchRequest(_Request):
+    """``POST /allocate/batch``: several cells, each answered on its own."""
+
+    cells: list[AllocateRequest]
+
+    def body(self) -> dict[str, Any]:
+        return {"cells": [cell.body() for cell in self.cells]}
 
 
 class FinetuneRequest(_Request):
@@ -72,8 +99,10 @@ class FinetuneRequest(_Request):
 
 
 class LinkAllocation(_Response):
+    """One link with a nonzero decision; ``server`` None is the share computed on the device."""
+
     user: str
-    server: str
+    server: str | None
     offload: float
     power: float
     cpu: float
@@ -90,15 +119,28 @@ class DelaySummary(_Response):
     mean: float
     total: float
     max: float
+    served: int = 0
 
 
 class AllocateResponse(_Response):
     model_version: str | None
     solver: str
+    pipeline: str | None = None
     allocations: list[LinkAllocation]
     users: list[UserDelay]
+    unserved: list[str] = Field(default_factory=list)
     predicted_delay: DelaySummary
     inference_ms: float
+
+
+class ErrorItem(_Response):
+    """One cell's error in a batch answer: the service's error body."""
+
+    error: dict[str, Any]
+
+
+class BatchResponse(_Response):
+    results: list[AllocateResponse | ErrorItem]
 
 
 class FinetuneAccepted(_Response):

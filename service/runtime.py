@@ -233,21 +233,28 @@ class Service:
         if solution is not None:
             return solution
         fallback = self.fallback_solver()
-        log.error("solver %s returned an infeasible allocation (%s); answering with %s", spec.name,
-                  "; ".join(problems[:3]), fallback.name)
+        log.error(
+            "solver %s returned an infeasible allocation (%s); answering with %s",
+            spec.name,
+            "; ".join(problems[:3]),
+            fallback.name,
+        )
         self.metrics.fallbacks.labels("infeasible").inc()
         solution, problems = self._timed(fallback, scenario, serving, options)
         if solution is None:
             raise UnanswerableCell(f"no feasible allocation with a finite delay: {'; '.join(problems[:3])}")
         return solution
 
-    def _timed(self, spec: SolverSpec, scenario: Scenario, serving: Serving | None,
-               options: SolveOptions) -> tuple[Solution | None, list[str]]:
+    def _timed(
+        self, spec: SolverSpec, scenario: Scenario, serving: Serving | None, options: SolveOptions
+    ) -> tuple[Solution | None, list[str]]:
         """The solver's checked answer, or None and the constraints it breaks."""
         budget = options.time_budget_s if spec.iterative else None
-        context = SolverContext(model=serving.model if serving else None,
-                                time_budget_s=budget or self.settings.solver_time_budgets.get(spec.name),
-                                warm_start=options.warm_start if spec.iterative else None)
+        context = SolverContext(
+            model=serving.model if serving else None,
+            time_budget_s=budget or self.settings.solver_time_budgets.get(spec.name),
+            warm_start=options.warm_start if spec.iterative else None,
+        )
         started = time.perf_counter()
         answer = spec.solve(scenario, context)
         elapsed = time.perf_counter() - started

@@ -53,6 +53,19 @@ class Settings(BaseSettings):
     finetune_max_steps: int = Field(5000, ge=1)
     finetune_max_scenarios: int = Field(2048, ge=1)
     finetune_holdout_fraction: float = Field(0.25, gt=0, lt=1)
+    finetune_min_held_out: int = Field(8, ge=1, description="held-out scenarios a fine-tune needs to be judged")
+    finetune_margin: float = Field(
+        0.01,
+        ge=0,
+        lt=1,
+        description="how much better on the held-out scenarios a "
+        "candidate must be to be published (0.01: its delays x0.99 or less)",
+    )
+    finetune_reference_tolerance: float = Field(
+        0.02,
+        ge=0,
+        description="how much worse a candidate may be on any family of the store's reference set (0.02: x1.02)",
+    )
 
     solver_time_budgets: dict[str, float] = Field(
         {"ga": 10.0},

@@ -15,10 +15,12 @@ import torch
 
 from model_store import ModelStore
 from model_store.files import atomic_write
+from service.core.data import FAMILIES
+from service.core.data import reference_set as data_reference_set
 from service.core.evaluation import model_mean_delay
 from service.core.model import LOGNN
 from service.core.postprocess import DEFAULT_PIPELINE
-from service.core.problem import Scenario
+from service.core.problem import Params, Scenario
 from service.core.training import Callback, TrainConfig, TrainingState
 
 
@@ -59,6 +61,55 @@ def publish_model(
         training_data=training_data,
         metrics=figures,
         activate=activate,
+    )
+
+
+REFERENCE_FILE = "reference.pt"
+# The reference set: this many cells of every family, from its own seed (see reference_set).
+REFERENCE_CELLS = 3
+REFERENCE_SET_SEED = 20261216
+
+
+def reference_set(root: Path) -> dict[str, list[Scenario]]:
+    """The store's fixed reference cells of every family, which the publish gate checks every
+    candidate on. Read from ``<root>/reference.pt`` (tensors only, no unpickling); a store
+    without one gets it written once from the families' seeded generators, so later code
+    changes to the generators cannot move it."""
+    path = Path(root) / REFERENCE_FILE
+    if path.is_file():
+        stored = torch.load(path, map_location="cpu", weights_only=True)
+        return {family: [_scenario(cell) for cell in cells] for family, cells in stored.items()}
+    cells = {family: data_reference_set(family, REFERENCE_CELLS, seed=REFERENCE_SET_SEED) for family in FAMILIES}
+    Path(root).mkdir(parents=True, exist_ok=True)
+    save_checkpoint({family: [_tensors(cell) for cell in group] for family, group in cells.items()}, path)
+    return cells
+
+
+def _tensors(scenario: Scenario) -> dict:
+    params = scenario.params
+    return {
+        "task_size": scenario.task_size,
+        "cpu": scenario.cpu,
+        "link_user": scenario.link_user,
+        "link_server": scenario.link_server,
+        "gain": scenario.gain,
+        "local_cpu": scenario.local_cpu,
+        "params": torch.tensor(
+            [params.bandwidth, params.noise_power, params.cycles_per_bit, params.p_max], dtype=torch.float64
+        ),
+    }
+
+
+def _scenario(stored: dict) -> Scenario:
+    bandwidth, noise, cycles, p_max = stored["params"].tolist()
+    return Scenario.from_links(
+        stored["task_size"],
+        stored["cpu"],
+        stored["link_user"],
+        stored["link_server"],
+        stored["gain"],
+        Params(bandwidth, noise, cycles, p_max),
+        stored["local_cpu"],
     )
 
 

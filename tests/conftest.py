@@ -24,7 +24,7 @@ import torch
 
 from model_store import DEFAULT_ROOT, ModelStore
 from service.core.model import LOGNN, LOGNNConfig
-from service.storage import open_store
+from service.storage import REFERENCE_FILE, open_store
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 # Small warm-up sizes keep server start-up short in tests.
@@ -65,6 +65,8 @@ def fill_store(root: Path) -> ModelStore:
         manifest.update(version="1", parent=None)
         (target / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True))
         store.activate("1")
+        if (DEFAULT_ROOT / REFERENCE_FILE).is_file():
+            shutil.copy(DEFAULT_ROOT / REFERENCE_FILE, root / REFERENCE_FILE)
     else:
         torch.manual_seed(0)
         publish_fresh(store, parent=None, training_data={"source": "seeded random init"}, metrics={})

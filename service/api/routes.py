@@ -15,7 +15,7 @@ from pydantic import BaseModel, ValidationError
 
 from model_store.store import CorruptVersion, UnknownVersion
 from service.core.problem import NumericalRangeError
-from service.core.training import split_held_out
+from service.core.training import PublishGate, split_held_out
 from service.jobs import JobConflict, JobFinished, JobRecord, JobSpec, UnknownJob
 from service.runtime import Service, SolveOptions, UnanswerableCell, UnknownModelVersion
 from service.settings import Settings
@@ -333,6 +333,7 @@ def _job_spec(service: Service, raw: bytes) -> JobSpec:
         settings.finetune_threads,
         data,
         settings.finetune_niceness,
+        PublishGate(settings.finetune_min_held_out, settings.finetune_margin, settings.finetune_reference_tolerance),
     )
 
 

@@ -13,9 +13,10 @@ from typing import Any
 
 import torch
 
+from service.core.model import LOGNN
 from service.core.problem import Scenario
-from service.core.training import Callback, FineTuneOutcome, fine_tune, fine_tune_config
-from service.storage import open_store, publish_model
+from service.core.training import Callback, FineTuneOutcome, PublishGate, fine_tune, fine_tune_config
+from service.storage import open_store, publish_model, reference_set
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,7 @@ class JobSpec:
     threads: int
     data: dict
     niceness: int = 19
+    gate: PublishGate = PublishGate()
 
 
 def run_training_process(spec: JobSpec, messages: Any, cancelled: Any, parent_pid: int) -> None:
@@ -64,6 +66,8 @@ def _fine_tune(spec: JobSpec, messages: Any, cancelled: Any, parent_pid: int) ->
     report = _Report(messages, cancelled, parent_pid)
     store = open_store(Path(spec.store_root))
     base = store.load(spec.base_version)
+    if not isinstance(base.model, LOGNN):
+        raise TypeError(f"model version {spec.base_version} is not a LOGNN")
     config = fine_tune_config(
         steps=spec.steps,
         learning_rate=spec.learning_rate,
@@ -71,18 +75,22 @@ def _fine_tune(spec: JobSpec, messages: Any, cancelled: Any, parent_pid: int) ->
         threads=spec.threads,
         train_count=len(spec.train),
     )
-    outcome = fine_tune(base.model, spec.train, spec.held_out, config, callbacks=[report])
+    outcome = fine_tune(
+        base.model,
+        spec.train,
+        spec.held_out,
+        config,
+        callbacks=[report],
+        reference=reference_set(Path(spec.store_root)),
+        gate=spec.gate,
+    )
     if report.should_stop():
         return {"kind": "done", "status": "cancelled"}
-    validation = dict(outcome.validation)
-    if outcome.reason is not None:
-        # JSON has no NaN or Infinity: a diverged candidate is reported as null with the reason.
-        validation["candidate"] = None
-    messages.put({"kind": "validation", "validation": validation})
+    messages.put({"kind": "validation", "validation": outcome.report.as_record()})
     if report.should_stop():
         return {"kind": "done", "status": "cancelled"}
     if not outcome.accepted:
-        return {"kind": "done", "status": "rejected", "error": outcome.reason}
+        return {"kind": "done", "status": "rejected", "error": outcome.report.reason}
     return {"kind": "done", "status": "succeeded", "version": _publish(spec, outcome)}
 
 
@@ -94,7 +102,11 @@ def _publish(spec: JobSpec, outcome: FineTuneOutcome) -> str:
         "learning_rate": spec.learning_rate,
         "seed": spec.seed,
     }
-    metrics = {"parent_held_out_mean_delay": outcome.validation["active"], "best_step": outcome.best_step}
+    metrics = {
+        "parent_held_out_mean_delay": outcome.report.active,
+        "best_step": outcome.best_step,
+        "gate": outcome.report.as_record(),
+    }
     return publish_model(
         open_store(Path(spec.store_root)),
         outcome.candidate,
@@ -102,6 +114,6 @@ def _publish(spec: JobSpec, outcome: FineTuneOutcome) -> str:
         held_out=spec.held_out,
         training_data=training_data,
         metrics=metrics,
-        held_out_mean_delay=outcome.validation["candidate"],
+        held_out_mean_delay=outcome.report.candidate,
         activate=False,
     )

@@ -21,8 +21,18 @@ class Progress(BaseModel):
 
 
 class Validation(BaseModel):
+    """The publish gate's figures (docs/OPERATIONS.md, "Fine-tuning"): the held-out mean delays
+    of the active model and of the candidate, the held-out size, the geometric-mean delay
+    ratio candidate / active (``change``, below 1 is better), the same per reference family,
+    and the decision with its reason."""
+
     active: float | None = None
     candidate: float | None = None
+    held_out: int | None = None
+    change: float | None = None
+    reference: dict[str, dict[str, float | None]] = Field(default_factory=dict)
+    decision: str | None = None
+    reason: str | None = None
 
 
 class JobRecord(BaseModel):

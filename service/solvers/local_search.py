@@ -240,7 +240,7 @@ def local_search(
     time_budget_s: float | None = DEFAULT_TIME_BUDGET_S,
     seed: int = 0,
     initial_choice: torch.Tensor | Sequence[int] | None = None,
-    warm_start: Sequence[int | None] | None = None,
+    warm_start: Sequence[int | None] | torch.Tensor | None = None,
     max_rounds: int | None = None,
 ) -> Allocation:
     """Exactly feasible allocation of ``scenario`` (in its own units) by association local search.

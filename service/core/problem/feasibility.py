@@ -12,6 +12,8 @@ every user has one; :func:`normalise` in ``units.py`` refuses cells where some u
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
 from .objective import LN2, DelayReport, evaluate, kkt_cpu_split, others_at_server, transmission_rates, user_delays
@@ -26,7 +28,7 @@ DELAY_LIMIT = 1e300
 _NAMED = 5
 
 
-def _named(kind: str, indices: list[int], describe) -> list[str]:
+def _named(kind: str, indices: list[int], describe: Callable[[int], str]) -> list[str]:
     """Messages for the first offenders of one kind, and a count of the rest."""
     messages = [describe(i) for i in indices[:_NAMED]]
     if len(indices) > _NAMED:

@@ -1,7 +1,7 @@
 """Unsupervised training of the LOGNN: the config, the losses, the loop and the fine-tune recipe."""
 
 from .config import SAMPLES_PER_EPOCH, TrainConfig
-from .finetune import FineTuneOutcome, fine_tune, fine_tune_config, split_held_out
+from .finetune import FineTuneOutcome, GateReport, PublishGate, fine_tune, fine_tune_config, judge, split_held_out
 from .loop import Callback, FitResult, TimeLimit, TrainingState, fit, validation_metrics
 from .loss import log_ratio_to_bound, soft_allocation_loss, training_loss
 
@@ -10,12 +10,15 @@ __all__ = [
     "Callback",
     "FineTuneOutcome",
     "FitResult",
+    "GateReport",
+    "PublishGate",
     "TimeLimit",
     "TrainConfig",
     "TrainingState",
     "fine_tune",
     "fine_tune_config",
     "fit",
+    "judge",
     "log_ratio_to_bound",
     "soft_allocation_loss",
     "split_held_out",

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Sequence
+import statistics
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
 
-from service.core.evaluation import model_mean_delay
+from service.core.evaluation import measure_all, model_allocator
 from service.core.model import LOGNN
 from service.core.postprocess import DEFAULT_PIPELINE
 from service.core.problem import Scenario
@@ -44,17 +45,128 @@ def fine_tune_config(*, steps: int, learning_rate: float, seed: int, threads: in
 
 
 @dataclass(frozen=True)
-class FineTuneOutcome:
-    """The trained candidate, both models' held-out mean delays and the publish decision.
+class PublishGate:
+    """When a fine-tuned candidate may replace its base (docs/OPERATIONS.md, "Fine-tuning").
 
-    ``accepted`` is True when the candidate may be published; ``reason`` says why not.
+    - at least ``min_held_out`` held-out scenarios;
+    - on them, the candidate is better by at least ``margin``: the geometric mean over the
+      scenarios of candidate / base mean delay is at most 1 - margin (a tie is refused);
+    - on the fixed reference set, no family gets worse by more than ``tolerance`` (the same
+      geometric mean per family is at most 1 + tolerance).
+
+    Both models answer with the default pipeline and no safety floor, so the floor cannot
+    hide a worse network.
     """
 
-    candidate: LOGNN
-    validation: dict[str, float]
-    best_step: int | None
+    min_held_out: int = 8
+    margin: float = 0.01
+    tolerance: float = 0.02
+
+
+@dataclass(frozen=True)
+class GateReport:
+    """The gate's figures and decision; ``change`` is the geometric-mean delay ratio candidate
+    / base (below 1: better), on the held-out set and per reference family."""
+
+    held_out: int
+    active: float
+    candidate: float
+    change: float
+    reference: dict[str, dict[str, float]]
     accepted: bool
-    reason: str | None
+    reason: str
+
+    def as_record(self) -> dict:
+        """The job record's ``validation`` (JSON: no NaN or Infinity, those become None)."""
+
+        def clean(value: float) -> float | None:
+            return value if math.isfinite(value) else None
+
+        return {
+            "active": clean(self.active),
+            "candidate": clean(self.candidate),
+            "held_out": self.held_out,
+            "change": clean(self.change),
+            "decision": "accepted" if self.accepted else "rejected",
+            "reason": self.reason,
+            "reference": {
+                family: {key: clean(value) for key, value in figures.items()}
+                for family, figures in self.reference.items()
+            },
+        }
+
+
+def _delays(model: LOGNN, scenarios: Sequence[Scenario]) -> list[float]:
+    """Each scenario's exact mean delay under the model's own answer (no floor)."""
+    return [m.mean_delay for m in measure_all(model_allocator(model, DEFAULT_PIPELINE, floor=False), scenarios)]
+
+
+def geometric_change(candidate: Sequence[float], active: Sequence[float]) -> float:
+    """exp(mean log(candidate / active)) over paired delays; inf when the candidate has an
+    infinite or non-positive delay where the base does not."""
+    logs = []
+    for mine, theirs in zip(candidate, active, strict=True):
+        if not (math.isfinite(mine) and mine > 0):
+            return math.inf
+        logs.append(math.log(mine / theirs) if math.isfinite(theirs) and theirs > 0 else -math.inf)
+    return math.exp(statistics.fmean(logs)) if logs else math.nan
+
+
+def judge(
+    base: LOGNN,
+    candidate: LOGNN,
+    held_out: Sequence[Scenario],
+    reference: Mapping[str, Sequence[Scenario]],
+    gate: PublishGate,
+) -> GateReport:
+    """Apply ``gate`` to ``candidate`` against ``base`` (see :class:`PublishGate`)."""
+    for model in (base, candidate):
+        model.eval()
+    base_delays, candidate_delays = _delays(base, held_out), _delays(candidate, held_out)
+    active, mine = statistics.fmean(base_delays), statistics.fmean(candidate_delays)
+    change = geometric_change(candidate_delays, base_delays)
+    figures: dict[str, dict[str, float]] = {}
+    for family, cells in reference.items():
+        theirs, ours = _delays(base, cells), _delays(candidate, cells)
+        figures[family] = {
+            "active": statistics.fmean(theirs),
+            "candidate": statistics.fmean(ours),
+            "change": geometric_change(ours, theirs),
+        }
+    reason, accepted = gate_decision(change, figures, gate)
+    return GateReport(len(held_out), active, mine, change, figures, accepted, reason)
+
+
+def gate_decision(change: float, reference: dict[str, dict[str, float]], gate: PublishGate) -> tuple[str, bool]:
+    if not math.isfinite(change):
+        return f"the candidate's held-out delays are not finite (change {change}): training diverged", False
+    if change > 1 - gate.margin:
+        return (
+            f"not better by the margin: held-out delay x{change:.4f} of the base's, the gate needs "
+            f"x{1 - gate.margin:.4f} or less"
+        ), False
+    worse = {
+        family: figures["change"]
+        for family, figures in reference.items()
+        if not figures["change"] <= 1 + gate.tolerance
+    }
+    if worse:
+        listed = ", ".join(f"{family} x{value:.4f}" for family, value in sorted(worse.items()))
+        return f"regresses on the reference set beyond x{1 + gate.tolerance:.4f}: {listed}", False
+    return f"held-out delay x{change:.4f} of the base's, no reference family worse than x{1 + gate.tolerance:.4f}", True
+
+
+@dataclass(frozen=True)
+class FineTuneOutcome:
+    """The trained candidate, the gate's report and the best step of training."""
+
+    candidate: LOGNN
+    report: GateReport
+    best_step: int | None
+
+    @property
+    def accepted(self) -> bool:
+        return self.report.accepted
 
 
 def fine_tune(
@@ -63,20 +175,17 @@ def fine_tune(
     held_out: Sequence[Scenario],
     config: TrainConfig,
     callbacks: Sequence[Callback] = (),
+    reference: Mapping[str, Sequence[Scenario]] | None = None,
+    gate: PublishGate = PublishGate(),
 ) -> FineTuneOutcome:
-    """Train a copy of ``base`` on ``train`` and decide on ``held_out``: accepted when the
-    candidate's mean delay is finite and no worse than the base's."""
+    """Train a copy of ``base`` on ``train`` and judge it with ``gate`` on ``held_out`` and the
+    ``reference`` cells. Too few held-out scenarios are refused before any training."""
     candidate = copy.deepcopy(base)
+    if len(held_out) < gate.min_held_out:
+        reason = f"{len(held_out)} held-out scenarios, the gate needs at least {gate.min_held_out}"
+        report = GateReport(len(held_out), math.nan, math.nan, math.nan, {}, False, reason)
+        return FineTuneOutcome(candidate, report, None)
     result = fit(candidate, train, config, validation=held_out, callbacks=callbacks)
     candidate.load_state_dict(result.best_state)
-    validation = {
-        "active": model_mean_delay(base, held_out, DEFAULT_PIPELINE),
-        "candidate": model_mean_delay(candidate, held_out, DEFAULT_PIPELINE),
-    }
-    best_step = result.best_metrics.get("step")
-    if not math.isfinite(validation["candidate"]):
-        reason = f"the candidate's held-out mean delay is {validation['candidate']} (training diverged)"
-        return FineTuneOutcome(candidate, validation, best_step, False, reason)
-    if not validation["candidate"] <= validation["active"]:
-        return FineTuneOutcome(candidate, validation, best_step, False, None)
-    return FineTuneOutcome(candidate, validation, best_step, True, None)
+    report = judge(base, candidate, held_out, reference or {}, gate)
+    return FineTuneOutcome(candidate, report, result.best_metrics.get("step"))

@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from service.core.data import paper_scenario
+from service.core.training import PublishGate
 from service.jobs import JobConflict, JobFinished, JobRunner, JobSpec, UnknownJob
 
 
@@ -20,6 +21,7 @@ def spec_for(store, steps: int, learning_rate: float = 1e-3) -> JobSpec:
         seed=0,
         threads=1,
         data={"from_body": 6, "from_recent_traffic": 0, "train": 4, "held_out": 2},
+        gate=PublishGate(min_held_out=1),
     )
 
 
