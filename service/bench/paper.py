@@ -10,19 +10,23 @@ exact objective of :mod:`service.core.problem` on an allocation checked by
 delay, as the paper does. Table III and the convergence plot come from
 :mod:`service.paper.training_methods`. The paper's own rows are printed beside ours.
 
-``--quick`` is a reduced run for CI (about 25 s on 2 cores); its plots go to a
-temporary directory unless ``--out`` is given. docs/PAPER.md describes the method.
+Everything runs on the edge-list core: cells are :class:`~service.core.problem.Scenario` edge
+lists (the paper's draw links every pair), the MLPs read a dense view of them and answer on
+the links. ``--quick`` is a reduced run for CI (about half a minute on 2 cores). The plots,
+the tables (``report.md``) and every number (``results.json``) go to ``--out``, by default a
+fresh directory ``runs/bench-paper-<timestamp>``. docs/PAPER.md describes the method.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import statistics
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from datetime import datetime
 from pathlib import Path
 
 import torch
@@ -30,14 +34,23 @@ import torch
 from model_store import DEFAULT_ROOT, StoreError
 from service.bench.harness import Entry, SeededSolve, run_entry
 from service.bench.paper_figures import PAPER_M, PAPER_TABLE_III, PAPER_TABLE_IV, PAPER_TABLE_V, TABLE_III_COLUMNS
-from service.core.data import paper_instances
+from service.core.data import paper_instances, paper_scenario
 from service.core.model import LOGNN, LOGNNConfig
 from service.core.postprocess import allocate
-from service.core.problem import Allocation, Scenario
+from service.core.problem import Allocation, Scenario, collate, feasibility_violations
 from service.core.training import TrainConfig, fit
 from service.paper.ga import GAConfig, ga_allocation
 from service.paper.mlp import AllocationMLP, MLPConfig, mlp_allocation, mlp_di_allocation
-from service.paper.training_methods import MethodConfig, TrainingRun, lognn_policy, mlp_policy, train, train_mlp
+from service.paper.training_methods import (
+    Labels,
+    MethodConfig,
+    TrainingRun,
+    ga_labels,
+    lognn_policy,
+    mlp_policy,
+    train,
+    train_mlp,
+)
 from service.solvers import SolverContext, get_solver
 from service.storage import open_store
 
@@ -78,7 +91,7 @@ class PaperBenchConfig:
 QUICK = PaperBenchConfig(
     servers=(2, 5, 10),
     instances=3,
-    ga=GAConfig(population=100, generations=100),
+    ga=GAConfig(population=100, generations=50),
     mlp_samples=256,
     mlp=MethodConfig(epochs=10, learning_rate=1e-2),
     mlp_di_samples=512,
@@ -105,7 +118,7 @@ class PaperResults:
 
 def _registry_row(name: str, model: LOGNN) -> SeededSolve:
     spec = get_solver(name)
-    return lambda scenario, seed: spec.solve(scenario, SolverContext(model=model, seed=seed))
+    return lambda scenario, seed: spec.solve(scenario, SolverContext(model=model, seed=seed)).allocation
 
 
 def _paper_heads_row(model: LOGNN) -> SeededSolve:
@@ -126,34 +139,94 @@ def _mlp_row(model: AllocationMLP, distribution_free: bool) -> SeededSolve:
     return solve
 
 
+# What a store version that cannot serve raises: the store's own errors (no version, a corrupt
+# one, one that does not rebuild, e.g. an older architecture's checkpoint), and what a model
+# that loads but does not fit this code raises on its first forward pass.
+UNUSABLE_MODEL = (StoreError, OSError, TypeError, KeyError, ValueError, RuntimeError)
+# Links per step of the stand-in's training (cells of one size per step, 2 to 32 of them).
+STAND_IN_LINKS = 4000
+
+
+class _StoreRefusals(logging.Handler):
+    """Collects, shortened, why the store refused versions (it logs each refusal in full,
+    which for an old architecture's checkpoint is every parameter name)."""
+
+    LIMIT = 160
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        message = " ".join(record.getMessage().split())
+        self.messages.append(message if len(message) <= self.LIMIT else message[: self.LIMIT] + "...")
+
+
+def _probe(model: LOGNN) -> None:
+    """Raise unless ``model`` gives a feasible answer on a small paper cell."""
+    cell = paper_scenario(6, 2, torch.Generator().manual_seed(0))
+    batch = cell.as_batch()
+    with torch.no_grad():
+        problems = feasibility_violations(cell, allocate(model, batch).scenario(batch, 0))
+    if problems:
+        raise ValueError(f"the model's answer on a probe cell is infeasible: {problems[0]}")
+
+
+def paper_sampler(config: PaperBenchConfig) -> Callable[[torch.Generator], list[Scenario]]:
+    """Training batches for the stand-in: paper-distribution cells, M uniform over the bench's
+    range, N = M times one of its ratios, one size per batch of about STAND_IN_LINKS links."""
+    low, high = min(config.servers), max(config.servers)
+
+    def draw(generator: torch.Generator) -> list[Scenario]:
+        servers = int(torch.randint(low, high + 1, (), generator=generator))
+        ratio = config.ratios[int(torch.randint(len(config.ratios), (), generator=generator))]
+        count = min(32, max(2, STAND_IN_LINKS // (ratio * servers * servers)))
+        return [paper_scenario(ratio * servers, servers, generator) for _ in range(count)]
+
+    return draw
+
+
 def load_lognn(config: PaperBenchConfig, log: Callable[[str], None]) -> tuple[LOGNN, str]:
-    """The store's active model, or else a stand-in trained now (said so in the output)."""
+    """The store's active model, or else a stand-in trained now (said so in the output).
+
+    Any store version that does not load or answer (none, corrupt, an older architecture's
+    checkpoint) falls back to the stand-in: paper-distribution cells at the bench's sizes,
+    ``fallback_steps`` steps of :func:`service.core.training.fit`.
+    """
     root = config.model_store or DEFAULT_ROOT
+    refusals = _StoreRefusals()
+    store_log = logging.getLogger("model_store.store")
+    store_log.addHandler(refusals)
+    propagate, store_log.propagate = store_log.propagate, False
     try:
         loaded = open_store(root).active()
+        if not isinstance(loaded.model, LOGNN):
+            raise TypeError(f"the store rebuilt a {type(loaded.model).__name__}, not a LOGNN")
+        _probe(loaded.model)
         return loaded.model, f"shipped checkpoint, version {loaded.version} from {root}"
-    except (StoreError, OSError) as error:
-        log(
-            f"note: no usable checkpoint under {root} ({error}); training a stand-in LOGNN "
-            f"for {config.fallback_steps} steps"
-        )
+    except UNUSABLE_MODEL as error:
+        reason = "; ".join([*refusals.messages, f"{type(error).__name__}: {error}"])
+    finally:
+        store_log.removeHandler(refusals)
+        store_log.propagate = propagate
+    log(
+        f"note: no usable checkpoint under {root} ({reason}); training a STAND-IN LOGNN for {config.fallback_steps} steps"
+    )
     started = time.perf_counter()
     train_config = TrainConfig(
         steps=config.fallback_steps,
         learning_rate=1e-3,
         eval_every=config.fallback_steps,
-        min_servers=min(config.servers),
-        max_servers=max(config.servers),
-        real_units_fraction=0.0,
-        sparse_fraction=0.0,
+        seed=config.seed,
     )
+    torch.manual_seed(config.seed)
     model = LOGNN(LOGNNConfig())
-    result = fit(model, train_config.distribution(), train_config)
+    result = fit(model, paper_sampler(config), train_config)
     model.load_state_dict(result.best_state)
     model.eval()
     return model, (
-        f"STAND-IN trained by this run ({config.fallback_steps} steps, "
-        f"{time.perf_counter() - started:.0f} s): no shipped checkpoint was found"
+        f"STAND-IN trained by this run ({config.fallback_steps} steps on paper cells, "
+        f"{time.perf_counter() - started:.0f} s): no usable checkpoint under {root} ({reason})"
     )
 
 
@@ -216,7 +289,11 @@ def run_comparison(config: PaperBenchConfig, log: Callable[[str], None] = print)
     train_set = paper_instances(users, servers, config.comparison_train, config.seed + 90_001)
     test_set = paper_instances(users, servers, config.comparison_test, config.seed + 90_002)
     runs = []
+    labels: Labels | None = None
     for network, method in TABLE_III_COLUMNS:
+        if method == "supervised" and labels is None:
+            log(f"GA labels of the {len(train_set)} training cells")
+            labels = ga_labels(collate(train_set), config.comparison.label_ga, config.comparison.seed)
         log(f"training {network} ({method}) at N={users} M={servers}")
         torch.manual_seed(config.comparison.seed)
         policy = (
@@ -224,7 +301,8 @@ def run_comparison(config: PaperBenchConfig, log: Callable[[str], None] = print)
             if network == "LOGNN"
             else mlp_policy(AllocationMLP(MLPConfig(users, servers)))
         )
-        runs.append(train(policy, method, train_set, test_set, config.comparison))
+        shared = labels if method == "supervised" else None
+        runs.append(train(policy, method, train_set, test_set, config.comparison, labels=shared))
     return runs
 
 
@@ -428,9 +506,11 @@ def results_json(results: PaperResults) -> dict:
 
 def register(kinds) -> None:
     parser = kinds.add_parser("paper", help="regenerate the paper's Tables III-V and plots (docs/PAPER.md)")
-    parser.add_argument("--quick", action="store_true", help="reduced run for CI; plots go to a temp dir")
+    parser.add_argument("--quick", action="store_true", help="reduced run for CI (about half a minute)")
     parser.add_argument(
-        "--out", type=Path, help="directory for the PNG plots (default: docs/, or a temp dir with --quick)"
+        "--out",
+        type=Path,
+        help="directory for the plots, report.md and results.json (default: a fresh runs/bench-paper-<timestamp>)",
     )
     parser.add_argument("--json", type=Path, help="also write every number as JSON to this file")
     parser.add_argument("--servers", type=int, nargs="+", help="the M values")
@@ -499,16 +579,38 @@ def config_from_args(args: argparse.Namespace) -> PaperBenchConfig:
     return replace(config, ga=ga, mlp=mlp, mlp_di=mlp_di, comparison=comparison)
 
 
+def fresh_run_directory(root: Path = Path("runs"), prefix: str = "bench-paper") -> Path:
+    """A new directory ``root/prefix-<timestamp>`` (with a counter if that one exists)."""
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    root.mkdir(parents=True, exist_ok=True)
+    for attempt in range(1000):
+        path = root / (f"{prefix}-{stamp}" if attempt == 0 else f"{prefix}-{stamp}-{attempt}")
+        try:
+            path.mkdir()
+        except FileExistsError:
+            continue
+        return path
+    raise FileExistsError(f"no fresh directory for {prefix}-{stamp} under {root}")
+
+
 def run_command(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     config = config_from_args(args)
-    out = args.out or (Path(tempfile.mkdtemp(prefix="lognn-paper-")) if args.quick else Path("docs"))
+    out = args.out or fresh_run_directory()
+    out.mkdir(parents=True, exist_ok=True)
     results = run_paper_bench(config)
-    print(report(results))
-    for path in write_plots(results, out):
-        print(f"wrote {path}")
+    text = report(results)
+    print(text)
+    written = write_plots(results, out)
+    (out / "report.md").write_text(text + "\n")
+    data = json.dumps(results_json(results), indent=1)
+    (out / "results.json").write_text(data)
+    written += [out / "report.md", out / "results.json"]
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results_json(results), indent=1))
-        print(f"wrote {args.json}")
+        args.json.write_text(data)
+        written.append(args.json)
+    print(f"\nwrote {len(written)} files to {out}:")
+    for path in written:
+        print(f"  {path}")
     return 0

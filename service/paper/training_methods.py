@@ -1,14 +1,19 @@
 """The paper's training-method comparison (Table III, Fig. 2): three ways to train one network.
 
-A *policy* is LOGNN or the MLP, seen the same way: canonical-unit batch → per-link logits
-→ the paper's softmax heads (:func:`service.paper.mlp.softmax_heads`). Each method
-updates it differently:
+A *policy* is LOGNN or the MLP, seen the same way: canonical-unit batch → edge-list logits
+(:class:`~service.core.model.LinkOutputs`) → a differentiable soft allocation by the paper's
+softmax heads. LOGNN's are its own paper pipeline
+(:func:`service.core.postprocess.paper_allocation`: x over each user's options, power
+p_max·sigmoid spread in proportion to x, f over each server's links); the MLP's are
+:func:`service.paper.mlp.softmax_heads` (x and p over each user's links, f over each
+server's). Each method updates it differently:
 
 - ``unsupervised``: the delay objective of the soft allocation itself, differentiated
   through the network (the paper's method), as log(delay / computing lower bound) so
-  every cell weighs the same;
-- ``supervised``: mean squared error to GA labels (offload, power / p_max, CPU / f_j),
-  the labels computed once per training set by :func:`service.paper.ga.run_ga`;
+  every cell weighs the same (:func:`service.core.training.loss.soft_allocation_loss`);
+- ``supervised``: mean squared error to GA labels (offload and local share, power / p_max,
+  CPU / f_j, per link), the labels computed once per training set by
+  :func:`service.paper.ga.run_ga`;
 - ``actor-critic``: the network is the actor; a critic MLP learns the log delay of
   exploratory allocations (actor logits plus Gaussian noise) and the actor descends the
   critic's estimate, never the objective itself.
@@ -25,46 +30,60 @@ import itertools
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
 from service.core.model import LOGNN, LinkOutputs
-from service.core.postprocess import link_scores
+from service.core.postprocess import link_scores, paper_allocation
 from service.core.problem import (
     Allocation,
     Batch,
     Scenario,
-    batch_mean_delay,
     collate,
     denormalise,
     make_feasible,
     normalise,
+    user_delays,
 )
 from service.core.training.loss import soft_allocation_loss
-from service.paper.ga import GAConfig, run_ga
-from service.paper.mlp import AllocationMLP, MLPConfig, mlp_scores, softmax_heads
+from service.paper.ga import GAConfig, repeat_scenarios, run_ga
+from service.paper.mlp import (
+    GAIN_UNIT,
+    AllocationMLP,
+    MLPConfig,
+    dense_links,
+    dense_servers,
+    dense_users,
+    mlp_scores,
+    softmax_heads,
+)
 
 METHODS = ("unsupervised", "supervised", "actor-critic")
-LABEL_CHUNK = 16  # scenarios per GA call when labelling: bounds memory at B x population x N x M
+LABEL_CHUNK = 64  # scenarios per GA call when labelling: bounds memory at chunk x population x genes
 
 
 @dataclass(frozen=True)
 class Policy:
-    """A network plus the function that gives its logits for a canonical batch."""
+    """A network, the function that gives its edge-list logits for a canonical batch, and
+    the heads that turn those into a soft (differentiable) allocation."""
 
     name: str
     module: nn.Module
     scores: Callable[[Batch], LinkOutputs]
+    heads: Callable[[Batch, LinkOutputs], Allocation]
+
+    def soft(self, canonical: Batch) -> Allocation:
+        return self.heads(canonical, self.scores(canonical))
 
 
 def lognn_policy(model: LOGNN) -> Policy:
-    return Policy("LOGNN", model, lambda canonical: link_scores(model, canonical))
+    return Policy("LOGNN", model, lambda canonical: link_scores(model, canonical), paper_allocation)
 
 
 def mlp_policy(model: AllocationMLP) -> Policy:
-    return Policy("MLP", model, lambda canonical: mlp_scores(model, canonical))
+    return Policy("MLP", model, lambda canonical: mlp_scores(model, canonical), softmax_heads)
 
 
 @dataclass(frozen=True)
@@ -110,44 +129,85 @@ class TrainingRun:
         return sum(record.seconds for record in self.epochs) + self.label_seconds
 
 
-def feasible_mean_delay(policy: Policy, batch: Batch) -> torch.Tensor:
-    """[B] exact mean delay of the policy's repaired softmax allocation, in the batch's units."""
+def feasible_allocation(policy: Policy, batch: Batch) -> Allocation:
+    """The policy's repaired softmax allocation of a raw-unit batch, on its links and in its units."""
     canonical, scale = normalise(batch)
     with torch.no_grad():
-        soft = softmax_heads(canonical, policy.scores(canonical))
-    allocation = denormalise(make_feasible(canonical, soft.offload, soft.power, soft.cpu_share), scale)
-    return batch_mean_delay(batch, allocation)
+        soft = policy.soft(canonical)
+    repaired = make_feasible(canonical, soft.offload, soft.local_offload, soft.power, soft.cpu_share)
+    return denormalise(repaired, scale)
 
 
-def ga_labels(batch: Batch, config: GAConfig, seed: int) -> Allocation:
-    """GA allocations of a raw batch as unit-free proportions: offload, power / p_max, CPU / f_j."""
+def feasible_mean_delay(policy: Policy, batch: Batch) -> torch.Tensor:
+    """[B] exact mean delay of the policy's repaired softmax allocation, in the batch's units."""
+    batch = batch.to(torch.float64)
+    return user_delays(batch, feasible_allocation(policy, batch)).mean()
+
+
+@dataclass(frozen=True)
+class Labels:
+    """GA allocations as unit-free proportions on a batch's links: ``offload`` [E],
+    ``power`` (/ p_max) [E], ``cpu`` (/ f_j) [E], and ``local`` [U]; ``seconds`` is the wall
+    time the GA took to make them."""
+
+    offload: torch.Tensor
+    power: torch.Tensor
+    cpu: torch.Tensor
+    local: torch.Tensor
+    seconds: float = 0.0
+
+
+def ga_labels(batch: Batch, config: GAConfig, seed: int) -> Labels:
+    """GA allocations of a raw batch as proportions (:class:`Labels`), ``LABEL_CHUNK``
+    scenarios per GA run (each run evolves its scenarios' populations at once)."""
+    started = time.perf_counter()
+    batch = batch.to(torch.float64)
     parts = []
-    for start in range(0, batch.size, LABEL_CHUNK):
-        chunk = _subset(batch, torch.arange(start, min(start + LABEL_CHUNK, batch.size)))
-        parts.append(run_ga(chunk, config, seed + start).allocation)
-    offload, power, cpu = (torch.cat(tensors) for tensors in zip(*((a.offload, a.power, a.cpu_share) for a in parts)))
-    return Allocation(offload, power / batch.p_max.reshape(-1, 1, 1), cpu / batch.cpu.unsqueeze(-2).clamp(min=1e-300))
+    for start in range(0, batch.num_scenarios, LABEL_CHUNK):
+        slots = torch.arange(start, min(start + LABEL_CHUNK, batch.num_scenarios))
+        parts.append(run_ga(repeat_scenarios(batch, slots), config, seed + start).allocation)
+    offload, power, cpu, local = (
+        torch.cat(tensors)
+        for tensors in zip(*((a.offload, a.power, a.cpu_share, a.local_offload) for a in parts), strict=True)
+    )
+    capacity = batch.cpu[batch.link_server]
+    seconds = time.perf_counter() - started
+    return Labels(offload, power / batch.per_link(batch.p_max), cpu / capacity.clamp(min=1e-300), local, seconds)
+
+
+def _element_sources(offsets: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+    """The element indices of scenarios ``slots`` in order (as :func:`repeat_scenarios` lays them out)."""
+    return torch.cat([torch.arange(int(offsets[s]), int(offsets[s + 1])) for s in slots.tolist()])
 
 
 class Critic(nn.Module):
-    """Fixed-size MLP: cell (d, f, h) and allocation proportions (x, p / p_max, f / f_j),
-    flattened → [B] estimated log(mean delay / computing lower bound)."""
+    """Fixed-size MLP: cell (d, f, h) and allocation proportions (x, p / p_max, f / f_j), as
+    dense [N, M] views flattened → [B] estimated log(mean delay / computing lower bound).
+    (A local share is 1 - sum_j x_ij, so the proportions already say it.)"""
 
     def __init__(self, users: int, servers: int, hidden: int = 64, layers: int = 4) -> None:
         super().__init__()
+        self.users, self.servers = users, servers
         inputs = users + servers + 4 * users * servers
         widths = [inputs] + [hidden] * (layers - 1)
-        blocks = []
+        blocks: list[nn.Module] = []
         for width_in, width_out in itertools.pairwise(widths):
             blocks += [nn.Linear(width_in, width_out), nn.ReLU()]
         self.body = nn.Sequential(*blocks, nn.Linear(hidden, 1))
 
     def forward(self, canonical: Batch, allocation: Allocation) -> torch.Tensor:
-        power = allocation.power / canonical.p_max.reshape(-1, 1, 1)
-        cpu = allocation.cpu_share / canonical.cpu.unsqueeze(-2).clamp(min=1e-30)
+        users, servers = self.users, self.servers
+        power = allocation.power / canonical.per_link(canonical.p_max)
+        cpu = allocation.cpu_share / canonical.cpu[canonical.link_server].clamp(min=1e-30)
+        gain = canonical.gain / GAIN_UNIT  # as the MLP reads them: the paper's h on its draw
+        links = [dense_links(canonical, values, users, servers).flatten(1) for values in (gain, allocation.offload)]
+        links += [dense_links(canonical, values, users, servers).flatten(1) for values in (power, cpu)]
         features = torch.cat(
-            [canonical.task_size, canonical.cpu]
-            + [t.flatten(1) for t in (canonical.gain, allocation.offload, power, cpu)],
+            [
+                dense_users(canonical, canonical.task_size, users),
+                dense_servers(canonical, canonical.cpu, servers),
+                *links,
+            ],
             dim=-1,
         )
         return self.body(features.float()).squeeze(-1)
@@ -174,27 +234,28 @@ class _Method(ABC):
 
 class _Unsupervised(_Method):
     def step(self, canonical: Batch, index: torch.Tensor) -> float:
-        return self._descend(
-            soft_allocation_loss(canonical, softmax_heads(canonical, self.policy.scores(canonical))).mean()
-        )
+        return self._descend(soft_allocation_loss(canonical, self.policy.soft(canonical)).mean())
 
 
 class _Supervised(_Method):
-    def __init__(self, policy: Policy, config: MethodConfig, labels: Allocation) -> None:
+    def __init__(self, policy: Policy, config: MethodConfig, labels: Labels, training: Batch) -> None:
         super().__init__(policy, config)
         self.labels = labels
+        self.training = training
 
     def step(self, canonical: Batch, index: torch.Tensor) -> float:
-        soft = softmax_heads(canonical, self.policy.scores(canonical))
-        mask = canonical.link_mask
+        soft = self.policy.soft(canonical)
+        links = _element_sources(self.training.link_offsets, index)
+        users = _element_sources(self.training.user_offsets, index)
         predicted = (
             soft.offload,
-            soft.power / canonical.p_max.reshape(-1, 1, 1),
-            soft.cpu_share / canonical.cpu.unsqueeze(-2).clamp(min=1e-30),
+            soft.power / canonical.per_link(canonical.p_max),
+            soft.cpu_share / canonical.cpu[canonical.link_server].clamp(min=1e-30),
         )
-        target = (self.labels.offload[index], self.labels.power[index], self.labels.cpu_share[index])
-        loss = sum(((p - t).square() * mask).sum() for p, t in zip(predicted, target)) / mask.sum()
-        return self._descend(loss)
+        target = (self.labels.offload[links], self.labels.power[links], self.labels.cpu[links])
+        squares = sum((p - t).square().sum() for p, t in zip(predicted, target, strict=True))
+        local = (soft.local_offload - self.labels.local[users]).square().sum()
+        return self._descend((squares + local) / max(canonical.num_links, 1))
 
 
 class _ActorCritic(_Method):
@@ -210,38 +271,33 @@ class _ActorCritic(_Method):
         # The critic sees the actor's own allocation and noisy neighbours of it, so its
         # estimate (and gradient) is fitted where the actor is about to move.
         copies = self.critic_samples
-        repeated = replace(
-            canonical,
-            **{
-                f.name: getattr(canonical, f.name).repeat(copies, *([1] * (getattr(canonical, f.name).dim() - 1)))
-                for f in fields(Batch)
-            },
-        )
+        repeated = repeat_scenarios(canonical, torch.arange(canonical.num_scenarios).repeat(copies))
         with torch.no_grad():
             scores = self.policy.scores(canonical)
-            scale = torch.full((copies, canonical.size, 1, 1), self.exploration)
-            scale[0] = 0.0
-            noisy = LinkOutputs(
-                *(
-                    (
-                        s.repeat(copies, 1, 1).reshape(copies, *s.shape)
-                        + scale * torch.randn((copies, *s.shape), generator=self.generator)
-                    ).reshape(-1, *s.shape[1:])
-                    for s in scores
-                )
-            )
-            explored = softmax_heads(repeated, noisy)
+
+            def explore(values: torch.Tensor) -> torch.Tensor:
+                scale = torch.full((copies, 1), self.exploration, dtype=values.dtype)
+                scale[0] = 0.0
+                noise = torch.randn((copies, values.shape[0]), generator=self.generator, dtype=values.dtype)
+                return (values.unsqueeze(0) + scale * noise).reshape(-1)
+
+            explored = self.policy.heads(repeated, LinkOutputs(*(explore(s) for s in scores)))
             reward = soft_allocation_loss(repeated, explored)
         critic_loss = (self.critic(repeated, explored) - reward.float()).square().mean()
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
-        estimate = self.critic(canonical, softmax_heads(canonical, self.policy.scores(canonical))).mean()
+        estimate = self.critic(canonical, self.policy.soft(canonical)).mean()
         return self._descend(estimate)
 
 
-def _subset(batch: Batch, index: torch.Tensor) -> Batch:
-    return replace(batch, **{f.name: getattr(batch, f.name)[index] for f in fields(Batch)})
+def _size(batch: Batch) -> tuple[int, int]:
+    """(N, M) of a batch whose scenarios all have one size."""
+    users = batch.user_offsets[1:] - batch.user_offsets[:-1]
+    servers = batch.server_offsets[1:] - batch.server_offsets[:-1]
+    if bool((users != users[0]).any() or (servers != servers[0]).any()):
+        raise ValueError("the training-method comparison trains on cells of one size")
+    return int(users[0]), int(servers[0])
 
 
 def train(
@@ -251,43 +307,58 @@ def train(
     test_set: Sequence[Scenario],
     config: MethodConfig = MethodConfig(),
     evaluate: bool = True,
+    labels: Labels | None = None,
 ) -> TrainingRun:
     """Train ``policy`` in place with ``method`` on cells of one size; see the module docstring.
 
     With ``evaluate`` False only the loss is recorded (delays are NaN), so a timed training
-    run (MLP(TR)) pays for nothing but its updates.
+    run (MLP(TR)) pays for nothing but its updates. ``labels`` (supervised only) are GA
+    labels of ``train_set`` already made by :func:`ga_labels` (with ``config.label_ga`` and
+    ``config.seed``), so two networks can share one labelling; the run reports their seconds.
     """
     if method not in METHODS:
         raise ValueError(f"unknown training method {method!r}; expected one of {METHODS}")
     torch.manual_seed(config.seed)
-    train_batch = collate(list(train_set))
-    test_batch = collate(list(test_set)) if test_set else None
-    canonical, _ = normalise(train_batch)
+    train_batch = collate(list(train_set)).to(torch.float64)
+    test_batch = collate(list(test_set)).to(torch.float64) if test_set else None
+    canonical, scale = normalise(train_batch)
     run = TrainingRun(policy.name, method)
-    updater = _updater(policy, method, config, train_batch, run)
+    updater = _updater(policy, method, config, train_batch, canonical, scale.link_index, run, labels)
     generator = torch.Generator().manual_seed(config.seed)
     run.epochs.append(_record(policy, 0, 0.0, float("nan"), train_batch, test_batch, evaluate))
     for epoch in range(1, config.epochs + 1):
         policy.module.train()
         started = time.perf_counter()
-        order = torch.randperm(train_batch.size, generator=generator)
-        losses = [updater.step(_subset(canonical, index), index) for index in order.split(config.batch_size)]
+        order = torch.randperm(train_batch.num_scenarios, generator=generator)
+        losses = [updater.step(repeat_scenarios(canonical, index), index) for index in order.split(config.batch_size)]
         seconds = time.perf_counter() - started
         run.epochs.append(_record(policy, epoch, seconds, sum(losses) / len(losses), train_batch, test_batch, evaluate))
     policy.module.eval()
     return run
 
 
-def _updater(policy: Policy, method: str, config: MethodConfig, train_batch: Batch, run: TrainingRun) -> _Method:
+def _updater(
+    policy: Policy,
+    method: str,
+    config: MethodConfig,
+    train_batch: Batch,
+    canonical: Batch,
+    link_index: torch.Tensor,
+    run: TrainingRun,
+    labels: Labels | None,
+) -> _Method:
     if method == "unsupervised":
         return _Unsupervised(policy, config)
     if method == "supervised":
-        started = time.perf_counter()
-        labels = ga_labels(train_batch, config.label_ga, config.seed)
-        run.label_seconds = time.perf_counter() - started
-        return _Supervised(policy, config, labels)
-    users, servers = train_batch.gain.shape[1:]
-    return _ActorCritic(policy, config, users, servers)
+        if labels is None:
+            labels = ga_labels(train_batch, config.label_ga, config.seed)
+        if labels.offload.shape[0] != train_batch.num_links:
+            raise ValueError("the labels do not belong to this training set")
+        run.label_seconds = labels.seconds
+        # normalise may drop unusable links: keep the labels of the canonical ones.
+        kept = Labels(labels.offload[link_index], labels.power[link_index], labels.cpu[link_index], labels.local)
+        return _Supervised(policy, config, kept, canonical)
+    return _ActorCritic(policy, config, *_size(train_batch))
 
 
 def _record(

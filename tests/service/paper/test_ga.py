@@ -176,7 +176,7 @@ def test_repeated_scenarios_are_copies():
 def test_registered_solver_respects_time_budget_and_is_feasible(one_thread):
     scenario = random_scenario(6, 3, seed=8, local=True)
     started = time.perf_counter()
-    allocation = get_solver("ga").solve(scenario, SolverContext(seed=1, time_budget_s=0.05))
+    allocation = get_solver("ga").solve(scenario, SolverContext(seed=1, time_budget_s=0.05)).allocation
     elapsed = time.perf_counter() - started
     assert feasibility_violations(scenario, allocation) == []
     # One generation of a 6x3 cell takes milliseconds, while all 500 would take seconds.
