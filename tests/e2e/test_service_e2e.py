@@ -18,7 +18,15 @@ from tests.service.api.payloads import dense_body, sparse_from_dense
 
 ADMIN = {"Authorization": "Bearer admin-token"}
 API = {"Authorization": "Bearer api-token"}
-SETTINGS = {"LOGNN_API_TOKEN": "api-token", "LOGNN_ADMIN_TOKEN": "admin-token", "LOGNN_RECENT_TRAFFIC": "4"}
+SETTINGS = {
+    "LOGNN_API_TOKEN": "api-token",
+    "LOGNN_ADMIN_TOKEN": "admin-token",
+    "LOGNN_RECENT_TRAFFIC": "4",
+    # The lifecycle, not the gate, is under test here (tests/service/core/training/test_finetune.py).
+    "LOGNN_FINETUNE_MIN_HELD_OUT": "2",
+    "LOGNN_FINETUNE_MARGIN": "0",
+    "LOGNN_FINETUNE_REFERENCE_TOLERANCE": "10",
+}
 FINAL = ("succeeded", "rejected", "failed", "cancelled")
 # Sent while jobs run; the recent-traffic buffer (4 deep) then holds copies of it only.
 TRAFFIC = dense_body(12, 4, seed=50)
@@ -77,11 +85,11 @@ def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_serv
 
         # Roll forward to the untrained model 2, then fine-tune it on the body plus recent traffic.
         assert client.post(f"/models/{untrained}/activate", headers=ADMIN).headers["X-Model-Version"] == "2"
-        url = start_job(client, use_recent_traffic=True, steps=10, learning_rate=3e-3)
+        url = start_job(client, use_recent_traffic=True, steps=60, learning_rate=1e-2)
         promoted, answers = follow_job(client, url)
-        assert promoted["status"] == "succeeded", promoted
+        assert promoted["status"] == "succeeded", (promoted["error"], promoted["validation"])
         assert promoted["model_version"] == "3" and promoted["base_version"] == "2"
-        assert promoted["progress"] == {"step": 10, "total": 10} and len(promoted["loss"]) == 10
+        assert promoted["progress"] == {"step": 60, "total": 60} and len(promoted["loss"]) == 60
         assert promoted["validation"]["candidate"] <= promoted["validation"]["active"]
         assert promoted["data"] == {"from_body": 6, "from_recent_traffic": 4, "train": 8, "held_out": 2}
         assert all(a.status_code == 200 for a in answers)

@@ -11,7 +11,7 @@ from service.solvers.refine import refine
 
 def random_scenario(users: int, servers: int, seed: int) -> Scenario:
     generator = torch.Generator().manual_seed(seed)
-    return Scenario(
+    return Scenario.from_dense(
         torch.rand(users, generator=generator, dtype=torch.float64) + 0.05,
         torch.rand(servers, generator=generator, dtype=torch.float64) + 0.05,
         torch.rand(users, servers, generator=generator, dtype=torch.float64),
@@ -46,12 +46,12 @@ def test_the_search_improves_an_untrained_network(model):
 
 def test_absent_links_stay_zero(model):
     links = [(0, 0, 0.9), (1, 0, 0.4), (1, 1, 0.7), (2, 1, 0.2), (3, 2, 0.5), (3, 0, 0.1), (4, 2, 0.8)]
-    scenario = Scenario.from_links([0.5, 0.9, 0.3, 0.7, 0.2], [0.6, 0.4, 0.8], links)
+    users, servers, gains = zip(*links, strict=True)
+    scenario = Scenario.from_links([0.5, 0.9, 0.3, 0.7, 0.2], [0.6, 0.4, 0.8], users, servers, gains)
     allocation = refine(model, scenario, time_budget_s=None)
     assert feasibility_violations(scenario, allocation) == []
-    absent = scenario.gain == 0
-    for tensor in (allocation.offload, allocation.power, allocation.cpu_share):
-        assert bool((tensor[absent] == 0).all())
+    assert allocation.offload.shape == (len(links),)  # only listed links exist at all
+    assert float(allocation.local_offload.abs().sum()) == 0.0  # no device CPUs here
 
 
 def test_same_input_same_answer(model):
@@ -59,6 +59,14 @@ def test_same_input_same_answer(model):
     first = refine(model, scenario, time_budget_s=None, seed=1)
     second = refine(model, scenario, time_budget_s=None, seed=1)
     assert torch.equal(first.offload, second.offload) and torch.equal(first.power, second.power)
+
+
+def test_a_warm_start_is_never_ended_worse(model):
+    scenario = random_scenario(15, 5, 6)
+    warm = torch.tensor([user % 5 for user in range(15)])
+    started = get_solver("local-search").solve(scenario, SolverContext(time_budget_s=0.0, warm_start=warm))
+    refined = refine(model, scenario, time_budget_s=0.0, warm_start=warm)
+    assert evaluate(scenario, refined).mean <= evaluate(scenario, started.allocation).mean
 
 
 def test_registered_as_a_solver_that_needs_the_model(model):
