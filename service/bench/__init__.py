@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from . import http, paper, quality, solvers
+from . import adapt, http, paper, quality, solvers
 
-BENCH_MODULES = (quality, http, paper, solvers)
+BENCH_MODULES = (quality, adapt, http, paper, solvers)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
