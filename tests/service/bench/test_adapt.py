@@ -27,7 +27,7 @@ def test_bench_adapt_runs_the_recipe_and_reports_the_gate(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "Gate: **" in printed and "| reference family |" in printed
     data = json.loads(results.read_text())
-    assert (data["train"], data["held_out"]) == (18, 6)
+    assert (data["train"], data["held_out"]) == (30, 10)
     assert data["gate"]["decision"] in ("accepted", "rejected") and data["gate"]["reason"]
     assert set(data["gate"]["reference"]) == {
         "paper",
