@@ -12,7 +12,7 @@ def test_bench_adapt_runs_the_recipe_and_reports_the_gate(tmp_path, capsys):
             "--base-steps",
             "3",
             "--requests",
-            "24",
+            "40",
             "--steps",
             "2",
             "--test-cells",
