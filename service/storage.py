@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 from collections.abc import Sequence
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -152,6 +153,7 @@ class Checkpointing(Callback):
             "config": self.state.model.config.to_dict(),
             "state_dict": self.state.best_state,
             "metrics": self.state.best_metrics,
+            "train_config": asdict(self.config),
         }
         save_checkpoint(best, self.directory / "best.pt")
         atomic_write(self.directory / "history.json", json.dumps(self.state.history, indent=1).encode())

@@ -24,9 +24,17 @@ from service.bench.harness import run_entry
 from service.core.data import FAMILIES, reference_set
 from service.core.evaluation import model_allocator
 from service.core.model import LOGNN
-from service.core.training import PublishGate, TrainConfig, fine_tune, fine_tune_config, fit, split_held_out
+from service.core.training import (
+    PublishGate,
+    TrainConfig,
+    fine_tune,
+    fine_tune_config,
+    fit,
+    split_held_out,
+    trained_families,
+)
 from service.solvers.local_search import local_search
-from service.storage import model_from_checkpoint
+from service.storage import load_checkpoint, model_from_checkpoint
 from service.storage import reference_set as store_reference_set
 
 TRAFFIC_SEED = 8080
@@ -62,11 +70,19 @@ def run(
     test_cells: int,
     store: Path,
     budget_s: float,
+    replay_families: dict[str, float] | None,
 ) -> dict:
     generator = torch.Generator().manual_seed(TRAFFIC_SEED)
     traffic = [FAMILIES[family](generator) for _ in range(requests)]
     train, held_out = split_held_out(traffic, 0.25, seed=0)
-    config = fine_tune_config(steps=steps, learning_rate=learning_rate, seed=0, threads=1, train_count=len(train))
+    config = fine_tune_config(
+        steps=steps,
+        learning_rate=learning_rate,
+        seed=0,
+        threads=1,
+        train_count=len(train),
+        replay_families=replay_families,
+    )
     test = reference_set(family, test_cells, seed=TEST_SEED)
     before = ratio_to_local_search(base, test, budget_s)
     started = time.perf_counter()
@@ -120,7 +136,7 @@ def register(kinds: argparse._SubParsersAction) -> None:
     parser.add_argument("--family", default="pathloss", choices=list(FAMILIES), help="the traffic's family")
     parser.add_argument("--requests", type=int, default=200, help="cells of recent traffic")
     parser.add_argument("--steps", type=int, default=300, help="fine-tune steps")
-    parser.add_argument("--lr", type=float, default=1e-3, dest="learning_rate", help="fine-tune learning rate")
+    parser.add_argument("--lr", type=float, default=5e-4, dest="learning_rate", help="fine-tune learning rate")
     parser.add_argument("--test-cells", type=int, default=12, help="fresh cells of the family to score on")
     parser.add_argument("--model-store", type=Path, default=DEFAULT_ROOT, help="store whose reference set gates")
     parser.add_argument("--local-search-budget", type=float, default=0.3, help="seconds per local-search cell")
@@ -132,9 +148,12 @@ def run_adapt(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     if args.base is not None:
         base, source = model_from_checkpoint(args.base).eval(), f"checkpoint {args.base}"
+        families = trained_families(load_checkpoint(args.base).get("train_config") or {})
     else:
         print(f"training a paper-only base for {args.base_steps} steps", file=sys.stderr, flush=True)
         base, source = paper_only_base(args.base_steps, seed=0), f"paper-only base trained for {args.base_steps} steps"
+        families = {"paper": 1.0}
+    # The fine-tune replays what the base was trained on, as the service's jobs do.
     result = run(
         base,
         args.family,
@@ -144,6 +163,7 @@ def run_adapt(args: argparse.Namespace) -> int:
         args.test_cells,
         args.model_store,
         args.local_search_budget,
+        families,
     )
     result["base"] = source
     print(f"## lognn bench adapt ({source})\n\n" + markdown(result))

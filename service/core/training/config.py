@@ -23,7 +23,9 @@ class TrainConfig:
     Pretraining draws its batches from the scenario families' :class:`Mixture`: each step is
     one group of cells of one family and one size, about ``target_links`` links in all
     (between 2 and ``batch_size`` cells). ``families`` weights the families; ``held_out``
-    cells of every family with a positive weight form the validation set.
+    cells of every family with a positive weight form the validation set. A fine-tune with
+    ``replay_links`` > 0 adds a group of about that many links of the mixture to every batch
+    of its traffic (:class:`service.core.training.finetune.ReplaySampler`).
     """
 
     steps: int = 200
@@ -41,6 +43,7 @@ class TrainConfig:
     families: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
     target_links: int = 10_000
     held_out: int = 4
+    replay_links: int = 0
     model: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
+from service.core.data import Mixture
 from service.core.evaluation import measure_all, model_allocator
 from service.core.model import LOGNN
 from service.core.postprocess import DEFAULT_PIPELINE
@@ -31,9 +32,27 @@ def split_held_out(scenarios: Sequence[Scenario], fraction: float, seed: int) ->
     return [scenarios[i] for i in order[held:]], [scenarios[i] for i in order[:held]]
 
 
-def fine_tune_config(*, steps: int, learning_rate: float, seed: int, threads: int, train_count: int) -> TrainConfig:
-    """The training config of a fine-tune of ``steps`` steps on ``train_count`` scenarios."""
-    return TrainConfig(
+# Links of pretraining-mixture cells replayed beside the traffic in every fine-tune step: a
+# fine-tune on one family's traffic alone forgets the others (docs/BENCHMARKS.md, "Adaptation").
+REPLAY_LINKS = 8000
+
+
+def fine_tune_config(
+    *,
+    steps: int,
+    learning_rate: float,
+    seed: int,
+    threads: int,
+    train_count: int,
+    replay_families: Mapping[str, float] | None = None,
+    replay_links: int = REPLAY_LINKS,
+) -> TrainConfig:
+    """The training config of a fine-tune of ``steps`` steps on ``train_count`` scenarios.
+
+    ``replay_families`` should be the family weights the base model was trained on (its
+    manifest records them, see :func:`trained_families`): replaying its own training mix
+    keeps what it knew; None replays the pretraining mixture."""
+    config = TrainConfig(
         steps=steps,
         learning_rate=learning_rate,
         batch_size=min(32, train_count),
@@ -41,7 +60,41 @@ def fine_tune_config(*, steps: int, learning_rate: float, seed: int, threads: in
         eval_every=max(1, steps // 5),
         threads=threads,
         eval_pipeline=DEFAULT_PIPELINE,
+        replay_links=replay_links,
     )
+    if replay_families:
+        config.families = dict(replay_families)
+    return config
+
+
+def trained_families(training_data: Mapping) -> dict[str, float] | None:
+    """The family weights a model was trained on, from a manifest's ``training_data`` or a
+    checkpoint's ``train_config`` (None when it does not say)."""
+    config = training_data.get("train_config") or training_data
+    families = config.get("families") if isinstance(config, Mapping) else None
+    return dict(families) if isinstance(families, Mapping) and families else None
+
+
+@dataclass(frozen=True)
+class ReplaySampler:
+    """A fine-tune's batches: ``batch_size`` cells drawn from the traffic, plus one small group
+    of the pretraining family mixture (``replay``), so the model keeps what it knew."""
+
+    traffic: Sequence[Scenario]
+    batch_size: int
+    replay: Mixture
+
+    def __call__(self, generator: torch.Generator) -> list[Scenario]:
+        picks = torch.randint(len(self.traffic), (min(self.batch_size, len(self.traffic)),), generator=generator)
+        return [self.traffic[int(i)] for i in picks] + self.replay(generator)
+
+
+def training_batches(train: Sequence[Scenario], config: TrainConfig) -> Sequence[Scenario] | ReplaySampler:
+    """What ``fit`` draws a fine-tune's batches from: the traffic alone, or with replay."""
+    if config.replay_links <= 0:
+        return train
+    replay = Mixture(weights=config.families, target_links=config.replay_links, min_cells=1, max_cells=8)
+    return ReplaySampler(train, config.batch_size, replay)
 
 
 @dataclass(frozen=True)
@@ -185,7 +238,7 @@ def fine_tune(
         reason = f"{len(held_out)} held-out scenarios, the gate needs at least {gate.min_held_out}"
         report = GateReport(len(held_out), math.nan, math.nan, math.nan, {}, False, reason)
         return FineTuneOutcome(candidate, report, None)
-    result = fit(candidate, train, config, validation=held_out, callbacks=callbacks)
+    result = fit(candidate, training_batches(train, config), config, validation=held_out, callbacks=callbacks)
     candidate.load_state_dict(result.best_state)
     report = judge(base, candidate, held_out, reference or {}, gate)
     return FineTuneOutcome(candidate, report, result.best_metrics.get("step"))
