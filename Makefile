@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # machines that have no local CPU wheel (see README, "Installing torch").
 TORCH_PIP_FLAGS ?=
 
-.PHONY: serve test lint install bench-quality bench-http bench-paper clean
+.PHONY: serve test test-all lint install bench-quality bench-http bench-paper clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,8 +22,12 @@ install: $(STAMP)
 serve: $(STAMP)
 	$(BIN)/lognn serve
 
+# The tests marked slow (long reliability runs) are left out here; test-all includes them.
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -m "slow or not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

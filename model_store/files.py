@@ -14,7 +14,8 @@ def atomic_write(path: Path, data: bytes) -> None:
     atomic there; a crash at any moment leaves either the old file or the new one.
     """
     path = Path(path)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # The pid in the name tells a leftover of a dead writer from a write in progress.
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(handle, "wb") as out:
             out.write(data)

@@ -26,7 +26,16 @@ from model_store import ModelStore, StoreError
 from service.core.data import paper_scenario
 from service.core.model import LOGNN
 from service.core.postprocess import decide
-from service.core.problem import Allocation, DelayReport, NumericalRangeError, Scenario, checked_report, collate
+from service.core.problem import (
+    Allocation,
+    DelayReport,
+    NumericalRangeError,
+    Scenario,
+    checked_report,
+    collate,
+    delay_range_error,
+    normalise,
+)
 from service.jobs import JobRunner
 from service.metrics import Metrics
 from service.settings import Settings
@@ -94,6 +103,7 @@ class Service:
     def __init__(self, settings: Settings, metrics: Metrics) -> None:
         self.settings = settings
         self.store: ModelStore = open_store(settings.model_store)
+        self.store.clean_temporaries()
         self.metrics = metrics
         self.device = resolve_device(settings.device)
         self.solvers: dict[str, SolverSpec] = dict(SOLVERS)
@@ -222,33 +232,41 @@ class Service:
 
     def solve(self, scenario: Scenario, solver_name: str, options: SolveOptions = SolveOptions()) -> Solution:
         """Run the requested solver (or the fallback while no model is ready), check its answer
-        and fall back when it is infeasible; raises :class:`UnanswerableCell` when even the
-        fallback's answer is not feasible with a finite delay."""
+        and fall back when it is infeasible or its delay is out of float64's range; raises
+        :class:`NumericalRangeError` when even the fallback's delay is out of range (the cell's
+        scale is at fault), else :class:`UnanswerableCell` when the fallback's answer is not
+        feasible with a finite delay."""
         spec = self.solvers[solver_name]
         serving = self.serving_for(options.model_version)
         if spec.needs_model and serving is None:
             spec = self.fallback_solver()
             self.metrics.fallbacks.labels("model_not_ready").inc()
-        solution, problems = self._timed(spec, scenario, serving, options)
+        solution, problems, out_of_range = self._timed(spec, scenario, serving, options)
         if solution is not None:
             return solution
         fallback = self.fallback_solver()
-        log.error(
-            "solver %s returned an infeasible allocation (%s); answering with %s",
-            spec.name,
-            "; ".join(problems[:3]),
-            fallback.name,
-        )
-        self.metrics.fallbacks.labels("infeasible").inc()
-        solution, problems = self._timed(fallback, scenario, serving, options)
-        if solution is None:
-            raise UnanswerableCell(f"no feasible allocation with a finite delay: {'; '.join(problems[:3])}")
-        return solution
+        if fallback.name != spec.name:
+            log.error(
+                "solver %s returned an infeasible allocation (%s); answering with %s",
+                spec.name,
+                "; ".join(problems[:3]),
+                fallback.name,
+            )
+            self.metrics.fallbacks.labels("infeasible").inc()
+            solution, problems, out_of_range = self._timed(fallback, scenario, serving, options)
+            if solution is not None:
+                return solution
+        # The fallback solves in canonical units and repairs its answer, so its delay out of
+        # float64's range in the cell's own units is the cell's scale, not the allocation's.
+        if out_of_range is not None:
+            raise out_of_range
+        raise UnanswerableCell(f"no feasible allocation with a finite delay: {'; '.join(problems[:3])}")
 
     def _timed(
         self, spec: SolverSpec, scenario: Scenario, serving: Serving | None, options: SolveOptions
-    ) -> tuple[Solution | None, list[str]]:
-        """The solver's checked answer, or None and the constraints it breaks."""
+    ) -> tuple[Solution | None, list[str], NumericalRangeError | None]:
+        """The solver's checked answer, or None, the constraints it breaks and, when its delay
+        is out of float64's range in the cell's own units, that error."""
         budget = options.time_budget_s if spec.iterative else None
         context = SolverContext(
             model=serving.model if serving else None,
@@ -256,15 +274,17 @@ class Service:
             warm_start=options.warm_start if spec.iterative else None,
         )
         started = time.perf_counter()
+        if not spec.normalises:
+            normalise(scenario.as_batch())  # raises NumericalRangeError as the other solvers do
         answer = spec.solve(scenario, context)
         elapsed = time.perf_counter() - started
         self.metrics.inference_time.labels(spec.name).observe(elapsed)
         exact = answer.allocation.to(torch.float64)
-        report, problems = checked_report(scenario, exact)
-        if report is None or problems:
-            return None, problems
+        report, problems, out_of_range = _checked(scenario, exact)
+        if report is None:
+            return None, problems, out_of_range
         version = serving.version if serving and spec.needs_model else self.model_version
-        return Solution(spec.name, version, exact, report, elapsed, answer.pipeline), problems
+        return Solution(spec.name, version, exact, report, elapsed, answer.pipeline), problems, None
 
     def solve_lognn_together(
         self, scenarios: list[Scenario], options: list[SolveOptions]
@@ -286,8 +306,8 @@ class Service:
         solutions: list[Solution | Exception] = []
         for index, (scenario, option) in enumerate(zip(scenarios, options, strict=True)):
             exact = decision.allocation.scenario(batch, index).to(torch.float64)
-            report, problems = checked_report(scenario, exact)
-            if report is None or problems:
+            report, _, _ = _checked(scenario, exact)
+            if report is None:
                 solutions.append(self._solve_or_error(scenario, option))
                 continue
             self.metrics.inference_time.labels("lognn").observe(elapsed)
@@ -307,3 +327,17 @@ class Service:
     def shutdown(self) -> None:
         self.jobs.shutdown()
         self.executor.shutdown(wait=True, cancel_futures=True)
+
+
+def _checked(
+    scenario: Scenario, allocation: Allocation
+) -> tuple[DelayReport | None, list[str], NumericalRangeError | None]:
+    """(report, [], None) for a feasible answer whose delays float64 holds in the cell's own
+    units; else (None, the problems, and the range error when its delays are out of range)."""
+    report, problems = checked_report(scenario, allocation)
+    if report is None:
+        return None, problems, None
+    out_of_range = delay_range_error(report)
+    if problems or out_of_range is not None:
+        return None, problems or [str(out_of_range)], out_of_range
+    return report, [], None

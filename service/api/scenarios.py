@@ -53,7 +53,9 @@ class ParsedScenario:
             # "gain" or "cpu" at a user: none of its options is usable, which is the user's whole row.
             return f"{user}.{error.quantity}" if error.quantity in ("task_size", "local_cpu") else user
         if error.entity == "server":
-            return f"{self.prefix}servers[{index}].cpu"
+            # "gain" at a server: the gains of its column together overflow, not one field.
+            server = f"{self.prefix}servers[{index}]"
+            return f"{server}.cpu" if error.quantity == "cpu" else server
         return self.link_fields[index] if index < len(self.link_fields) else None
 
 

@@ -158,7 +158,8 @@ class FinetuneRequest(RequestModel):
     use_recent_traffic: bool = True
     steps: int = Field(200, ge=1)
     learning_rate: Positive = 1e-4
-    seed: int = 0
+    # Bounded to what torch's generators and an int64 take.
+    seed: int = Field(0, ge=0, le=2**63 - 1)
 
 
 class FinetuneAccepted(BaseModel):
@@ -170,7 +171,10 @@ class ModelOut(BaseModel):
     version: str
     active: bool = Field(description="the store's active pointer names this version")
     serving: bool = Field(description="this service answers /allocate with this version")
-    good: bool = Field(description="its manifest is readable and its weights match their sha256")
+    good: bool = Field(
+        description="it loads: its manifest is readable, its weights match their sha256, load without "
+        "unpickling, are finite and rebuild the manifest's architecture"
+    )
     error: str | None = None
     parent: str | None = None
     lineage: list[str]

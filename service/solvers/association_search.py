@@ -101,8 +101,9 @@ class CanonicalCell:
         """[N] canonical choice (link index or LOCAL; ``link_server`` [E'] of the canonical batch)
         → association, -1 where the choice is LOCAL but the user has no private server."""
         local = choice == LOCAL
-        association = torch.where(local, self.private_server, link_server[choice.clamp(min=0)])
-        return association
+        # LOCAL choices read the -1 appended past the last link (a cell may have no links).
+        padded = torch.cat([link_server, link_server.new_full((1,), -1)])
+        return torch.where(local, self.private_server, padded[torch.where(local, link_server.shape[0], choice)])
 
 
 def members_of(association: torch.Tensor, num_servers: int) -> torch.Tensor:

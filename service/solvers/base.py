@@ -41,13 +41,17 @@ SolveFn = Callable[[Scenario, SolverContext], SolverAnswer]
 @dataclass(frozen=True)
 class SolverSpec:
     """A named solver: ``solve`` maps a scenario in the caller's units to an exactly feasible
-    allocation of the same shape. ``iterative`` solvers honour time budgets and warm starts."""
+    allocation of the same shape. ``iterative`` solvers honour time budgets and warm starts.
+    ``normalises``: it maps the cell to canonical units itself (``problem.normalise``), so it
+    raises ``NumericalRangeError`` for a cell float64 cannot represent; the runtime checks
+    the cell first for the others, so every solver refuses the same cells."""
 
     name: str
     solve: SolveFn
     needs_model: bool
     description: str
     iterative: bool = False
+    normalises: bool = False
 
 
 def require_model(context: SolverContext, name: str) -> LOGNN:

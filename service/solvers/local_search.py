@@ -107,8 +107,12 @@ def choice_of(scenario: Scenario, allocation: Allocation) -> torch.Tensor:
     """[N] the choice an allocation makes: each user's largest-offload link, or LOCAL when
     its local share is at least as large (or it has no link)."""
     users = scenario.num_users
-    best = segment_argmax(allocation.offload.to(torch.float64), scenario.link_user, users)
-    link_share = torch.where(best >= 0, allocation.offload.to(torch.float64)[best.clamp(min=0)], -1.0)
+    offload = allocation.offload.to(torch.float64)
+    best = segment_argmax(offload, scenario.link_user, users)
+    # A user without links (best = -1) reads the -1 appended past the last link, so a cell
+    # without any link indexes a non-empty tensor too.
+    padded = torch.cat([offload, offload.new_full((1,), -1.0)])
+    link_share = padded[torch.where(best >= 0, best, offload.shape[0])]
     local = (allocation.local_offload.to(torch.float64) >= link_share) & (scenario.local_cpu > 0)
     return torch.where(local | (best < 0), LOCAL, best)
 
@@ -268,9 +272,12 @@ def local_search(
     cell = CanonicalCell.from_canonical(canonical)
     fixed = None
     if start_choice is not None:
-        to_canonical = torch.full((scenario.num_links,), -1, dtype=torch.int64)
+        # One -1 past the last link, where LOCAL choices read, so a cell without links works too.
+        to_canonical = torch.full((scenario.num_links + 1,), -1, dtype=torch.int64)
         to_canonical[scale.link_index] = torch.arange(canonical.num_links)
-        mapped = torch.where(start_choice == LOCAL, LOCAL, to_canonical[start_choice.clamp(min=0)])
+        mapped = torch.where(
+            start_choice == LOCAL, LOCAL, to_canonical[torch.where(start_choice >= 0, start_choice, scenario.num_links)]
+        )
         dropped = (start_choice != LOCAL) & (mapped < 0)
         fixed = cell.association(mapped, canonical.link_server)
         fixed = torch.where(dropped, -1, fixed)
@@ -307,6 +314,7 @@ SPEC = SolverSpec(
     _solve,
     needs_model=False,
     iterative=True,
+    normalises=True,
     description="association local search (local computing included) with per-server power control and the KKT "
     "CPU split",
 )

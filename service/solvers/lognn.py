@@ -19,5 +19,6 @@ SPEC = SolverSpec(
     "lognn",
     _solve,
     needs_model=True,
+    normalises=True,
     description="one LOGNN forward pass, exact post-processing, never worse than a best-SNR floor",
 )

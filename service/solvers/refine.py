@@ -64,5 +64,6 @@ SPEC = SolverSpec(
     _solve,
     needs_model=True,
     iterative=True,
+    normalises=True,
     description="LOGNN output as the start of a time-bounded association local search; never worse than lognn",
 )

@@ -33,7 +33,7 @@ from .objective import (
 )
 from .power import fill_server_power, grouped_power, one_hot, server_power_control
 from .types import LOCAL, Allocation, Batch, Params, Scenario, collate
-from .units import NumericalRangeError, Scale, denormalise, normalise
+from .units import NumericalRangeError, Scale, delay_range_error, denormalise, normalise
 
 __all__ = [
     "LN2",
@@ -51,6 +51,7 @@ __all__ = [
     "checked_report",
     "collate",
     "computing_lower_bound",
+    "delay_range_error",
     "denormalise",
     "evaluate",
     "fallback_choice",

@@ -14,6 +14,7 @@ or on a device without a local CPU, is +inf. The local term counts as computing 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -22,6 +23,32 @@ from .segment import segment_argmax, segment_max, segment_sum
 from .types import Allocation, Batch, Scenario
 
 LN2 = math.log(2.0)
+
+
+def _ldexp(mantissa: torch.Tensor, exponent: torch.Tensor) -> torch.Tensor:
+    """mantissa * 2^exponent in two halves, so 2^half never overflows while the result fits."""
+    half = torch.div(exponent, 2, rounding_mode="floor")
+    return torch.ldexp(torch.ldexp(mantissa, half), exponent - half)
+
+
+def scaled(
+    values: torch.Tensor, factors: Sequence[torch.Tensor] = (), divisors: Sequence[torch.Tensor] = ()
+) -> torch.Tensor:
+    """values x prod(factors) / prod(divisors), all broadcastable, positive (or 0) float64.
+
+    Mantissas (in [0.5, 1)) and integer exponents are combined separately, so the result
+    is within a few ulps of the true value whenever that is a float64, overflows to inf
+    only when it exceeds float64, and underflows only when it is below it.
+    """
+    mantissa, exponent = torch.frexp(values)
+    exponent = exponent.to(torch.int64)
+    for factor in factors:
+        m, e = torch.frexp(factor)
+        mantissa, exponent = mantissa * m, exponent + e.to(torch.int64)
+    for divisor in divisors:
+        m, e = torch.frexp(divisor)
+        mantissa, exponent = mantissa / m, exponent - e.to(torch.int64)
+    return _ldexp(mantissa, exponent)
 
 
 def others_at_server(batch: Batch, received: torch.Tensor) -> torch.Tensor:
@@ -175,10 +202,41 @@ class DelayReport:
 
 def evaluate(scenario: Scenario, allocation: Allocation) -> DelayReport:
     """Exact float64 delay of ``allocation`` (that scenario's [E] and [N] tensors); infinite
-    delays are kept."""
+    delays are kept. Computed by :func:`exact_user_delays`, so it is accurate wherever the
+    delays themselves are float64 numbers, whatever the cell's units."""
     batch = scenario.as_batch().to(torch.float64)
-    delays = user_delays(batch, allocation.to(torch.float64))
+    delays = exact_user_delays(batch, allocation.to(torch.float64))
     return DelayReport(delays.transmission, delays.computing)
+
+
+def exact_user_delays(batch: Batch, allocation: Allocation) -> UserDelays:
+    """:func:`user_delays` with every product and quotient of a term formed by :func:`scaled`
+    (mantissas and exponents apart), so that no intermediate under- or overflows: c d x
+    with c and d both 1e-200 is not 0. For exact answers (no gradients); the same values
+    as :func:`user_delays` to a few ulps wherever neither meets float64's edges."""
+    offload, power, cpu = allocation.offload, allocation.power, allocation.cpu_share
+    task = batch.task_size[batch.link_user]
+    received = power * batch.gain  # summed next to sigma2 >= 2.2e-308, where its rounding is lost
+    interference = others_at_server(batch, received) + batch.per_link(batch.noise_power)
+    log_term = torch.log1p(scaled(power, (batch.gain,), (interference,)))
+    ln2 = torch.full_like(task, LN2)
+    transmission = _exact_share_delay(
+        offload, scaled(offload, (task, ln2), (batch.per_link(batch.bandwidth), log_term)), log_term
+    )
+    cycles = batch.per_link(batch.cycles_per_bit)
+    computing = _exact_share_delay(offload, scaled(offload, (cycles, task), (cpu,)), cpu)
+    local_share = allocation.local_offload
+    local_cycles = batch.per_user(batch.cycles_per_bit)
+    local = _exact_share_delay(
+        local_share, scaled(local_share, (local_cycles, batch.task_size), (batch.local_cpu,)), batch.local_cpu
+    )
+    return _user_delays(batch, transmission, computing, local)
+
+
+def _exact_share_delay(share: torch.Tensor, delay: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+    """``delay`` where ``share`` > 0 and ``speed`` > 0, +inf where the share has no speed, 0 without a share."""
+    inf = torch.full_like(delay, math.inf)
+    return torch.where(share > 0, torch.where(speed > 0, delay, inf), torch.zeros_like(delay))
 
 
 def _link_roots(batch: Batch, offload: torch.Tensor, eps: float = 0.0) -> torch.Tensor:

@@ -46,19 +46,23 @@ canonical batch. In cells away from float64's edges nothing is dropped.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NoReturn
 
 import torch
 
 from .feasibility import DELAY_LIMIT, worst_case_delays
-from .objective import LN2
+from .objective import LN2, DelayReport
+from .objective import scaled as _times
 from .segment import segment_max, segment_sum
 from .types import Allocation, Batch
 
 # The smallest normal float64: below it a value has lost precision (or is 0).
 TINY = torch.finfo(torch.float64).tiny
+# The smallest delay reported: 2^-1044 (5.3e-315), a subnormal whose spacing is still 2^-30
+# (1e-9, the feasibility checks' tolerance) of its value. Below it a delay is mostly rounding.
+DELAY_FLOOR = TINY * 2.0**-22
 
 
 class NumericalRangeError(ValueError):
@@ -74,32 +78,6 @@ class NumericalRangeError(ValueError):
     def __init__(self, entity: str, index: int | None, quantity: str, message: str, scenario: int = 0) -> None:
         super().__init__(message)
         self.entity, self.index, self.quantity, self.message, self.scenario = entity, index, quantity, message, scenario
-
-
-def _ldexp(mantissa: torch.Tensor, exponent: torch.Tensor) -> torch.Tensor:
-    """mantissa * 2^exponent in two halves, so 2^half never overflows while the result fits."""
-    half = torch.div(exponent, 2, rounding_mode="floor")
-    return torch.ldexp(torch.ldexp(mantissa, half), exponent - half)
-
-
-def _times(
-    values: torch.Tensor, factors: Sequence[torch.Tensor] = (), divisors: Sequence[torch.Tensor] = ()
-) -> torch.Tensor:
-    """values x prod(factors) / prod(divisors), all broadcastable, positive (or 0) float64.
-
-    Mantissas (in [0.5, 1)) and integer exponents are combined separately, so the result
-    is within a few ulps of the true value whenever that is a float64, overflows to inf
-    only when it exceeds float64, and underflows only when it is below it.
-    """
-    mantissa, exponent = torch.frexp(values)
-    exponent = exponent.to(torch.int64)
-    for factor in factors:
-        m, e = torch.frexp(factor)
-        mantissa, exponent = mantissa * m, exponent + e.to(torch.int64)
-    for divisor in divisors:
-        m, e = torch.frexp(divisor)
-        mantissa, exponent = mantissa / m, exponent - e.to(torch.int64)
-    return _ldexp(mantissa, exponent)
 
 
 def _representable(values: torch.Tensor) -> torch.Tensor:
@@ -404,3 +382,44 @@ def denormalise(allocation: Allocation, scale: Scale) -> Allocation:
         return out
 
     return Allocation(spread(offload), spread(power), spread(cpu), allocation.local_offload.detach().to(torch.float64))
+
+
+def delay_range_error(report: DelayReport) -> NumericalRangeError | None:
+    """The error of an answer whose delays, in the cell's own units (seconds), float64
+    cannot hold, or None when they are representable.
+
+    Canonical units keep the solvers' arithmetic in range, but the true delay is the
+    canonical one times task_unit / b, which can still overflow (task_size 1e308) or
+    underflow (a subnormal task_size): a served user's delay or the users' total that is
+    not finite, or a user's delay below :data:`DELAY_FLOOR` (0 at worst), cannot be
+    reported faithfully. The delay scales with the task, so the user's task_size is named.
+    """
+    delay = report.per_user
+    if delay.numel() == 0:
+        return None
+    overflow = _first(~torch.isfinite(delay))
+    if overflow is not None:
+        return NumericalRangeError(
+            "user",
+            overflow,
+            "task_size",
+            f"user {overflow}: its delay in the cell's own units (seconds) overflows float64",
+        )
+    if not bool(torch.isfinite(delay.sum())):
+        largest = int(torch.argmax(delay))
+        return NumericalRangeError(
+            "user",
+            largest,
+            "task_size",
+            f"user {largest}: the users' total delay overflows float64 (this user's is {float(delay[largest])!r} s)",
+        )
+    underflow = _first(delay < DELAY_FLOOR)
+    if underflow is not None:
+        return NumericalRangeError(
+            "user",
+            underflow,
+            "task_size",
+            f"user {underflow}: its delay {float(delay[underflow])!r} s underflows float64 (below "
+            f"{DELAY_FLOOR!r} s it is mostly rounding; the task is too small for the cell's rates and CPUs)",
+        )
+    return None
