@@ -28,7 +28,10 @@ from clients.errors import (
 from clients.models import (
     AllocateRequest,
     AllocateResponse,
+    BatchRequest,
+    BatchResponse,
     DelaySummary,
+    ErrorItem,
     FinetuneAccepted,
     FinetuneRequest,
     Health,
@@ -43,6 +46,7 @@ from clients.models import (
     Server,
     User,
     UserDelay,
+    WarmStart,
 )
 
 __all__ = [
@@ -50,8 +54,11 @@ __all__ = [
     "AllocateResponse",
     "ApiError",
     "AsyncLognnClient",
+    "BatchRequest",
+    "BatchResponse",
     "Conflict",
     "DelaySummary",
+    "ErrorItem",
     "FinetuneAccepted",
     "FinetuneRequest",
     "Forbidden",
@@ -78,4 +85,5 @@ __all__ = [
     "UserDelay",
     "ValidationError",
     "WaitTimeout",
+    "WarmStart",
 ]

@@ -19,7 +19,16 @@ from typing import Any
 
 from clients.client import DEFAULT_BASE_URL, LognnClient
 from clients.errors import ApiError, LognnError
-from clients.models import AllocateRequest, AllocateResponse, FinetuneRequest, Job, ModelList
+from clients.models import (
+    AllocateRequest,
+    AllocateResponse,
+    BatchRequest,
+    BatchResponse,
+    ErrorItem,
+    FinetuneRequest,
+    Job,
+    ModelList,
+)
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -113,7 +122,19 @@ def _register_allocate(subparsers: argparse._SubParsersAction, parent: argparse.
         action="store_true",
         help="generate from the simulated MEC cell (path loss, real units) instead of U(0,1)",
     )
+    source.add_argument(
+        "--batch", type=Path, help="JSON file of several cells ({'cells': [...]} or a list) for POST /allocate/batch"
+    )
     command.add_argument("--solver", help="solver override (lognn, lognn-refine, local-search, ga, equal-split)")
+    command.add_argument("--model-version", help="pin the model version that answers (default: the serving one)")
+    command.add_argument(
+        "--time-budget-ms", type=float, help="cap on an iterative solver's time, in ms (default: the service's)"
+    )
+    command.add_argument(
+        "--warm-start",
+        type=Path,
+        help="JSON file with the previous slot's association: [{'user', 'server'}, ...] or {user: server or null}",
+    )
     command.add_argument("--json", action="store_true", help="print the raw response")
     command.set_defaults(handler=_guarded(_allocate))
 
@@ -130,18 +151,55 @@ def _load_request(args: argparse.Namespace) -> AllocateRequest:
     return mec_cell.uniform_scenario(args.users, servers, seed=args.seed)
 
 
+def _read_json(path: Path) -> Any:
+    return json.loads(sys.stdin.read() if str(path) == "-" else path.read_text())
+
+
+def _load_batch(path: Path) -> BatchRequest:
+    loaded = _read_json(path)
+    return BatchRequest.model_validate({"cells": loaded} if isinstance(loaded, list) else loaded)
+
+
 def _allocate(args: argparse.Namespace, client: LognnClient) -> int:
+    options = {"solver": args.solver, "model_version": args.model_version, "time_budget_ms": args.time_budget_ms}
     try:
-        request = _load_request(args)
+        if args.batch is not None:
+            batch = _load_batch(args.batch)
+        else:
+            request = _load_request(args)
+            warm_start = None if args.warm_start is None else _read_json(args.warm_start)
     except (OSError, ValueError) as error:
         print(f"error: cannot read the request: {error}", file=sys.stderr)
         return 2
-    answer = client.allocate(request, solver=args.solver)
+    if args.batch is not None:
+        result = client.allocate_batch(batch, **options)
+        if args.json:
+            _dump(result)
+        else:
+            print(batch_table(result))
+        return 0 if all(answer is not None for answer in result.answers) else 1
+    answer = client.allocate(request, warm_start=warm_start, **options)
     if args.json:
         _dump(answer)
     else:
         print(allocation_table(answer))
     return 0
+
+
+def batch_table(result: BatchResponse) -> str:
+    """One line per cell: its delay figures, or the service's refusal."""
+    lines = []
+    for index, item in enumerate(result.results):
+        if isinstance(item, ErrorItem):
+            lines.append(f"cell {index}: error {item.code}: {item.message}")
+            continue
+        delay = item.predicted_delay
+        lines.append(
+            f"cell {index}: solver {item.solver}, version {item.model_version}, served {delay.served}, "
+            f"unserved {len(item.unserved)}, delay mean {_format(delay.mean)}, max {_format(delay.max)}, "
+            f"inference {item.inference_ms:.2f} ms"
+        )
+    return "\n".join(lines)
 
 
 def _format(value: float) -> str:
@@ -153,8 +211,9 @@ def allocation_table(answer: AllocateResponse) -> str:
     links: dict[str, list[str]] = {}
     for link in answer.allocations:
         if link.offload > 0:
+            where = link.server if link.server is not None else "local"
             links.setdefault(link.user, []).append(
-                f"{link.server}({link.offload:.2f}) p={_format(link.power)} f={_format(link.cpu)}"
+                f"{where}({link.offload:.2f}) p={_format(link.power)} f={_format(link.cpu)}"
             )
     rows = [("user", "delay", "transmission", "computing", "server(offload) power cpu")]
     rows += [
@@ -174,6 +233,8 @@ def allocation_table(answer: AllocateResponse) -> str:
         f"solver {answer.solver}, model version {answer.model_version}, inference {answer.inference_ms:.2f} ms; "
         f"delay mean {_format(delay.mean)}, total {_format(delay.total)}, max {_format(delay.max)}"
     )
+    if answer.unserved:
+        lines.append(f"unserved (no link, no local CPU): {', '.join(answer.unserved)}")
     return "\n".join(lines)
 
 
@@ -187,8 +248,8 @@ def _register_finetune(subparsers: argparse._SubParsersAction, parent: argparse.
         help="fine-tune the active model and follow the job",
         description="POST /finetune, then follow the job with a progress bar.",
     )
-    command.add_argument("--steps", type=_positive_int(1_000_000), help="training steps")
-    command.add_argument("--learning-rate", type=float)
+    command.add_argument("--steps", type=_positive_int(1_000_000), help="training steps (default: the service's, 200)")
+    command.add_argument("--learning-rate", type=float, help="Adam's learning rate (default: the service's, 1e-4)")
     command.add_argument("--scenarios", type=Path, help="JSON file: a list of /allocate bodies")
     command.add_argument("--no-recent-traffic", action="store_true", help="train on --scenarios only")
     command.add_argument("--poll-interval", type=float, default=0.5, help="seconds between job polls")
@@ -273,7 +334,7 @@ def _register_models(subparsers: argparse._SubParsersAction, parent: argparse.Ar
         description="GET /models, or POST /models/{version}/activate.",
     )
     command.add_argument("--activate", metavar="VERSION", help="activate this version (roll back or forward)")
-    command.add_argument("--json", action="store_true")
+    command.add_argument("--json", action="store_true", help="print the raw listing")
     command.set_defaults(handler=_guarded(_models))
 
 
@@ -293,19 +354,48 @@ def _models(args: argparse.Namespace, client: LognnClient) -> int:
     return 0
 
 
-def models_table(listing: ModelList) -> str:
-    """One row per version; ``*`` marks the active one, ``!`` a version the store refuses."""
-    rows = [("", "version", "parent", "created", "metrics")]
+def reference_figures(listing: ModelList) -> dict[str, dict[str, float]]:
+    """Each version's mean delay (s) per family of the store's fixed reference set.
+
+    A fine-tuned version's manifest carries ``metrics.gate.reference``: per family its own
+    figure (``candidate``) and its parent's (``active``), both on the same fixed cells, so a
+    parent without a gate of its own gets its figures from its children.
+    """
+    figures: dict[str, dict[str, float]] = {}
     for entry in listing.versions:
-        numbers = ", ".join(
-            f"{key}={_format(value)}"
-            for key, value in entry.metrics.items()
-            if isinstance(value, (int, float)) and not isinstance(value, bool)
-        )
+        gate = entry.metrics.get("gate")
+        reference = gate.get("reference") if isinstance(gate, dict) else None
+        if not isinstance(reference, dict):
+            continue
+        for family, numbers in reference.items():
+            if not isinstance(numbers, dict):
+                continue
+            for version, key in ((entry.version, "candidate"), (entry.parent, "active")):
+                value = numbers.get(key)
+                if version is not None and isinstance(value, (int, float)):
+                    figures.setdefault(version, {}).setdefault(family, float(value))
+    return figures
+
+
+def models_table(listing: ModelList) -> str:
+    """One row per version with its lineage and its mean delay on each family of the store's
+    fixed reference set (the same cells for every version, so rows compare); ``*`` marks the
+    active version, ``!`` a version the store refuses, ``-`` a figure no manifest holds."""
+    figures = reference_figures(listing)
+    families = sorted({family for numbers in figures.values() for family in numbers})
+    rows = [("", "version", "lineage", "created", *families)]
+    for entry in listing.versions:
         marker = "*" if entry.active else ("!" if not entry.good else "")
-        rows.append((marker, entry.version, entry.parent or "-", entry.created_at or "-", numbers))
-    widths = [max(len(row[k]) for row in rows) for k in range(4)]
-    lines = ["  ".join(cell.ljust(width) for cell, width in zip(row[:4], widths)) + "  " + row[4] for row in rows]
+        own = figures.get(entry.version, {})
+        cells = [_format(own[family]) if family in own else "-" for family in families]
+        lineage = " <- ".join(entry.lineage or [entry.version])
+        rows.append((marker, entry.version, lineage, entry.created_at or "-", *cells))
+    widths = [max(len(row[k]) for row in rows) for k in range(len(rows[0]))]
+    lines = ["  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip() for row in rows]
+    if families:
+        lines.append("figures: mean delay (s) on the store's fixed reference set, per family")
+    else:
+        lines.append("no reference-set figures yet: fine-tuned versions record them (metrics.gate)")
     lines.append(f"active {listing.active or '-'}, serving {listing.serving or '-'}")
     return "\n".join(lines)
 
@@ -320,7 +410,7 @@ def _register_health(subparsers: argparse._SubParsersAction, parent: argparse.Ar
         help="liveness and readiness of the service",
         description="GET /healthz and /readyz; exit 0 only when both are OK.",
     )
-    command.add_argument("--json", action="store_true")
+    command.add_argument("--json", action="store_true", help="print both answers as JSON")
     command.set_defaults(handler=_guarded(_health))
 
 
@@ -343,57 +433,91 @@ def _health(args: argparse.Namespace, client: LognnClient) -> int:
 
 
 def _register_simulate(subparsers: argparse._SubParsersAction, parent: argparse.ArgumentParser) -> None:
-    from clients.simulate import MAX_STEPS
+    from clients.simulate import MAX_STEPS, ControllerConfig
 
+    defaults = ControllerConfig()
     command = subparsers.add_parser(
         "simulate",
         parents=[parent],
         help="run an edge controller over a simulated dynamic MEC cell",
-        description="Each slot: move users, churn drones, draw tasks, POST /allocate; compare with "
-        "local-search on sampled slots; fine-tune on recent traffic when the gap grows or on a schedule.",
+        description="Each slot: move users, churn drones, draw tasks, POST /allocate with the previous "
+        "slot's association as warm start; compare with local-search (and time lognn-refine cold and warm) "
+        "on sampled slots; fine-tune on the last cells when the gap grows or on a schedule, wait for the "
+        "job and keep going.",
     )
-    command.add_argument("--steps", type=_positive_int(MAX_STEPS), default=30, help="slots to simulate")
-    command.add_argument("--users", type=_positive_int(10_000), default=30)
-    command.add_argument("--servers", type=_positive_int(1_000), default=8, help="drones at the start")
-    command.add_argument(
+    add = command.add_argument
+    add("--steps", type=_positive_int(MAX_STEPS), default=defaults.steps, help="slots to simulate")
+    add("--users", type=_positive_int(10_000), default=30, help="users in the cell")
+    add("--servers", type=_positive_int(1_000), default=8, help="drones at the start")
+    add(
         "--arrival-prob",
         type=float,
         default=0.1,
         help="chance a drone arrives each slot; each departs with arrival-prob/servers, "
         "so the fleet hovers around --servers (at most twice that)",
     )
-    command.add_argument("--seed", type=int, default=0)
-    command.add_argument("--solver", default="lognn")
-    command.add_argument("--reference-solver", default="local-search")
-    command.add_argument("--compare-every", type=int, default=5, help="compare every K slots (0: never)")
-    command.add_argument(
+    add("--local-cpu-share", type=float, default=0.5, help="share of users whose device has its own CPU")
+    add("--roam-margin", type=float, default=150.0, help="metres users roam beyond the drones' square")
+    add("--seed", type=int, default=0, help="seed of the cell")
+    add("--solver", default=defaults.solver, help="solver answering every slot")
+    add("--reference-solver", default=defaults.reference_solver, help="solver the gap is measured against")
+    add("--compare-every", type=int, default=defaults.compare_every, help="compare every K slots (0: never)")
+    add(
         "--gap-threshold",
         type=float,
-        default=0.10,
+        default=defaults.gap_threshold,
         help="fine-tune when the mean relative gap vs the reference exceeds this",
     )
-    command.add_argument("--gap-window", type=_positive_int(1000), default=3, help="compared slots averaged")
-    command.add_argument("--finetune-every", type=int, default=0, help="also fine-tune every S slots (0: off)")
-    command.add_argument("--finetune-steps", type=_positive_int(100_000), default=50)
-    command.add_argument("--max-finetunes", type=int, default=3)
-    command.add_argument("--cooldown", type=int, default=5, help="slots after a job ends before the next trigger")
-    command.add_argument(
-        "--final-wait", type=float, default=120.0, help="seconds to wait for a job still running after the last slot"
+    add("--gap-window", type=_positive_int(1000), default=defaults.gap_window, help="compared slots averaged")
+    add("--finetune-every", type=int, default=defaults.finetune_every, help="also fine-tune every S slots (0: off)")
+    add("--finetune-steps", type=_positive_int(100_000), default=defaults.finetune_steps, help="steps per job")
+    add(
+        "--finetune-cells", type=_positive_int(2048), default=defaults.finetune_cells, help="last cells a job trains on"
     )
-    command.add_argument("--slot-interval", type=float, default=0.0, help="seconds to sleep between slots")
-    command.add_argument("--out", type=Path, default=Path("runs/simulate"), help="folder for the CSV and the PNG")
+    add(
+        "--min-finetune-cells",
+        type=_positive_int(2048),
+        default=defaults.min_finetune_cells,
+        help="cells seen before a job may start (the gate holds a quarter out and needs 8)",
+    )
+    add("--max-finetunes", type=int, default=defaults.max_finetunes, help="jobs started at most")
+    add("--cooldown", type=int, default=defaults.cooldown, help="slots after a job ends before the next trigger")
+    add(
+        "--no-wait",
+        action="store_true",
+        help="keep allocating while a job runs instead of waiting for its outcome",
+    )
+    add("--no-warm-start", action="store_true", help="do not send the previous slot's association")
+    add(
+        "--no-refine-comparison",
+        action="store_true",
+        help="skip timing lognn-refine cold and warm on compared slots",
+    )
+    add("--shift-at", type=int, default=0, help="slot of a regime shift to harsher propagation (0: none)")
+    add(
+        "--final-wait",
+        type=float,
+        default=defaults.final_wait_s,
+        help="seconds to wait for a job's outcome (when it starts, and after the last slot)",
+    )
+    add("--slot-interval", type=float, default=0.0, help="seconds to sleep between slots")
+    add("--out", type=Path, default=Path("runs/simulate"), help="folder for the CSV and the PNG")
     command.set_defaults(handler=_guarded(_simulate))
 
 
-SLOT_HEADER = f"{'slot':>5} {'users':>5} {'srv':>4} {'delay_s':>10} {'ref_s':>10} {'gap':>8} {'infer_ms':>9} {'rtt_ms':>8}  version  event"
+SLOT_HEADER = (
+    f"{'slot':>5} {'users':>5} {'srv':>4} {'unsrv':>5} {'delay_s':>10} {'ref_s':>10} {'gap':>8} "
+    f"{'infer_ms':>9} {'rtt_ms':>8}  version  event"
+)
 
 
 def slot_line(record: Any) -> str:
     reference = "-" if math.isnan(record.reference_delay) else _format(record.reference_delay)
     gap = "-" if math.isnan(record.gap) else f"{record.gap:+.1%}"
     return (
-        f"{record.slot:>5} {record.users:>5} {record.servers:>4} {_format(record.delay_mean):>10} {reference:>10} "
-        f"{gap:>8} {record.inference_ms:>9.2f} {record.round_trip_ms:>8.1f}  {record.model_version:<7}  {record.event}"
+        f"{record.slot:>5} {record.users:>5} {record.servers:>4} {record.unserved:>5} {_format(record.delay_mean):>10} "
+        f"{reference:>10} {gap:>8} {record.inference_ms:>9.2f} {record.round_trip_ms:>8.1f}  "
+        f"{record.model_version:<7}  {record.event}"
     )
 
 
@@ -410,12 +534,20 @@ def _simulate(args: argparse.Namespace, client: LognnClient) -> int:
             gap_window=args.gap_window,
             finetune_every=args.finetune_every,
             finetune_steps=args.finetune_steps,
+            finetune_cells=args.finetune_cells,
+            min_finetune_cells=args.min_finetune_cells,
             max_finetunes=args.max_finetunes,
             cooldown=args.cooldown,
+            wait_for_finetune=not args.no_wait,
             final_wait_s=args.final_wait,
             slot_interval_s=args.slot_interval,
+            warm_start=not args.no_warm_start,
+            compare_refine=not args.no_refine_comparison,
+            shift_at=args.shift_at,
         )
-        cell_config = mec_cell.CellConfig.steady_fleet(args.servers, args.arrival_prob)
+        cell_config = mec_cell.CellConfig.steady_fleet(
+            args.servers, args.arrival_prob, local_cpu_share=args.local_cpu_share, roam_margin_m=args.roam_margin
+        )
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -432,6 +564,17 @@ def _simulate(args: argparse.Namespace, client: LognnClient) -> int:
     csv_path, png_path = args.out / "simulation.csv", args.out / "simulation.png"
     simulate.write_csv(result.records, csv_path)
     simulate.plot(result, png_path)
-    print(f"# summary {json.dumps(result.summary())}")
+    summary = result.summary()
+    for version, gap in summary["mean_gap_by_version"].items():  # type: ignore[attr-defined]
+        print(f"# mean gap of model version {version}: {gap:+.2%}")
+    warm = summary["warm_start"]
+    if warm:
+        print(
+            f"# lognn-refine warm-started: median {warm['median_warm_ms']:.1f} ms against {warm['median_cold_ms']:.1f} ms "
+            f"cold (ratio {warm['median_time_ratio']:.2f}); no worse on {warm['warm_no_worse']:.0%} of "
+            f"{warm['slots']} slots; mean delay {_format(warm['mean_warm_delay'])} warm, "
+            f"{_format(warm['mean_cold_delay'])} cold"
+        )
+    print(f"# summary {json.dumps(summary)}")
     print(f"# wrote {csv_path} and {png_path}")
     return 0

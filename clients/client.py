@@ -1,4 +1,4 @@
-"""Sync and async HTTP clients for the LOGNN allocation service (SPEC section 3).
+"""Sync and async HTTP clients for the LOGNN allocation service (docs/API.md).
 
 Both clients share one description of every endpoint (:class:`_Call`) and one error and
 retry policy (:class:`_Policy`); they differ only in how they wait and send. A 429 or 503
@@ -26,12 +26,15 @@ from clients.errors import ApiError, Overloaded, ResponseFormatError, TransportE
 from clients.models import (
     AllocateRequest,
     AllocateResponse,
+    BatchRequest,
+    BatchResponse,
     FinetuneAccepted,
     FinetuneRequest,
     Health,
     Job,
     ModelList,
     ModelVersion,
+    WarmStart,
 )
 
 DEFAULT_BASE_URL = "http://127.0.0.1:8000"
@@ -73,7 +76,7 @@ def _model(model: type[pydantic.BaseModel]) -> Callable[[httpx.Response], Any]:
 
 
 def _health(response: httpx.Response) -> Health:
-    """A health body, or the SPEC error body that /readyz sends while not ready."""
+    """A health body, or the error body that /readyz sends while not ready."""
     try:
         body = response.json()
     except ValueError:
@@ -108,7 +111,7 @@ def retry_after_seconds(value: str | None) -> float | None:
 
 
 def error_from_response(response: httpx.Response) -> ApiError:
-    """Build the typed error for a 4xx/5xx answer, reading the SPEC body when there is one."""
+    """Build the typed error for a 4xx/5xx answer, reading the error body when there is one."""
     code, message, details = f"http_{response.status_code}", response.reason_phrase or "error", []
     try:
         body = response.json()
@@ -165,11 +168,45 @@ class _Policy:
         return min(wait, self.max_backoff)
 
 
-def _allocate(request: AllocateRequest | Mapping[str, Any], solver: str | None) -> _Call[AllocateResponse]:
-    body = request.body() if isinstance(request, AllocateRequest) else dict(request)
-    if solver is not None:
-        body["solver"] = solver
-    return _Call("POST", "/allocate", _model(AllocateResponse), json=body)
+CellRequest = AllocateRequest | Mapping[str, Any]
+WarmStartHints = list[WarmStart] | list[dict[str, Any]] | Mapping[str, str | None]
+
+
+@dataclass(frozen=True)
+class CellOptions:
+    """Per-call overrides of a cell's ``solver``, ``model_version``, ``time_budget_ms`` and
+    ``warm_start`` (None leaves the request's own)."""
+
+    solver: str | None = None
+    model_version: str | None = None
+    time_budget_ms: float | None = None
+    warm_start: WarmStartHints | None = None
+
+    def apply(self, request: CellRequest) -> dict[str, Any]:
+        body = request.body() if isinstance(request, AllocateRequest) else dict(request)
+        for name in ("solver", "model_version", "time_budget_ms"):
+            if getattr(self, name) is not None:
+                body[name] = getattr(self, name)
+        if self.warm_start is not None:
+            body["warm_start"] = warm_start_body(self.warm_start)
+        return body
+
+
+def warm_start_body(hints: WarmStartHints) -> list[dict[str, Any]]:
+    """A warm start as JSON: ``WarmStart`` items, dicts, or a ``{user: server or None}`` mapping
+    (for instance :meth:`AllocateResponse.association` of the previous slot)."""
+    if isinstance(hints, Mapping):
+        return [{"user": user, "server": server} for user, server in hints.items()]
+    return [hint.model_dump(mode="json") if isinstance(hint, WarmStart) else dict(hint) for hint in hints]
+
+
+def _allocate(request: CellRequest, options: CellOptions) -> _Call[AllocateResponse]:
+    return _Call("POST", "/allocate", _model(AllocateResponse), json=options.apply(request))
+
+
+def _allocate_batch(cells: BatchRequest | list[CellRequest], options: CellOptions) -> _Call[BatchResponse]:
+    items: list[CellRequest] = list(cells.cells) if isinstance(cells, BatchRequest) else list(cells)
+    return _Call("POST", "/allocate/batch", _model(BatchResponse), json={"cells": [options.apply(c) for c in items]})
 
 
 def _finetune(request: FinetuneRequest | Mapping[str, Any] | None) -> _Call[FinetuneAccepted]:
@@ -292,9 +329,34 @@ class LognnClient(_Base):
             self._sleep(delay)
             attempt += 1
 
-    def allocate(self, request: AllocateRequest | Mapping[str, Any], *, solver: str | None = None) -> AllocateResponse:
-        """``POST /allocate``; ``solver`` overrides the request's own."""
-        return self._send(_allocate(request, solver))
+    def allocate(
+        self,
+        request: CellRequest,
+        *,
+        solver: str | None = None,
+        model_version: str | None = None,
+        time_budget_ms: float | None = None,
+        warm_start: WarmStartHints | None = None,
+    ) -> AllocateResponse:
+        """``POST /allocate``. Each keyword, when given, overrides the request's own field:
+        ``solver``; ``model_version`` pins the version that answers (:class:`NotFound` when the
+        store has none of that name); ``time_budget_ms`` caps iterative solvers; ``warm_start``
+        is the previous slot's association (e.g. ``previous_answer.association()``)."""
+        options = CellOptions(solver, model_version, time_budget_ms, warm_start)
+        return self._send(_allocate(request, options))
+
+    def allocate_batch(
+        self,
+        cells: BatchRequest | list[CellRequest],
+        *,
+        solver: str | None = None,
+        model_version: str | None = None,
+        time_budget_ms: float | None = None,
+    ) -> BatchResponse:
+        """``POST /allocate/batch``: one answer per cell, in order; a cell the service refuses is an
+        :class:`~clients.models.ErrorItem` in ``results`` (never an exception). The keywords
+        override every cell's own field."""
+        return self._send(_allocate_batch(cells, CellOptions(solver, model_version, time_budget_ms)))
 
     def finetune(self, request: FinetuneRequest | Mapping[str, Any] | None = None) -> FinetuneAccepted:
         """``POST /finetune``: start a background job (202)."""
@@ -414,9 +476,26 @@ class AsyncLognnClient(_Base):
             attempt += 1
 
     async def allocate(
-        self, request: AllocateRequest | Mapping[str, Any], *, solver: str | None = None
+        self,
+        request: CellRequest,
+        *,
+        solver: str | None = None,
+        model_version: str | None = None,
+        time_budget_ms: float | None = None,
+        warm_start: WarmStartHints | None = None,
     ) -> AllocateResponse:
-        return await self._send(_allocate(request, solver))
+        options = CellOptions(solver, model_version, time_budget_ms, warm_start)
+        return await self._send(_allocate(request, options))
+
+    async def allocate_batch(
+        self,
+        cells: BatchRequest | list[CellRequest],
+        *,
+        solver: str | None = None,
+        model_version: str | None = None,
+        time_budget_ms: float | None = None,
+    ) -> BatchResponse:
+        return await self._send(_allocate_batch(cells, CellOptions(solver, model_version, time_budget_ms)))
 
     async def finetune(self, request: FinetuneRequest | Mapping[str, Any] | None = None) -> FinetuneAccepted:
         return await self._send(_finetune(request))

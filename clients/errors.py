@@ -4,9 +4,9 @@
 
     LognnError
     ├── TransportError          the request never got an HTTP answer (refused, reset, timed out)
-    ├── ResponseFormatError     a 2xx answer whose body does not match the SPEC schema
+    ├── ResponseFormatError     a 2xx answer whose body does not match the contract (docs/API.md)
     ├── WaitTimeout             wait_for_job gave up before the job finished
-    └── ApiError                the service answered with a SPEC error body (or a bare 4xx/5xx)
+    └── ApiError                the service answered with the error body of docs/API.md (or a bare 4xx/5xx)
         ├── ValidationError     422  invalid input
         ├── PayloadTooLarge     413  over the size limits
         ├── Unauthorized        401  missing or wrong bearer token
@@ -16,7 +16,7 @@
         ├── Overloaded          429 / 503, carries ``retry_after`` seconds from ``Retry-After``
         └── ServerError         any other 5xx
 
-An :class:`ApiError` carries the SPEC error body: ``status`` (HTTP code), ``code`` (the
+An :class:`ApiError` carries the error body: ``status`` (HTTP code), ``code`` (the
 machine-readable ``error.code``), ``message`` and ``details`` (the ``error.details`` list).
 """
 

@@ -1,7 +1,10 @@
 """A dynamic MEC cell served by hovering drones, in SI units (the simulator's world).
 
-The cell is a square area. Users move by random waypoint; drones arrive and depart (at
-least one always stays); every slot each user has a new task; channel gains follow
+The cell is a square area that the drones hover over; users roam a little beyond it
+(``roam_margin_m``), so a user may leave every drone's coverage: it then has no link and,
+unless its device has a CPU (a share ``local_cpu_share`` of users do), it is unserved for
+that slot. Users move by random waypoint; drones arrive and depart (at least one always
+stays); every slot each user has a new task; channel gains follow
 distance path loss with log-normal shadowing, ``h = g0 (d0 / dist)^alpha 10^(X / 10)`` with
 ``X ~ N(0, sigma_dB^2)``, in real units (bits, cycles/s, watts, a thermal noise floor), so
 the service's normalisation is exercised. :mod:`clients.simulate` drives the service over it.
@@ -10,7 +13,7 @@ Only numpy is used here.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -22,8 +25,10 @@ class CellConfig:
     """Physical set-up of the cell, in SI units."""
 
     area_m: float = 1000.0
+    # Users roam this far beyond the drones' square on every side, so some leave coverage.
+    roam_margin_m: float = 150.0
     altitude_m: float = 100.0
-    # A drone links the users within this horizontal radius; each user's nearest drone always links.
+    # A drone links the users within this horizontal radius, and no one farther.
     coverage_m: float = 450.0
     speed_mps: tuple[float, float] = (1.0, 15.0)
     slot_s: float = 1.0
@@ -37,14 +42,21 @@ class CellConfig:
     p_max_w: float = 0.2
     cycles_per_bit: float = 1000.0
     task_bits: tuple[float, float] = (0.2e6, 2e6)
+    # Each slot a user's task is this mix of its previous one and a fresh draw (0: independent
+    # tasks every slot); workloads persist, so consecutive cells are alike.
+    task_persistence: float = 0.8
     server_cpu_hz: tuple[float, float] = (2e9, 8e9)
+    # The share of users whose device can compute, and its CPU (cycles/s).
+    local_cpu_share: float = 0.5
+    local_cpu_hz: tuple[float, float] = (0.5e9, 2e9)
     arrival_prob: float = 0.1
     departure_prob: float = 0.03
     max_servers: int = 20
 
     def __post_init__(self) -> None:
-        if not (0 <= self.arrival_prob <= 1 and 0 <= self.departure_prob <= 1):
-            raise ValueError("arrival_prob and departure_prob must be probabilities in [0, 1]")
+        shares = (self.arrival_prob, self.departure_prob, self.local_cpu_share, self.task_persistence)
+        if not all(0 <= p <= 1 for p in shares):
+            raise ValueError("arrival_prob, departure_prob, local_cpu_share and task_persistence must be in [0, 1]")
         if self.max_servers < 1:
             raise ValueError("max_servers must be >= 1")
 
@@ -85,9 +97,11 @@ class MecCell:
         self.config = config
         self.rng = np.random.default_rng(seed)
         self.user_ids = [f"u{i + 1}" for i in range(num_users)]
-        self.user_pos = self._points(num_users)
-        self.waypoint = self._points(num_users)
+        self.user_pos = self._roaming_points(num_users)
+        self.waypoint = self._roaming_points(num_users)
         self.speed = self._speeds(num_users)
+        has_cpu = self.rng.random(num_users) < config.local_cpu_share
+        self.local_cpu = np.where(has_cpu, self.rng.uniform(*config.local_cpu_hz, size=num_users), 0.0)
         self.server_ids: list[str] = []
         self.server_pos = np.empty((0, 2))
         self.server_cpu = np.empty(0)
@@ -106,6 +120,10 @@ class MecCell:
 
     def _points(self, count: int) -> np.ndarray:
         return self.rng.uniform(0.0, self.config.area_m, size=(count, 2))
+
+    def _roaming_points(self, count: int) -> np.ndarray:
+        margin = self.config.roam_margin_m
+        return self.rng.uniform(-margin, self.config.area_m + margin, size=(count, 2))
 
     def _speeds(self, count: int) -> np.ndarray:
         return self.rng.uniform(*self.config.speed_mps, size=count)
@@ -129,7 +147,7 @@ class MecCell:
         self.user_pos[walking] += offset[walking] * (stride[walking] / distance[walking])[:, None]
         self.user_pos[arrived] = self.waypoint[arrived]
         count = int(arrived.sum())
-        self.waypoint[arrived] = self._points(count)
+        self.waypoint[arrived] = self._roaming_points(count)
         self.speed[arrived] = self._speeds(count)
 
     def churn_servers(self) -> tuple[list[str], list[str]]:
@@ -147,27 +165,34 @@ class MecCell:
             arrived.append(self.server_ids[-1])
         return arrived, departed
 
+    def reconfigure(self, **changes: float) -> None:
+        """Change the physics from the next slot on (a regime shift: e.g. ``path_loss_exponent``)."""
+        self.config = replace(self.config, **changes)
+
     def step(self) -> None:
-        """Advance one slot: movement, drone churn and a fresh task for every user."""
+        """Advance one slot: movement, drone churn and a new task for every user."""
         self.move_users()
         self.churn_servers()
-        self.task_bits = self._tasks()
+        keep = self.config.task_persistence
+        self.task_bits = keep * self.task_bits + (1 - keep) * self._tasks()
 
     def gains(self) -> np.ndarray:
-        """[N, M] linear gains; 0 where a user is out of a drone's coverage (nearest drone excepted)."""
+        """[N, M] linear gains; 0 where a user is out of a drone's coverage."""
         horizontal = np.linalg.norm(self.user_pos[:, None, :] - self.server_pos[None, :, :], axis=2)
         distance = np.hypot(horizontal, self.config.altitude_m)
         gain = path_gain(distance, self.config, self.rng)
-        covered = horizontal <= self.config.coverage_m
-        covered[np.arange(self.num_users), horizontal.argmin(axis=1)] = True
-        return np.where(covered, gain, 0.0)
+        return np.where(horizontal <= self.config.coverage_m, gain, 0.0)
 
     def request(self, solver: str | None = None) -> AllocateRequest:
-        """This slot's scenario as a sparse-links ``/allocate`` body."""
+        """This slot's scenario as a sparse-links ``/allocate`` body; a device with a CPU sends it
+        as ``local_cpu``."""
         gain = self.gains()
         users, servers = np.nonzero(gain)
         return AllocateRequest(
-            users=[User(id=uid, task_size=float(d)) for uid, d in zip(self.user_ids, self.task_bits)],
+            users=[
+                User(id=uid, task_size=float(d), local_cpu=float(f) if f > 0 else None)
+                for uid, d, f in zip(self.user_ids, self.task_bits, self.local_cpu)
+            ],
             servers=[Server(id=sid, cpu=float(f)) for sid, f in zip(self.server_ids, self.server_cpu)],
             links=[
                 Link(user=self.user_ids[i], server=self.server_ids[j], gain=float(gain[i, j]))

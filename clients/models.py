@@ -1,4 +1,4 @@
-"""Typed request and response bodies of the HTTP contract (SPEC section 3).
+"""Typed request and response bodies of the HTTP contract (docs/API.md).
 
 Request models forbid unknown fields, as the service does, so a typo fails on the caller's
 side. Response models ignore fields they do not know, so a newer service that adds a
@@ -132,15 +132,39 @@ class AllocateResponse(_Response):
     predicted_delay: DelaySummary
     inference_ms: float
 
+    def association(self) -> dict[str, str | None]:
+        """Each served user's main option: the server of its largest offload, or None when that
+        is its own CPU; pass it as the next slot's ``warm_start``."""
+        best: dict[str, LinkAllocation] = {}
+        for row in self.allocations:
+            if row.offload > 0 and (row.user not in best or row.offload > best[row.user].offload):
+                best[row.user] = row
+        return {user: row.server for user, row in best.items()}
+
 
 class ErrorItem(_Response):
     """One cell's error in a batch answer: the service's error body."""
 
     error: dict[str, Any]
 
+    @property
+    def code(self) -> str:
+        return str(self.error.get("code", ""))
+
+    @property
+    def message(self) -> str:
+        return str(self.error.get("message", ""))
+
 
 class BatchResponse(_Response):
+    """One item per cell, in order: an :class:`AllocateResponse` or an :class:`ErrorItem`."""
+
     results: list[AllocateResponse | ErrorItem]
+
+    @property
+    def answers(self) -> list[AllocateResponse | None]:
+        """The answers, None where that cell was refused."""
+        return [item if isinstance(item, AllocateResponse) else None for item in self.results]
 
 
 class FinetuneAccepted(_Response):

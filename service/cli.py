@@ -1,10 +1,15 @@
-"""The ``lognn`` console script: one parser, each command group registered by its own module."""
+"""The ``lognn`` console script: one parser, each command group registered by its own module.
+
+Every parser shows each flag's default in its help (:class:`HelpfulParser`); results go to
+stdout, progress bars and notes to stderr.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from collections.abc import Sequence
+from importlib import metadata
 
 from clients import cli as client_commands
 from service import bench
@@ -13,10 +18,29 @@ from service.commands import serve, train
 # Each module exposes ``register(subparsers)``, adding its commands with
 # ``set_defaults(handler=...)``; a handler takes the parsed args and returns an exit code.
 COMMAND_MODULES = (serve, train, bench, client_commands)
+DISTRIBUTION = "lognn-service"
+
+
+class HelpfulParser(argparse.ArgumentParser):
+    """An ArgumentParser whose help lists every default; its subparsers are HelpfulParsers too
+    (``add_subparsers`` builds them with the parent's class)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def version_text() -> str:
+    try:
+        version = metadata.version(DISTRIBUTION)
+    except metadata.PackageNotFoundError:  # a source checkout that was never installed
+        version = "unknown (not installed)"
+    return f"lognn {version}"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lognn", description="LOGNN edge-computing allocation service")
+    parser = HelpfulParser(prog="lognn", description="LOGNN edge-computing allocation service")
+    parser.add_argument("--version", action="version", version=version_text(), help="print the version and exit")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in COMMAND_MODULES:
         module.register(subparsers)

@@ -1,53 +1,116 @@
-"""Prometheus metrics of one app instance, in its own registry (so tests can build many apps)."""
+"""Prometheus metrics of one app instance, in its own registry (so tests can build many apps).
+
+docs/OPERATIONS.md lists every series and has a Grafana dashboard that uses them.
+"""
 
 from __future__ import annotations
 
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
+from collections.abc import Callable
+
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    GCCollector,
+    Histogram,
+    Info,
+    PlatformCollector,
+    ProcessCollector,
+    disable_created_metrics,
+    generate_latest,
+)
+
+# A ``*_created`` timestamp per series doubles the exposition and no dashboard reads it.
+disable_created_metrics()
 
 # Loopback /allocate sits around a few milliseconds; the tail reaches GA's seconds.
 LATENCY_BUCKETS = (0.001, 0.002, 0.004, 0.006, 0.008, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
+# Relative gaps to local-search: 0 is a tie, 0.05 is 5 % worse.
+GAP_BUCKETS = (-0.05, -0.01, 0.0, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 
 
 class Metrics:
     content_type = CONTENT_TYPE_LATEST
 
     def __init__(self) -> None:
-        self.registry = CollectorRegistry()
+        self.registry = registry = CollectorRegistry()
+        ProcessCollector(registry=registry)
+        PlatformCollector(registry=registry)
+        GCCollector(registry=registry)
         self.request_latency = Histogram(
             "lognn_http_request_duration_seconds",
-            "HTTP request latency by route, solver and status",
-            ["route", "method", "solver", "status"],
+            "HTTP request latency by route, solver, winning lognn pipeline and status",
+            ["route", "method", "solver", "pipeline", "status"],
             buckets=LATENCY_BUCKETS,
-            registry=self.registry,
+            registry=registry,
         )
         self.inference_time = Histogram(
             "lognn_inference_seconds",
-            "solver wall time inside /allocate",
-            ["solver"],
+            "solver wall time inside /allocate, by solver and winning lognn pipeline",
+            ["solver", "pipeline"],
             buckets=LATENCY_BUCKETS,
-            registry=self.registry,
+            registry=registry,
         )
-        self.in_flight = Gauge("lognn_http_requests_in_flight", "HTTP requests being served", registry=self.registry)
+        self.pipeline_wins = Counter(
+            "lognn_pipeline_wins_total",
+            "lognn answers by the candidate that won on the exact objective ('network' or 'best-snr floor')",
+            ["pipeline"],
+            registry=registry,
+        )
+        self.in_flight = Gauge("lognn_http_requests_in_flight", "HTTP requests being served", registry=registry)
+        self.errors = Counter(
+            "lognn_http_errors_total",
+            "error answers by route, status and error code",
+            ["route", "status", "code"],
+            registry=registry,
+        )
         self.finetune_jobs = Counter(
-            "lognn_finetune_jobs_total", "finished fine-tune jobs by outcome", ["outcome"], registry=self.registry
+            "lognn_finetune_jobs_total", "finished fine-tune jobs by outcome", ["outcome"], registry=registry
         )
-        self.active_model = Info("lognn_active_model", "the model version serving /allocate", registry=self.registry)
-        self.ready = Gauge("lognn_ready", "1 once the model is loaded and warmed up", registry=self.registry)
+        self.finetune_running = Gauge(
+            "lognn_finetune_running", "1 while a fine-tune job is queued or running", registry=registry
+        )
+        self.active_model = Info("lognn_active_model", "the model version serving /allocate", registry=registry)
+        self.ready = Gauge("lognn_ready", "1 once the model is loaded and warmed up", registry=registry)
         self.fallbacks = Counter(
             "lognn_solver_fallbacks_total",
             "/allocate calls answered by the fallback solver, by reason",
             ["reason"],
-            registry=self.registry,
+            registry=registry,
         )
-        self.active_model.info({"version": "none"})
+        self.quality_gap = Gauge(
+            "lognn_quality_gap",
+            "mean relative delay gap to local-search over the last sampled answers (LOGNN_QUALITY_SAMPLE)",
+            ["solver"],
+            registry=registry,
+        )
+        self.quality_gaps = Histogram(
+            "lognn_quality_gap_ratio",
+            "relative delay gap to local-search of each sampled answer",
+            ["solver"],
+            buckets=GAP_BUCKETS,
+            registry=registry,
+        )
+        self.quality_samples = Counter(
+            "lognn_quality_samples_total",
+            "sampled answers by outcome: measured, or skipped because the sampler was busy",
+            ["solver", "outcome"],
+            registry=registry,
+        )
+        self.active_model.info({"version": "none", "parent": "none", "created_at": "none"})
+
+    def watch_jobs(self, busy: Callable[[], bool]) -> None:
+        """Read ``lognn_finetune_running`` from ``busy()`` at every scrape."""
+        self.finetune_running.set_function(lambda: float(busy()))
 
     def set_active(self, version: str | None, manifest: dict | None) -> None:
         manifest = manifest or {}
         self.active_model.info(
             {
                 "version": version or "none",
-                "parent": str(manifest.get("parent")),
-                "created_at": str(manifest.get("created_at")),
+                "parent": str(manifest.get("parent") or "none"),
+                "created_at": str(manifest.get("created_at") or "none"),
             }
         )
 

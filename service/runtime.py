@@ -29,6 +29,7 @@ from service.core.postprocess import decide
 from service.core.problem import Allocation, DelayReport, NumericalRangeError, Scenario, checked_report, collate
 from service.jobs import JobRunner
 from service.metrics import Metrics
+from service.quality import QualitySampler
 from service.settings import Settings
 from service.solvers import SOLVERS, SolverContext, SolverSpec
 from service.storage import open_store
@@ -116,6 +117,8 @@ class Service:
             on_candidate=self._activate_candidate,
             on_finished=lambda status: self.metrics.finetune_jobs.labels(status).inc(),
         )
+        metrics.watch_jobs(self.jobs.busy)
+        self.quality = QualitySampler(settings.quality_sample, metrics)
 
     @property
     def model_version(self) -> str | None:
@@ -258,7 +261,7 @@ class Service:
         started = time.perf_counter()
         answer = spec.solve(scenario, context)
         elapsed = time.perf_counter() - started
-        self.metrics.inference_time.labels(spec.name).observe(elapsed)
+        self._observe(spec.name, answer.pipeline, elapsed)
         exact = answer.allocation.to(torch.float64)
         report, problems = checked_report(scenario, exact)
         if report is None or problems:
@@ -290,9 +293,14 @@ class Service:
             if report is None or problems:
                 solutions.append(self._solve_or_error(scenario, option))
                 continue
-            self.metrics.inference_time.labels("lognn").observe(elapsed)
+            self._observe("lognn", decision.source[index], elapsed)
             solutions.append(Solution("lognn", serving.version, exact, report, elapsed, decision.source[index]))
         return solutions
+
+    def _observe(self, solver: str, pipeline: str | None, elapsed: float) -> None:
+        self.metrics.inference_time.labels(solver, pipeline or "").observe(elapsed)
+        if pipeline:
+            self.metrics.pipeline_wins.labels(pipeline).inc()
 
     def _solve_or_error(self, scenario: Scenario, options: SolveOptions) -> Solution | Exception:
         try:
@@ -305,5 +313,6 @@ class Service:
             self.recent_traffic.append(scenario)
 
     def shutdown(self) -> None:
+        self.quality.shutdown()
         self.jobs.shutdown()
         self.executor.shutdown(wait=True, cancel_futures=True)

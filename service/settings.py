@@ -42,6 +42,17 @@ class Settings(BaseSettings):
 
     api_token: SecretStr | None = None
     admin_token: SecretStr | None = None
+    public_routes: set[Literal["models", "metrics"]] = Field(
+        set(),
+        description="read routes left open when tokens are set (otherwise they need the API or the admin token)",
+    )
+    quality_sample: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="fraction of model-solver /allocate answers compared with local-search off the request "
+        "path, for the lognn_quality_gap metric (0: off)",
+    )
 
     recent_traffic: int = Field(256, ge=0, description="scenarios kept from /allocate for fine-tuning")
     pinned_models: int = Field(

@@ -1,4 +1,9 @@
-"""Typed dependencies of the routes: the settings, the service and the bearer-token guards."""
+"""Typed dependencies of the routes: the settings, the service and the bearer-token guards.
+
+The guards are FastAPI security dependencies (``HTTPBearer``), so /openapi.json declares the
+two bearer schemes on the routes they protect and /docs has an Authorize button; the checks
+themselves are ours, to answer 401 and 403 in the service's error body.
+"""
 
 from __future__ import annotations
 
@@ -6,12 +11,25 @@ import hmac
 from collections.abc import Callable
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Request, Security
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import SecretStr
 
 from service.runtime import Service
 from service.settings import Settings
 
 from .errors import ApiError
+
+API_SCHEME = HTTPBearer(
+    scheme_name="apiToken",
+    description="LOGNN_API_TOKEN: /allocate, and the read routes (/models, /metrics) unless they are public",
+    auto_error=False,
+)
+ADMIN_SCHEME = HTTPBearer(
+    scheme_name="adminToken",
+    description="LOGNN_ADMIN_TOKEN: /finetune, job status and cancellation, activation; also opens the read routes",
+    auto_error=False,
+)
 
 
 def get_settings(request: Request) -> Settings:
@@ -26,25 +44,48 @@ def get_service(request: Request) -> Service:
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 ServiceDep = Annotated[Service, Depends(get_service)]
+Credentials = HTTPAuthorizationCredentials | None
 
 
-def _bearer_guard(kind: str) -> Callable[[Request, Settings], None]:
-    def check(request: Request, settings: SettingsDep) -> None:
-        expected = settings.api_token if kind == "api" else settings.admin_token
-        if expected is None:
-            return
-        scheme, _, token = request.headers.get("authorization", "").partition(" ")
-        if scheme.lower() != "bearer" or not token.strip():
-            raise ApiError(
-                401,
-                f"this endpoint needs 'Authorization: Bearer <{kind} token>'",
-                headers={"WWW-Authenticate": "Bearer"},
-            )
-        if not hmac.compare_digest(token.strip().encode(), expected.get_secret_value().encode()):
-            raise ApiError(403, f"the bearer token is not the {kind} token")
+def _matches(credentials: Credentials, token: SecretStr | None) -> bool:
+    return (
+        token is not None
+        and credentials is not None
+        and hmac.compare_digest(credentials.credentials.strip().encode(), token.get_secret_value().encode())
+    )
+
+
+def _check(credentials: Credentials, accepted: list[SecretStr], kind: str) -> None:
+    """401 without a bearer token, 403 when it is none of ``accepted``."""
+    if credentials is None or not credentials.credentials.strip():
+        raise ApiError(
+            401, f"this endpoint needs 'Authorization: Bearer <{kind} token>'", headers={"WWW-Authenticate": "Bearer"}
+        )
+    if not any(_matches(credentials, token) for token in accepted):
+        raise ApiError(403, f"the bearer token is not the {kind} token")
+
+
+def require_api_token(settings: SettingsDep, credentials: Annotated[Credentials, Security(API_SCHEME)]) -> None:
+    if settings.api_token is not None:
+        _check(credentials, [settings.api_token], "api")
+
+
+def require_admin_token(settings: SettingsDep, credentials: Annotated[Credentials, Security(ADMIN_SCHEME)]) -> None:
+    if settings.admin_token is not None:
+        _check(credentials, [settings.admin_token], "admin")
+
+
+def read_guard(route: str) -> Callable[..., None]:
+    """The guard of a read route (``models`` or ``metrics``): open when no token is set or the
+    route is listed in ``LOGNN_PUBLIC_ROUTES``; otherwise the API or the admin token."""
+
+    def check(
+        settings: SettingsDep,
+        api: Annotated[Credentials, Security(API_SCHEME)],
+        admin: Annotated[Credentials, Security(ADMIN_SCHEME)],
+    ) -> None:
+        accepted = [token for token in (settings.api_token, settings.admin_token) if token is not None]
+        if accepted and route not in settings.public_routes:
+            _check(api or admin, accepted, "api or admin")
 
     return check
-
-
-require_api_token = _bearer_guard("api")
-require_admin_token = _bearer_guard("admin")

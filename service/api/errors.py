@@ -1,7 +1,8 @@
-"""The SPEC error body ``{"error": {"code", "message", "details"}}`` and the handlers that make it.
+"""The error body ``{"error": {"code", "message", "details"}}`` (docs/API.md) and the handlers that make it.
 
 Every failure, from a pydantic location to an unknown route, leaves the service as this
-one shape, so clients need a single parser.
+one shape, so clients need a single parser. Each handler also leaves the code in the request's
+state, where the middleware reads it for the access log and ``lognn_http_errors_total``.
 """
 
 from __future__ import annotations
@@ -62,11 +63,13 @@ def invalid(problems: list[tuple[str | None, str]], status: int = 422, code: str
 
 
 def error_body(error: ApiError) -> dict:
-    """The SPEC error body of ``error``."""
+    """The error body of ``error``."""
     return {"error": {"code": error.code, "message": error.message, "details": error.details}}
 
 
-def error_response(error: ApiError) -> JSONResponse:
+def error_response(error: ApiError, request: Request | None = None) -> JSONResponse:
+    if request is not None:
+        request.state.error_code = error.code
     return JSONResponse(error_body(error), status_code=error.status, headers=error.headers)
 
 
@@ -108,19 +111,19 @@ def validation_problems(errors: list[dict], prefix: str = "") -> list[tuple[str 
 def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, error: ApiError) -> JSONResponse:
-        return error_response(error)
+        return error_response(error, request)
 
     @app.exception_handler(RequestValidationError)
     async def _request_validation(request: Request, error: RequestValidationError) -> JSONResponse:
-        return error_response(invalid(validation_problems(list(error.errors()))))
+        return error_response(invalid(validation_problems(list(error.errors()))), request)
 
     @app.exception_handler(ValidationError)
     async def _validation(request: Request, error: ValidationError) -> JSONResponse:
-        return error_response(invalid(validation_problems(error.errors())))
+        return error_response(invalid(validation_problems(error.errors())), request)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, error: StarletteHTTPException) -> JSONResponse:
         message = error.detail if isinstance(error.detail, str) else STATUS_CODES.get(error.status_code, "error")
         if error.status_code == 404 and message == "Not Found":
             message = f"no route {request.method} {request.url.path}"
-        return error_response(ApiError(error.status_code, message, headers=dict(error.headers or {})))
+        return error_response(ApiError(error.status_code, message, headers=dict(error.headers or {})), request)

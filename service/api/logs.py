@@ -1,4 +1,8 @@
-"""Structured logs: one JSON object per line, each carrying the request id it belongs to."""
+"""Structured logs: one JSON object per line, each carrying the request id it belongs to.
+
+Python warnings and uncaught exceptions (in any thread) are logged too, so nothing else
+writes to stderr and every line stays one JSON object.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import contextvars
 import json
 import logging
 import sys
+import threading
 from datetime import UTC, datetime
 
 request_id_var: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
@@ -49,3 +54,21 @@ def configure_logging(level: str = "info") -> None:
         logger = logging.getLogger(name)
         logger.handlers[:] = []
         logger.propagate = True
+    logging.captureWarnings(True)
+    sys.excepthook = _log_uncaught
+    threading.excepthook = _log_uncaught_in_thread
+
+
+def _log_uncaught(kind, value, traceback) -> None:
+    logging.getLogger("service.uncaught").critical("uncaught %s", kind.__name__, exc_info=(kind, value, traceback))
+
+
+def _log_uncaught_in_thread(args: threading.ExceptHookArgs) -> None:
+    if args.exc_type is SystemExit:
+        return
+    logging.getLogger("service.uncaught").error(
+        "uncaught %s in thread %s",
+        args.exc_type.__name__,
+        args.thread.name if args.thread else "?",
+        exc_info=(args.exc_type, args.exc_value, args.exc_traceback),  # type: ignore[arg-type]
+    )

@@ -1,7 +1,8 @@
 """The one ASGI middleware around every request: request id, X-Model-Version, metrics, access log.
 
-It also turns an unhandled exception into the SPEC error body (500) itself, so even that
-answer carries ``X-Model-Version`` and ``X-Request-ID``.
+It also turns an unhandled exception into the error body (500) itself, so even that
+answer carries ``X-Model-Version`` and ``X-Request-ID``. An error answer's access line and
+``lognn_http_errors_total`` carry its code, which the error handlers leave in the request state.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ class ServiceMiddleware:
         request_id = _incoming_request_id(scope) or uuid.uuid4().hex
         token = request_id_var.set(request_id)
         started = time.perf_counter()
-        status = {"code": 500, "sent": False}
+        status: dict = {"code": 500, "sent": False, "error_code": None}
 
         async def send_with_headers(message) -> None:
             if message["type"] == "http.response.start":
@@ -55,31 +56,35 @@ class ServiceMiddleware:
             log.exception("unhandled error in %s %s", scope["method"], scope["path"])
             if status["sent"]:
                 raise
+            status["error_code"] = "internal_error"
             await _send_internal_error(send_with_headers)
         finally:
             self.metrics.in_flight.dec()
-            self._record(scope, status["code"], time.perf_counter() - started)
+            self._record(scope, status["code"], status["error_code"], time.perf_counter() - started)
             request_id_var.reset(token)
 
-    def _record(self, scope, status: int, elapsed: float) -> None:
+    def _record(self, scope, status: int, error_code: str | None, elapsed: float) -> None:
         route = scope.get("route")
         route_path = getattr(route, "path", None) or "unmatched"
-        solver = (scope.get("state") or {}).get("solver", "")
-        self.metrics.request_latency.labels(route_path, scope["method"], solver, str(status)).observe(elapsed)
-        log.info(
-            "%s %s %d",
-            scope["method"],
-            scope["path"],
-            status,
-            extra={
-                "method": scope["method"],
-                "path": scope["path"],
-                "route": route_path,
-                "status": status,
-                "solver": solver or None,
-                "duration_ms": round(elapsed * 1000, 3),
-            },
-        )
+        state = scope.get("state") or {}
+        solver, pipeline = state.get("solver") or "", state.get("pipeline") or ""
+        error_code = error_code or state.get("error_code")
+        self.metrics.request_latency.labels(route_path, scope["method"], solver, pipeline, str(status)).observe(elapsed)
+        if status >= 400:
+            self.metrics.errors.labels(route_path, str(status), error_code or "error").inc()
+        fields = {
+            "method": scope["method"],
+            "path": scope["path"],
+            "route": route_path,
+            "status": status,
+            "solver": solver or None,
+            "duration_ms": round(elapsed * 1000, 3),
+        }
+        if pipeline:
+            fields["pipeline"] = pipeline
+        if status >= 400:
+            fields["error_code"] = error_code
+        log.info("%s %s %d", scope["method"], scope["path"], status, extra=fields)
 
 
 def _incoming_request_id(scope) -> str | None:

@@ -2,16 +2,16 @@
 
 Request bodies are read by :func:`read_raw_body` and :func:`parse_body` rather than by
 FastAPI, so the content type, the byte limit and strict JSON (no NaN or Infinity
-literals) are enforced before any parsing, and every failure gets the SPEC error body.
+literals) are enforced before any parsing, and every failure gets the error body of docs/API.md.
 """
 
 from __future__ import annotations
 
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from model_store.store import CorruptVersion, UnknownVersion
 from service.core.problem import NumericalRangeError
@@ -21,26 +21,45 @@ from service.runtime import Service, SolveOptions, UnanswerableCell, UnknownMode
 from service.settings import Settings
 
 from .answers import response_body
-from .deps import ServiceDep, require_admin_token, require_api_token
+from .deps import ServiceDep, read_guard, require_admin_token, require_api_token
 from .errors import ApiError, error_body, invalid, validation_problems
 from .scenarios import ParsedScenario, bad_request, check_solver, read_scenario
 from .schemas import (
     AllocateRequest,
     AllocateResponse,
-    BatchRequest,
     BatchResponse,
     ErrorResponse,
     FinetuneAccepted,
     FinetuneRequest,
-    HealthOut,
+    LivenessOut,
     ModelOut,
     ModelsOut,
+    ReadinessOut,
 )
 
 router = APIRouter()
 Body = TypeVar("Body", bound=BaseModel)
 
-ERRORS = {status: {"model": ErrorResponse} for status in (401, 403, 413, 415, 422, 429)}
+ERROR_MEANINGS = {
+    401: "a token is configured and the request has none",
+    403: "the bearer token is not the right one",
+    404: "unknown job, or a pinned model_version the store has no good version of (model_version_not_found)",
+    409: "conflicts with the service's state",
+    413: "over the size limits",
+    415: "the body is not application/json",
+    422: "invalid input; details name every field",
+    429: "too many requests in flight; see Retry-After",
+    503: "no model is ready; see Retry-After",
+}
+
+
+def errors(*statuses: int) -> dict[int | str, dict]:
+    """OpenAPI ``responses`` for these error statuses, each with the error body."""
+    return {status: {"model": ErrorResponse, "description": ERROR_MEANINGS[status]} for status in statuses}
+
+
+ERRORS = errors(401, 403, 404, 413, 415, 422, 429)
+READ_ERRORS = errors(401, 403)
 
 
 async def read_raw_body(request: Request, settings: Settings) -> bytes:
@@ -109,6 +128,7 @@ async def allocate(request: Request, service: ServiceDep) -> Response:
         service.allocate_in_flight -= 1
     service.remember(parsed.scenario)
     request.state.solver = answer["solver"]
+    request.state.pipeline = answer["pipeline"]
     return JSONResponse(answer, headers={"X-Model-Version": answer["model_version"] or "none"})
 
 
@@ -124,6 +144,7 @@ def answer_cell(service: Service, body: AllocateRequest, prefix: str = "") -> tu
         solution = service.solve(parsed.scenario, body.solver, options)
     except (UnknownModelVersion, NumericalRangeError, UnanswerableCell) as error:
         raise solve_error(error, parsed, prefix) from None
+    service.quality.offer(parsed.scenario, solution)
     return parsed, response_body(parsed, solution)
 
 
@@ -193,15 +214,17 @@ async def allocate_batch(request: Request, service: ServiceDep) -> Response:
 
 
 def _allocate_batch(service: Service, raw: bytes) -> tuple[list[ParsedScenario], list[dict]]:
-    """Every cell's answer or error; the lognn cells of one model are solved together."""
-    body = parse_body(raw, BatchRequest)
-    check_batch_limits(body.cells, service.settings)
-    results: list[dict | None] = [None] * len(body.cells)
+    """Every cell's answer or error; the lognn cells of one model are solved together. The
+    envelope is parsed first and each cell on its own, so one malformed cell is that cell's error."""
+    envelope = parse_body(raw, RawBatch)
+    check_batch_limits(envelope.cells, service.settings)
+    results: list[dict | None] = [None] * len(envelope.cells)
     answered: list[ParsedScenario] = []
     together: dict[str | None, list[tuple[int, ParsedScenario, SolveOptions]]] = {}
-    for index, cell in enumerate(body.cells):
+    for index, raw_cell in enumerate(envelope.cells):
         prefix = f"cells[{index}]."
         try:
+            cell = read_cell(raw_cell, prefix)
             if cell.solver == "lognn":
                 parsed, options = prepare_cell(service, cell, prefix)
                 together.setdefault(cell.model_version, []).append((index, parsed, options))
@@ -213,22 +236,50 @@ def _allocate_batch(service: Service, raw: bytes) -> tuple[list[ParsedScenario],
         answered.append(parsed)
         results[index] = answer
     for group in together.values():
-        solutions = service.solve_lognn_together([p.scenario for _, p, _ in group], [o for _, _, o in group])
+        try:
+            solutions = service.solve_lognn_together([p.scenario for _, p, _ in group], [o for _, _, o in group])
+        except UnknownModelVersion as error:  # the group's pinned version: every cell of it
+            solutions = [error] * len(group)
         for (index, parsed, _), solution in zip(group, solutions, strict=True):
             if isinstance(solution, Exception):
                 results[index] = error_body(solve_error(solution, parsed, f"cells[{index}]."))
             else:
+                service.quality.offer(parsed.scenario, solution)
                 answered.append(parsed)
                 results[index] = response_body(parsed, solution)
     return answered, [result for result in results if result is not None]
 
 
-def check_batch_limits(cells: list[AllocateRequest], settings: Settings) -> None:
-    """413 when the batch as a whole is over the users, servers or links limits."""
-    users = sum(len(cell.users) for cell in cells)
-    servers = sum(len(cell.servers) for cell in cells)
+class RawBatch(BaseModel):
+    """A batch's envelope; its cells are validated one by one (:func:`read_cell`)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    cells: list[Any] = Field(min_length=1)
+
+
+def read_cell(raw: Any, prefix: str) -> AllocateRequest:
+    """One batch cell as an :class:`AllocateRequest`, or a 422 naming ``cells[k].<field>``."""
+    try:
+        return AllocateRequest.model_validate(raw)
+    except ValidationError as error:
+        raise invalid(validation_problems(error.errors(), prefix)) from None
+
+
+def _count(value: Any) -> int:
+    return len(value) if isinstance(value, list) else 0
+
+
+def check_batch_limits(raw_cells: list[Any], settings: Settings) -> None:
+    """413 when the batch as a whole is over the users, servers or links limits (counted on the
+    raw cells, before any of them is validated)."""
+    cells = [cell for cell in raw_cells if isinstance(cell, dict)]
+    users = sum(_count(cell.get("users")) for cell in cells)
+    servers = sum(_count(cell.get("servers")) for cell in cells)
     links = sum(
-        len(cell.users) * len(cell.servers) if cell.channel_gains is not None else len(cell.links or ())
+        _count(cell.get("users")) * _count(cell.get("servers"))
+        if cell.get("channel_gains") is not None
+        else _count(cell.get("links"))
         for cell in cells
     )
     problems: list[tuple[str | None, str]] = [
@@ -253,9 +304,8 @@ def check_batch_limits(cells: list[AllocateRequest], settings: Settings) -> None
     response_model=FinetuneAccepted,
     tags=["finetune"],
     responses={
-        **ERRORS,
-        409: {"model": ErrorResponse, "description": "a job is already running"},
-        503: {"model": ErrorResponse, "description": "no model is loaded"},
+        **errors(401, 403, 413, 415, 422, 409, 503),
+        409: {"model": ErrorResponse, "description": "a job is already queued or running"},
     },
     openapi_extra={
         "requestBody": {
@@ -349,7 +399,7 @@ def _conflict() -> ApiError:
     "/finetune/{job_id}",
     response_model=JobRecord,
     tags=["finetune"],
-    responses={404: {"model": ErrorResponse}},
+    responses=errors(401, 403, 404),
     dependencies=[Depends(require_admin_token)],
 )
 async def finetune_status(job_id: str, service: ServiceDep) -> JobRecord:
@@ -364,7 +414,7 @@ async def finetune_status(job_id: str, service: ServiceDep) -> JobRecord:
     "/finetune/{job_id}",
     response_model=JobRecord,
     tags=["finetune"],
-    responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
+    responses=errors(401, 403, 404, 409),
     dependencies=[Depends(require_admin_token)],
 )
 async def cancel_finetune(job_id: str, service: ServiceDep) -> JobRecord:
@@ -384,7 +434,13 @@ def _model_out(entry: dict, serving: str | None) -> dict:
     return {**entry, "serving": entry["version"] == serving}
 
 
-@router.get("/models", response_model=ModelsOut, tags=["models"])
+@router.get(
+    "/models",
+    response_model=ModelsOut,
+    tags=["models"],
+    responses=READ_ERRORS,
+    dependencies=[Depends(read_guard("models"))],
+)
 async def list_models(service: ServiceDep) -> dict:
     """Every version in the store with its metrics, lineage and health."""
     entries = await service.run(service.store.versions)
@@ -396,7 +452,13 @@ async def list_models(service: ServiceDep) -> dict:
     }
 
 
-@router.get("/models/active", response_model=ModelOut, tags=["models"], responses={503: {"model": ErrorResponse}})
+@router.get(
+    "/models/active",
+    response_model=ModelOut,
+    tags=["models"],
+    responses=errors(401, 403, 503),
+    dependencies=[Depends(read_guard("models"))],
+)
 async def active_model(service: ServiceDep) -> dict:
     """The version answering /allocate (the store's pointer, or its fallback when that is corrupt)."""
     serving = service.model_version
@@ -417,7 +479,7 @@ async def active_model(service: ServiceDep) -> dict:
     "/models/{version}/activate",
     response_model=ModelOut,
     tags=["models"],
-    responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse}},
+    responses={**errors(401, 403, 404, 409), 409: {"model": ErrorResponse, "description": "the version is corrupt"}},
     dependencies=[Depends(require_admin_token)],
 )
 async def activate_model(version: str, service: ServiceDep) -> dict:
@@ -435,21 +497,44 @@ async def activate_model(version: str, service: ServiceDep) -> dict:
 # -- health and metrics ----------------------------------------------------------------------
 
 
-@router.get("/healthz", response_model=HealthOut, tags=["operations"])
+@router.get("/healthz", response_model=LivenessOut, tags=["operations"])
 async def healthz() -> dict:
     """Liveness: the process answers."""
     return {"status": "ok"}
 
 
-@router.get("/readyz", response_model=HealthOut, tags=["operations"], responses={503: {"model": ErrorResponse}})
-async def readyz(service: ServiceDep) -> dict:
-    """Readiness: 503 until the model is loaded and warmed up."""
+@router.head("/healthz", tags=["operations"], response_class=Response)
+async def healthz_head() -> Response:
+    """Liveness for probes that send HEAD: 200, no body."""
+    return Response()
+
+
+def _check_ready(service: Service) -> None:
     if not service.ready:
         raise ApiError(503, service.not_ready_reason, headers={"Retry-After": str(service.settings.retry_after_s)})
+
+
+@router.get("/readyz", response_model=ReadinessOut, tags=["operations"], responses=errors(503))
+async def readyz(service: ServiceDep) -> dict:
+    """Readiness: 503 until the model is loaded and warmed up."""
+    _check_ready(service)
     return {"status": "ready", "model_version": service.model_version}
 
 
-@router.get("/metrics", tags=["operations"], response_class=Response)
+@router.head("/readyz", tags=["operations"], response_class=Response, responses=errors(503))
+async def readyz_head(service: ServiceDep) -> Response:
+    """Readiness for probes that send HEAD: 200 or 503, no body."""
+    _check_ready(service)
+    return Response()
+
+
+@router.get(
+    "/metrics",
+    tags=["operations"],
+    response_class=Response,
+    responses={**READ_ERRORS, 200: {"description": "Prometheus text format", "content": {"text/plain": {}}}},
+    dependencies=[Depends(read_guard("metrics"))],
+)
 async def metrics(service: ServiceDep) -> Response:
-    """Prometheus text format."""
+    """Prometheus text format (docs/OPERATIONS.md lists the series)."""
     return Response(service.metrics.render(), media_type=service.metrics.content_type)

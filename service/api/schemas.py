@@ -1,12 +1,15 @@
-"""Request and response bodies of the HTTP contract (SPEC section 3), separate from tensors.
+"""Request and response bodies of the HTTP contract (docs/API.md), separate from tensors.
 
 Every request model forbids unknown fields and non-finite numbers and is strict about
 types ("0.4" is not a number), so a malformed request fails here with a located error.
+Every field carries a description with its unit, which /openapi.json and /docs show; the
+model behind the units is docs/API.md, "The model". Optional request fields have no ``null``
+in the JSON schema (see :func:`optional`): omit a field to get its default.
 """
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -17,6 +20,21 @@ Positive = Annotated[float, Field(gt=0)]
 Gain = Annotated[float, Field(ge=0)]
 
 
+def _not_null(schema: dict[str, Any]) -> None:
+    """``anyOf: [X, null]`` with default null → X: the schema says "omit it", not "send null"."""
+    schema.pop("default", None)
+    branches = [branch for branch in schema.pop("anyOf", []) if branch != {"type": "null"}]
+    if len(branches) == 1:
+        schema.update(branches[0])
+    elif branches:
+        schema["anyOf"] = branches
+
+
+def optional(description: str) -> Any:
+    """An optional request field: absent means its documented default (the service accepts null too)."""
+    return Field(None, description=description, json_schema_extra=_not_null)
+
+
 class RequestModel(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
@@ -25,11 +43,10 @@ class UserIn(RequestModel):
     """A mobile user (device) with one task."""
 
     id: Identifier = Field(description="unique among the users")
-    task_size: Positive = Field(description="the task's size d_i, in bits (any unit works if used consistently)")
-    local_cpu: Positive | None = Field(
-        None,
-        description="the device's own CPU f_i^loc, in the unit of servers[].cpu (cycles/s); when given, part "
-        "or all of the task may run on the device. A user with no usable link and no local_cpu is unserved.",
+    task_size: Positive = Field(description="d_i, the task's size in bits (or any unit used consistently)")
+    local_cpu: Positive | None = optional(
+        "f_i^loc, the device's own CPU in cycles/s (the unit of servers[].cpu); when given, part or all of "
+        "the task may run on the device. A user with no positive-gain link and no local_cpu is unserved."
     )
 
 
@@ -37,7 +54,7 @@ class ServerIn(RequestModel):
     """An edge server with its own band and CPU."""
 
     id: Identifier = Field(description="unique among the servers")
-    cpu: Positive = Field(description="the server's CPU capacity f_j, in cycles/s, shared by its users")
+    cpu: Positive = Field(description="f_j, the server's CPU capacity in cycles/s, shared by the users it serves")
 
 
 class LinkIn(RequestModel):
@@ -45,7 +62,7 @@ class LinkIn(RequestModel):
 
     user: Identifier = Field(description="a users[].id")
     server: Identifier = Field(description="a servers[].id")
-    gain: Gain = Field(description="the channel power gain h_ij (linear, not dB); 0 means no link")
+    gain: Gain = Field(description="h_ij, the channel power gain (linear and dimensionless, not dB); 0 means no link")
 
 
 class WarmStartIn(RequestModel):
@@ -63,14 +80,18 @@ _DEFAULTS = Params()
 
 
 class ParamsIn(RequestModel):
-    """The cell's physical constants (docs/MODEL.md); every one defaults to the paper's value."""
+    """The cell's physical constants (docs/API.md, "The model"); each defaults to the paper's value."""
 
-    bandwidth: Positive = Field(_DEFAULTS.bandwidth, description="b, each server's own band, in Hz")
+    bandwidth: Positive = Field(
+        _DEFAULTS.bandwidth, description="b, the width of each server's own band in Hz (every server has one)"
+    )
     noise_power: Positive = Field(
         _DEFAULTS.noise_power, description="sigma^2, the noise power over one server's whole band, in W"
     )
-    cycles_per_bit: Positive = Field(_DEFAULTS.cycles_per_bit, description="c, CPU cycles per task bit")
-    p_max: Positive = Field(_DEFAULTS.p_max, description="each user's transmit power budget over all its links, in W")
+    cycles_per_bit: Positive = Field(_DEFAULTS.cycles_per_bit, description="c, the CPU cycles one task bit needs")
+    p_max: Positive = Field(
+        _DEFAULTS.p_max, description="each user's transmit power budget in W, summed over all its links"
+    )
 
 
 EXAMPLE_CELL = {
@@ -79,33 +100,49 @@ EXAMPLE_CELL = {
     "channel_gains": [[0.31, 0.05], [0.12, 0.6]],
 }
 
+# "Exactly one of channel_gains and links", for readers and generators of the schema.
+# A body with both matches both branches, so oneOf refuses it as the service does.
+ONE_LINK_FORM = [
+    {"title": "DenseCell", "required": ["channel_gains"]},
+    {"title": "SparseCell", "required": ["links"]},
+]
+
+
+def _one_link_form(schema: dict[str, Any]) -> None:
+    schema["oneOf"] = ONE_LINK_FORM
+    schema["examples"] = [EXAMPLE_CELL]
+
 
 class AllocateRequest(RequestModel):
     """One cell. Give exactly one of ``channel_gains`` (dense N×M) and ``links`` (sparse)."""
+
+    model_config = ConfigDict(json_schema_extra=_one_link_form)
 
     users: list[UserIn] = Field(min_length=1, description="the users; their order is the rows of channel_gains")
     servers: list[ServerIn] = Field(
         min_length=1, description="the servers; their order is the columns of channel_gains"
     )
-    channel_gains: list[list[Gain]] | None = Field(
-        None, description="dense N×M gains h_ij (linear), rows in users order, columns in servers order; 0 = no link"
+    channel_gains: list[list[Gain]] | None = optional(
+        "the dense form: N×M channel power gains h_ij (linear), rows in users order, columns in servers "
+        "order; 0 means no link"
     )
-    links: list[LinkIn] | None = Field(None, description="sparse links; an absent pair has no link")
-    params: ParamsIn | None = Field(None, description="physical constants; the paper's defaults when omitted")
-    solver: str = Field("lognn", description="lognn, lognn-refine, local-search, ga or equal-split")
-    model_version: Identifier | None = Field(
-        None,
-        description="pin the model version that answers (404 model_version_not_found when the store has "
-        "no good version of that name); default: the active one",
+    links: list[LinkIn] | None = optional(
+        "the sparse form: the links that exist, each pair at most once; an absent pair has no link"
     )
-    time_budget_ms: Annotated[float, Field(gt=0, le=600_000)] | None = Field(
-        None, description="cap on an iterative solver's time (local-search, lognn-refine, ga), in ms"
+    params: ParamsIn | None = optional("the physical constants; the paper's defaults when omitted")
+    solver: str = Field(
+        "lognn", description="lognn (default), lognn-refine, local-search, ga or equal-split (docs/SOLVERS.md)"
     )
-    warm_start: list[WarmStartIn] | None = Field(
-        None, description="the previous slot's association; iterative solvers start from it and never end worse"
+    model_version: Identifier | None = optional(
+        "pin the model version that answers (404 model_version_not_found when the store has no good version "
+        "of that name); default: the serving one"
     )
-
-    model_config = ConfigDict(json_schema_extra={"examples": [EXAMPLE_CELL]})
+    time_budget_ms: Annotated[float, Field(gt=0, le=600_000)] | None = optional(
+        "cap on an iterative solver's wall time (local-search, lognn-refine, ga), in ms; ignored by the others"
+    )
+    warm_start: list[WarmStartIn] | None = optional(
+        "the previous slot's association; iterative solvers start from it and never end worse than it"
+    )
 
 
 class AllocationOut(BaseModel):
@@ -113,36 +150,47 @@ class AllocationOut(BaseModel):
 
     user: str = Field(description="users[].id")
     server: str | None = Field(description="servers[].id, or null for the share computed on the device")
-    offload: float = Field(description="x_ij, the share of the task sent on this link (or computed locally)")
-    power: float = Field(description="p_ij, transmit power on this link, in W (0 for a local share)")
+    offload: float = Field(description="x_ij, the share of the task sent on this link (or computed locally), in [0, 1]")
+    power: float = Field(description="p_ij, the transmit power on this link in W (0 for a local share)")
     cpu: float = Field(
-        description="f_ij, the CPU the server gives this share, in cycles/s (local_cpu for a local share)"
+        description="f_ij, the CPU in cycles/s that the server gives this share (the device's local_cpu for a "
+        "local share)"
     )
 
 
 class UserDelayOut(BaseModel):
+    """One served user's delay and its two parts."""
+
     id: str = Field(description="users[].id")
-    delay: float = Field(description="D_i = transmission + computing, in seconds (task units / rate units)")
-    transmission_delay: float = Field(description="sum_j d_i x_ij / r_ij")
-    computing_delay: float = Field(description="sum_j c d_i x_ij / f_ij, plus c d_i x_i0 / f_i^loc")
+    delay: float = Field(description="D_i = transmission_delay + computing_delay, in s")
+    transmission_delay: float = Field(description="sum over links of d_i x_ij / r_ij, in s")
+    computing_delay: float = Field(description="sum over links of c d_i x_ij / f_ij, plus c d_i x_i0 / f_i^loc, in s")
 
 
 class DelaySummary(BaseModel):
-    mean: float = Field(description="mean over served users of D_i (the paper's figure)")
-    total: float = Field(description="sum over served users of D_i")
-    max: float = Field(description="the worst served user's D_i")
-    served: int = Field(description="the number of users the figures cover (all users but the unserved)")
+    """The objective over the served users."""
+
+    mean: float = Field(description="the mean over served users of D_i, in s (the paper's figure)")
+    total: float = Field(description="the sum over served users of D_i, in s")
+    max: float = Field(description="the largest D_i of a served user, in s")
+    served: int = Field(description="the number of users the figures cover (every user but the unserved)")
 
 
 class AllocateResponse(BaseModel):
-    model_version: str | None = Field(description="the model that served the request; null when none is loaded")
+    """A feasible allocation of one cell and the delay it gives."""
+
+    model_version: str | None = Field(description="the model version that answered; null when none is loaded")
     solver: str = Field(description="the solver that produced the answer (local-search while no model is ready)")
     pipeline: str | None = Field(
-        None, description="for lognn: which candidate won on the exact objective, 'network' or 'best-snr floor'"
+        None,
+        description="for lognn: the candidate that won on the exact objective, 'network' or 'best-snr floor'; "
+        "null for the other solvers",
     )
-    allocations: list[AllocationOut]
-    users: list[UserDelayOut] = Field(description="every served user's delay")
-    unserved: list[str] = Field(description="users with no usable link and no local CPU: no allocation, no delay")
+    allocations: list[AllocationOut] = Field(description="every link or local share with a nonzero decision")
+    users: list[UserDelayOut] = Field(description="every served user's delay, in users order")
+    unserved: list[str] = Field(
+        description="the users with no positive-gain link and no local_cpu: no allocation row, no delay"
+    )
     predicted_delay: DelaySummary = Field(description="the objective evaluated on exactly the returned numbers")
     inference_ms: float = Field(description="the solver's wall time inside the server, in ms")
 
@@ -150,65 +198,104 @@ class AllocateResponse(BaseModel):
 class BatchRequest(RequestModel):
     """Several cells in one request; each is answered on its own."""
 
-    cells: list[AllocateRequest] = Field(min_length=1, description="allocate bodies")
+    cells: list[AllocateRequest] = Field(
+        min_length=1, description="allocate bodies; the size limits apply to all of them together"
+    )
 
 
 class FinetuneRequest(RequestModel):
-    scenarios: list[AllocateRequest] = Field(default_factory=list)
-    use_recent_traffic: bool = True
-    steps: int = Field(200, ge=1)
-    learning_rate: Positive = 1e-4
-    seed: int = 0
+    """A fine-tune job; every field is optional."""
+
+    scenarios: list[AllocateRequest] = Field(
+        default_factory=list, description="allocate bodies to train and validate on (their solver is ignored)"
+    )
+    use_recent_traffic: bool = Field(
+        True, description="also use the last LOGNN_RECENT_TRAFFIC cells that /allocate answered"
+    )
+    steps: int = Field(200, ge=1, description="optimiser steps (at most LOGNN_FINETUNE_MAX_STEPS)")
+    learning_rate: Positive = Field(1e-4, description="Adam's learning rate")
+    seed: int = Field(0, description="seed of the held-out split and of training")
 
 
 class FinetuneAccepted(BaseModel):
-    job_id: str
-    status_url: str
+    """A job was queued."""
+
+    job_id: str = Field(description="the job's id")
+    status_url: str = Field(description="where GET and DELETE reach the job: /finetune/{job_id}")
 
 
 class ModelOut(BaseModel):
-    version: str
+    """One version of the model store."""
+
+    model_config = ConfigDict(protected_namespaces=())
+
+    version: str = Field(description="the version id")
     active: bool = Field(description="the store's active pointer names this version")
     serving: bool = Field(description="this service answers /allocate with this version")
     good: bool = Field(description="its manifest is readable and its weights match their sha256")
-    error: str | None = None
-    parent: str | None = None
-    lineage: list[str]
-    created_at: str | None = None
-    metrics: dict = Field(default_factory=dict)
-    training_data: dict = Field(default_factory=dict)
-    config: dict = Field(default_factory=dict)
-    sha256: str | None = None
+    error: str | None = Field(None, description="why the store refuses this version; null when good")
+    parent: str | None = Field(None, description="the version it was fine-tuned from; null for a trained one")
+    lineage: list[str] = Field(description="this version, then its parent, its parent's parent, ...")
+    created_at: str | None = Field(None, description="when it was published, ISO 8601 UTC")
+    metrics: dict = Field(
+        default_factory=dict,
+        description="its figures: a fine-tuned version has metrics.gate, the publish gate's held-out and "
+        "per-family reference-set mean delays (s) of the candidate and of its parent",
+    )
+    training_data: dict = Field(default_factory=dict, description="a summary of what it was trained on")
+    config: dict = Field(default_factory=dict, description="the network's architecture")
+    sha256: str | None = Field(None, description="sha256 of its weights file")
 
 
 class ModelsOut(BaseModel):
-    active: str | None
-    serving: str | None
-    versions: list[ModelOut]
+    """Every version in the store."""
+
+    active: str | None = Field(description="the version the store's active pointer names")
+    serving: str | None = Field(
+        description="the version answering /allocate (differs from active only when that one is corrupt)"
+    )
+    versions: list[ModelOut] = Field(description="every version, oldest first")
 
 
-class HealthOut(BaseModel):
-    status: str
-    model_version: str | None = None
-    detail: str | None = None
+class LivenessOut(BaseModel):
+    """The process answers."""
+
+    status: str = Field(description="always 'ok'")
+
+
+class ReadinessOut(BaseModel):
+    """The model is loaded and warmed up."""
+
+    model_config = ConfigDict(protected_namespaces=())
+
+    status: str = Field(description="always 'ready' (a service that is not ready answers 503)")
+    model_version: str | None = Field(description="the version answering /allocate")
 
 
 class ErrorDetail(BaseModel):
-    field: str | None = None
-    message: str
+    """One problem with the request."""
+
+    field: str | None = Field(None, description="the request field, e.g. users[2].task_size; null for the whole body")
+    message: str = Field(description="what is wrong with it")
 
 
 class ErrorBody(BaseModel):
-    code: str
-    message: str
-    details: list[ErrorDetail] = Field(default_factory=list)
+    """What went wrong."""
+
+    code: str = Field(description="machine-readable, e.g. invalid_input or model_version_not_found (docs/API.md)")
+    message: str = Field(description="for people; repeats the first detail")
+    details: list[ErrorDetail] = Field(default_factory=list, description="every problem found")
 
 
 class ErrorResponse(BaseModel):
-    error: ErrorBody
+    """Every error answer has this body."""
+
+    error: ErrorBody = Field(description="the error")
 
 
 class BatchResponse(BaseModel):
+    """One answer per cell."""
+
     results: list[AllocateResponse | ErrorResponse] = Field(
         description="one item per cell, in order: an allocate answer, or {'error': {...}} for that cell alone"
     )

@@ -67,8 +67,8 @@ def register(kinds) -> None:
     parser = kinds.add_parser(
         "http", help="/allocate latency vs a minimal FastAPI endpoint, idle and while fine-tuning"
     )
-    parser.add_argument("--users", type=int, default=90)
-    parser.add_argument("--servers", type=int, default=30)
+    parser.add_argument("--users", type=int, default=90, help="users N of the measured cell")
+    parser.add_argument("--servers", type=int, default=30, help="servers M of the measured cell")
     parser.add_argument("--requests", type=int, default=400, help="measured requests per server (bounded)")
     parser.add_argument("--rounds", type=int, default=8, help="interleaved rounds the requests are split into")
     parser.add_argument("--finetune-requests", type=int, default=600, help="requests measured while fine-tuning")

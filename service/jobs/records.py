@@ -16,8 +16,10 @@ def now() -> str:
 
 
 class Progress(BaseModel):
-    step: int
-    total: int
+    """How far training has got."""
+
+    step: int = Field(description="optimiser steps done")
+    total: int = Field(description="optimiser steps asked for")
 
 
 class Validation(BaseModel):
@@ -26,35 +28,40 @@ class Validation(BaseModel):
     ratio candidate / active (``change``, below 1 is better), the same per reference family,
     and the decision with its reason."""
 
-    active: float | None = None
-    candidate: float | None = None
-    held_out: int | None = None
-    change: float | None = None
-    reference: dict[str, dict[str, float | None]] = Field(default_factory=dict)
-    decision: str | None = None
-    reason: str | None = None
+    active: float | None = Field(None, description="the serving model's mean delay on the held-out cells, in s")
+    candidate: float | None = Field(None, description="the candidate's mean delay on the held-out cells, in s")
+    held_out: int | None = Field(None, description="held-out cells the gate judged on")
+    change: float | None = Field(
+        None, description="geometric mean over the held-out cells of candidate / active delay (below 1: better)"
+    )
+    reference: dict[str, dict[str, float | None]] = Field(
+        default_factory=dict,
+        description="per family of the store's fixed reference set: active and candidate mean delay (s) and change",
+    )
+    decision: str | None = Field(None, description="accepted or rejected")
+    reason: str | None = Field(None, description="why, in words")
 
 
 class JobRecord(BaseModel):
     """One job, from queued to its final status; persisted as JSON under ``<store>/jobs/``."""
 
-    job_id: str
-    status: JobStatus
-    progress: Progress
+    job_id: str = Field(description="the job's id")
+    status: JobStatus = Field(description="queued, running, then succeeded, rejected, failed or cancelled")
+    progress: Progress = Field(description="optimiser steps done and asked for")
     loss: list[float | None] = Field(
         description="training loss per step; null where the loss was not finite and the step was skipped"
     )
-    validation: Validation = Field(default_factory=Validation)
+    validation: Validation = Field(default_factory=Validation, description="the publish gate's figures")
     model_version: str | None = Field(None, description="the published candidate, when the job succeeded")
-    base_version: str
+    base_version: str = Field(description="the model version it fine-tunes")
     data: dict = Field(
         description="how many scenarios came from the body and from recent traffic, "
         "and how many were trained on and held out"
     )
-    error: str | None = None
-    created_at: str = Field(default_factory=now)
-    started_at: str | None = None
-    finished_at: str | None = None
+    error: str | None = Field(None, description="why it failed or was rejected, or a note; null otherwise")
+    created_at: str = Field(default_factory=now, description="when it was queued, ISO 8601 UTC")
+    started_at: str | None = Field(None, description="when training started, ISO 8601 UTC")
+    finished_at: str | None = Field(None, description="when it ended, ISO 8601 UTC")
 
     @property
     def finished(self) -> bool:

@@ -14,6 +14,7 @@ with the reason, so no job silently disappears.
 
 from __future__ import annotations
 
+import contextvars
 import logging
 import math
 import multiprocessing
@@ -207,7 +208,11 @@ class _RunningJob:
             name=f"finetune-{record.job_id}",
             daemon=True,
         )
-        self.thread = threading.Thread(target=self._follow, name=f"finetune-follow-{record.job_id}", daemon=True)
+        # The follower runs in the submitting request's context, so its log lines carry that request id.
+        context = contextvars.copy_context()
+        self.thread = threading.Thread(
+            target=context.run, args=(self._follow,), name=f"finetune-follow-{record.job_id}", daemon=True
+        )
 
     def start(self) -> None:
         self.thread.start()

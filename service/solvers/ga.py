@@ -1,15 +1,26 @@
-"""``ga``: the paper's genetic algorithm (:mod:`service.paper.ga`) as a service solver."""
+"""``ga``: the paper's genetic algorithm (:mod:`service.paper.ga`) as a service solver.
+
+A warm start (the previous slot's association) becomes an allocation of its own: that
+association with per-server power control and the KKT CPU split (local-search from it, with no
+search rounds). The answer is the better of it and the GA's, so the GA never ends worse than the
+warm start it was given.
+"""
 
 from __future__ import annotations
 
-from service.core.problem import Scenario
+from service.core.problem import Scenario, evaluate
 from service.paper.ga import ga_allocation
 
 from .base import SolverAnswer, SolverContext, SolverSpec
+from .local_search import local_search
 
 
 def _solve(scenario: Scenario, context: SolverContext) -> SolverAnswer:
-    return SolverAnswer(ga_allocation(scenario, seed=context.seed, time_budget_s=context.time_budget_s))
+    answer = ga_allocation(scenario, seed=context.seed, time_budget_s=context.time_budget_s)
+    if context.warm_start is None:
+        return SolverAnswer(answer)
+    warm = local_search(scenario, time_budget_s=0.0, warm_start=context.warm_start, max_rounds=0)
+    return SolverAnswer(min((answer, warm), key=lambda allocation: evaluate(scenario, allocation).mean))
 
 
 SPEC = SolverSpec(

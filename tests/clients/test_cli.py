@@ -61,6 +61,10 @@ class Service:
                     },
                 )
             return httpx.Response(200, json=ANSWER)
+        if path == "/allocate/batch":
+            cells = json.loads(request.content)["cells"]
+            refused = {"error": {"code": "invalid_input", "message": "cells[1].users is empty", "details": []}}
+            return httpx.Response(200, json={"results": [ANSWER if cell["users"] else refused for cell in cells]})
         if path == "/finetune":
             return httpx.Response(202, json={"job_id": "j7", "status_url": "/finetune/j7"})
         if path.startswith("/finetune/"):
@@ -85,9 +89,17 @@ class Service:
                             "active": True,
                             "good": True,
                             "parent": "1",
-                            "lineage": ["1", "2"],
+                            "lineage": ["2", "1"],
                             "created_at": "2026-12-13T01:00:00Z",
-                            "metrics": {"mean_delay": 1.5},
+                            "metrics": {
+                                "held_out_mean_delay": 1.5,
+                                "gate": {
+                                    "reference": {
+                                        "paper": {"active": 2.5, "candidate": 2.25, "change": 0.9},
+                                        "rural": {"active": 7.0, "candidate": 7.5, "change": 1.07},
+                                    }
+                                },
+                            },
                         },
                     ],
                 },
@@ -152,6 +164,46 @@ def test_allocate_from_file_with_json_output(service, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["predicted_delay"]["mean"] == 2.0
 
 
+def test_allocate_sends_pinning_budget_and_warm_start(service, tmp_path, capsys):
+    warm = tmp_path / "warm.json"
+    warm.write_text(json.dumps({"u1": "s2", "u2": None}))
+    args = ("allocate", "--users", "6", "--model-version", "3", "--time-budget-ms", "25", "--warm-start", str(warm))
+    assert run(*args) == 0
+    sent = json.loads(service.requests[0].content)
+    assert sent["model_version"] == "3" and sent["time_budget_ms"] == 25.0
+    assert sent["warm_start"] == [{"user": "u1", "server": "s2"}, {"user": "u2", "server": None}]
+
+
+def test_allocate_batch_prints_one_line_per_cell_and_fails_on_a_refused_one(service, tmp_path, capsys):
+    body = {"users": [{"id": "a", "task_size": 1.0}], "servers": [{"id": "b", "cpu": 2.0}], "channel_gains": [[0.5]]}
+    path = tmp_path / "cells.json"
+    path.write_text(json.dumps([body, {**body, "users": []}]))
+    assert run("allocate", "--batch", str(path), "--solver", "local-search") == 1
+    sent = json.loads(service.requests[0].content)
+    assert service.requests[0].url.path == "/allocate/batch" and len(sent["cells"]) == 2
+    assert all(cell["solver"] == "local-search" for cell in sent["cells"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("cell 0: solver lognn, version 1") and "delay mean 2" in lines[0]
+    assert lines[1] == "cell 1: error invalid_input: cells[1].users is empty"
+    path.write_text(json.dumps({"cells": [body]}))
+    assert run("allocate", "--batch", str(path), "--json") == 0
+    assert json.loads(capsys.readouterr().out)["results"][0]["solver"] == "lognn"
+
+
+def test_allocation_table_shows_local_shares_and_unserved_users():
+    answer = cli.AllocateResponse.model_validate(
+        {
+            **ANSWER,
+            "allocations": [{"user": "u1", "server": None, "offload": 1.0, "power": 0.0, "cpu": 0.3}],
+            "users": ANSWER["users"][:1],
+            "unserved": ["u9"],
+        }
+    )
+    lines = cli.allocation_table(answer).splitlines()
+    assert "local(1.00) p=0 f=0.3" in lines[1]
+    assert lines[-1] == "unserved (no link, no local CPU): u9"
+
+
 def test_allocate_from_the_cell_uses_sparse_links(service):
     assert run("allocate", "--users", "9", "--cell") == 0
     sent = json.loads(service.requests[0].content)
@@ -195,11 +247,14 @@ def test_finetune_no_wait_prints_the_job_id(service, capsys):
     assert capsys.readouterr().out.strip() == "j7"
 
 
-def test_models_lists_and_activates(service, capsys):
+def test_models_lists_lineage_and_reference_set_figures_and_activates(service, capsys):
     assert run("models") == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[1].split() == ["1", "-", "-", "mean_delay=1.7"]
-    assert lines[2].split() == ["*", "2", "1", "2026-12-13T01:00:00Z", "mean_delay=1.5"]
+    assert lines[0].split() == ["version", "lineage", "created", "paper", "rural"]
+    # Version 1 has no gate of its own: its figures are its child's "active" side, on the same cells.
+    assert lines[1].split() == ["1", "1", "-", "2.5", "7"]
+    assert lines[2].split() == ["*", "2", "2", "<-", "1", "2026-12-13T01:00:00Z", "2.25", "7.5"]
+    assert "fixed reference set" in lines[3]
     assert run("models", "--activate", "1") == 0
     assert capsys.readouterr().out.strip() == "active version is now 1"
     assert run("models", "--activate", "9") == 1
@@ -227,6 +282,8 @@ def test_simulate_writes_csv_and_plot(service, tmp_path, capsys):
             "0",
             "--finetune-every",
             "2",
+            "--min-finetune-cells",
+            "2",
             "--final-wait",
             "5",
             "--out",
@@ -235,7 +292,8 @@ def test_simulate_writes_csv_and_plot(service, tmp_path, capsys):
         == 0
     )
     out = capsys.readouterr().out
-    assert "finetune j7 started (schedule)" in out and "finetune j7 succeeded -> version 2" in out
+    assert "finetune j7 started (schedule, 3 cells)" in out and "finetune j7 succeeded -> version 2" in out
+    assert "# mean gap of model version" not in out  # nothing compared
     assert '"final_model_version": "2"' in out
     assert len((tmp_path / "simulation.csv").read_text().splitlines()) == 5
     assert (tmp_path / "simulation.png").stat().st_size > 0

@@ -10,9 +10,12 @@ import pytest
 
 from clients import (
     AllocateRequest,
+    AllocateResponse,
     ApiError,
     AsyncLognnClient,
+    BatchRequest,
     Conflict,
+    ErrorItem,
     FinetuneRequest,
     Forbidden,
     LognnClient,
@@ -26,6 +29,7 @@ from clients import (
     Unauthorized,
     ValidationError,
     WaitTimeout,
+    WarmStart,
 )
 from clients.client import retry_after_seconds
 
@@ -87,6 +91,76 @@ def test_allocate_sends_the_spec_body_and_parses_the_answer():
     assert seen[0].method == "POST" and seen[0].url == "http://service/allocate"
     assert answer.predicted_delay.mean == 0.53 and answer.allocations[0].server == "s1"
     assert answer.model_version == "3"
+
+
+def test_allocate_options_override_the_request_and_warm_start_keeps_local_users():
+    seen = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(json.loads(request.content))
+        return httpx.Response(200, json=ANSWER)
+
+    client = client_for(handler)
+    answer = client.allocate(REQUEST, model_version="2", time_budget_ms=20, warm_start={"u1": None, "u2": "s1"})
+    assert seen[0]["model_version"] == "2" and seen[0]["time_budget_ms"] == 20
+    assert seen[0]["warm_start"] == [{"user": "u1", "server": None}, {"user": "u2", "server": "s1"}]
+    client.allocate(REQUEST, warm_start=answer.association())
+    assert seen[1]["warm_start"] == [{"user": "u1", "server": "s1"}]
+    client.allocate({**REQUEST.body(), "solver": "ga"})
+    assert seen[2]["solver"] == "ga" and "warm_start" not in seen[2]
+
+
+def test_association_is_each_users_largest_share():
+    answer = AllocateResponse.model_validate(
+        {
+            **ANSWER,
+            "allocations": [
+                {"user": "u1", "server": "s1", "offload": 0.3, "power": 1.0, "cpu": 0.1},
+                {"user": "u1", "server": None, "offload": 0.7, "power": 0.0, "cpu": 0.2},
+                {"user": "u2", "server": "s2", "offload": 1.0, "power": 0.5, "cpu": 0.4},
+            ],
+        }
+    )
+    assert answer.association() == {"u1": None, "u2": "s2"}
+
+
+def test_allocate_batch_sends_every_cell_and_reads_answers_and_errors():
+    seen = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        refused = error_body("invalid_input", "bad cell", [{"field": "cells[1].users", "message": "bad cell"}])
+        return httpx.Response(200, json={"results": [ANSWER, refused]})
+
+    result = client_for(handler).allocate_batch([REQUEST, REQUEST.body()], solver="lognn", time_budget_ms=5)
+    assert seen[0].url == "http://service/allocate/batch"
+    cells = json.loads(seen[0].content)["cells"]
+    assert len(cells) == 2 and all(cell["solver"] == "lognn" and cell["time_budget_ms"] == 5 for cell in cells)
+    first, second = result.results
+    assert isinstance(first, AllocateResponse) and first.predicted_delay.mean == 0.53
+    assert isinstance(second, ErrorItem) and second.code == "invalid_input" and second.message == "bad cell"
+    assert result.answers == [first, None]
+
+
+def test_async_allocate_batch_and_options():
+    seen = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(json.loads(request.content))
+        return httpx.Response(200, json={"results": [ANSWER]} if request.url.path.endswith("batch") else ANSWER)
+
+    async def scenario():
+        http = httpx.AsyncClient(transport=httpx.MockTransport(handler), base_url="http://s")
+        client = AsyncLognnClient(http_client=http)
+        batch = await client.allocate_batch(BatchRequest(cells=[REQUEST]), model_version="1")
+        single = await client.allocate(REQUEST, warm_start=[WarmStart(user="u1", server=None)], time_budget_ms=3)
+        await http.aclose()
+        return batch, single
+
+    batch, single = asyncio.run(scenario())
+    assert batch.results[0].model_version == "3" and single.solver == "lognn"
+    assert seen[0] == {"cells": [{**REQUEST.body(), "model_version": "1"}]}
+    assert seen[1]["warm_start"] == [{"user": "u1", "server": None}] and seen[1]["time_budget_ms"] == 3
 
 
 def test_request_models_reject_unknown_fields():

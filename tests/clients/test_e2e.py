@@ -42,6 +42,8 @@ def test_simulate_runs_slots_and_one_finetune_against_a_live_server(start_servic
         "1",
         "--finetune-steps",
         "3",
+        "--min-finetune-cells",
+        "2",
         "--final-wait",
         "90",
         "--out",
@@ -55,11 +57,15 @@ def test_simulate_runs_slots_and_one_finetune_against_a_live_server(start_servic
     assert [int(row["slot"]) for row in rows] == [0, 1, 2, 3]
     assert all(float(row["delay_mean"]) > 0 and float(row["inference_ms"]) > 0 for row in rows)
     assert rows[0]["gap"] != "nan" and rows[1]["gap"] == "nan"  # compared on slots 0 and 2 only
-    assert "finetune" in rows[2]["event"] and "started (schedule)" in rows[2]["event"]
-    events = " ".join(row["event"] for row in rows)
-    assert re.search(r"finetune \S+ (succeeded|rejected)", events), finished.stdout
+    # By default the controller waits for the job it started, so it ends on the same slot.
+    assert re.search(r"finetune \S+ started \(schedule, 3 cells\); finetune \S+ (succeeded|rejected)", rows[2]["event"])
+    # Slot 2 is compared and has a previous association: lognn-refine is timed cold and warm.
+    assert float(rows[2]["refine_cold_ms"]) > 0 and float(rows[2]["refine_warm_ms"]) > 0
+    assert float(rows[2]["refine_warm_delay"]) <= float(rows[2]["refine_cold_delay"]) * (1 + 1e-9)
+    assert all(int(row["local_cpus"]) >= 0 and int(row["unserved"]) >= 0 for row in rows)
     summary = json.loads(finished.stdout.split("# summary ", 1)[1].splitlines()[0])
     assert summary["slots"] == 4 and re.fullmatch(r"\S+:(succeeded|rejected)", summary["finetunes"][0])
+    assert "# mean gap of model version 1:" in finished.stdout and summary["warm_start"]["slots"] == 1
     assert (tmp_path / "simulation.png").read_bytes()[:4] == b"\x89PNG"
 
 

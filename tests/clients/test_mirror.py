@@ -17,6 +17,8 @@ REQUESTS = [
     (client.Link, service.LinkIn),
     (client.Params, service.ParamsIn),
     (client.AllocateRequest, service.AllocateRequest),
+    (client.WarmStart, service.WarmStartIn),
+    (client.BatchRequest, service.BatchRequest),
     (client.FinetuneRequest, service.FinetuneRequest),
 ]
 RESPONSES = [
@@ -24,6 +26,8 @@ RESPONSES = [
     (client.UserDelay, service.UserDelayOut),
     (client.DelaySummary, service.DelaySummary),
     (client.AllocateResponse, service.AllocateResponse),
+    (client.ErrorItem, service.ErrorResponse),
+    (client.BatchResponse, service.BatchResponse),
     (client.FinetuneAccepted, service.FinetuneAccepted),
     (client.JobProgress, Progress),
     (client.JobValidation, Validation),

@@ -32,7 +32,8 @@ def test_shadowing_is_log_normal_with_the_configured_spread():
 
 
 def test_users_walk_towards_their_waypoints_and_stay_in_the_area():
-    cell = MecCell(40, 5, config=CellConfig(area_m=300.0, speed_mps=(5.0, 20.0)), seed=3)
+    config = CellConfig(area_m=300.0, roam_margin_m=0.0, speed_mps=(5.0, 20.0))
+    cell = MecCell(40, 5, config=config, seed=3)
     for _ in range(200):
         before, waypoint, speed = cell.user_pos.copy(), cell.waypoint.copy(), cell.speed.copy()
         cell.move_users()
@@ -68,16 +69,36 @@ def test_drones_come_and_go_but_one_always_stays():
     assert {1, 4} <= seen_counts
 
 
-def test_every_user_has_a_link_and_links_respect_coverage():
-    config = CellConfig(area_m=2000.0, coverage_m=300.0)
+def test_links_respect_coverage_and_users_beyond_it_have_none():
+    config = CellConfig(area_m=2000.0, coverage_m=300.0, roam_margin_m=300.0)
     cell = MecCell(50, 6, config=config, seed=7)
+    uncovered = 0
     for _ in range(10):
         cell.step()
         gain = cell.gains()
         horizontal = np.linalg.norm(cell.user_pos[:, None] - cell.server_pos[None], axis=2)
-        assert (gain > 0).any(axis=1).all()
-        nearest = horizontal == horizontal.min(axis=1, keepdims=True)
-        assert ((gain == 0) | (horizontal <= 300.0) | nearest).all()
+        assert ((gain > 0) == (horizontal <= 300.0)).all()
+        uncovered += int((gain == 0).all(axis=1).sum())
+    assert uncovered > 0
+
+
+def test_some_devices_have_a_cpu_and_an_uncovered_one_without_is_unserved():
+    cell = MecCell(200, 1, config=CellConfig(local_cpu_share=0.5, coverage_m=200.0), seed=4)
+    low, high = CellConfig().local_cpu_hz
+    body = cell.request().body()
+    with_cpu = [user for user in body["users"] if "local_cpu" in user]
+    assert 60 < len(with_cpu) < 140 and all(low <= user["local_cpu"] <= high for user in with_cpu)
+    linked = {link["user"] for link in body["links"]}
+    unserved = [u["id"] for u in body["users"] if u["id"] not in linked and "local_cpu" not in u]
+    assert unserved  # one drone covering 200 m of a 1 km square leaves many users out
+    no_cpus = MecCell(20, 2, config=CellConfig(local_cpu_share=0.0), seed=1).request().body()
+    assert all(user.keys() == {"id", "task_size"} for user in no_cpus["users"])
+
+
+def test_a_regime_shift_changes_the_physics_from_the_next_slot():
+    cell = MecCell(5, 2, seed=0)
+    cell.reconfigure(path_loss_exponent=3.5)
+    assert cell.config.path_loss_exponent == 3.5 and cell.config.coverage_m == CellConfig().coverage_m
 
 
 def test_request_is_sparse_in_real_units_and_reproducible():
@@ -90,6 +111,7 @@ def test_request_is_sparse_in_real_units_and_reproducible():
     assert body["params"]["bandwidth"] == 1e6 and body["params"]["noise_power"] == pytest.approx(10**-13.4)
     low, high = CellConfig().task_bits
     assert all(low <= user["task_size"] <= high for user in body["users"])
+    assert body["params"]["p_max"] == 0.2
 
 
 def test_uniform_scenario_is_dense_and_positive():
@@ -99,29 +121,45 @@ def test_uniform_scenario_is_dense_and_positive():
 
 
 class FakeService:
-    """A scripted service: lognn is 30 % worse than local-search until a fine-tune succeeds."""
+    """A scripted service: lognn is 30 % worse than local-search until a fine-tune succeeds;
+    lognn-refine answers in 10 ms cold and 4 ms warm-started."""
 
     def __init__(self, job_polls_to_finish: int = 2, outcome: str = "succeeded") -> None:
         self.version, self.gap = "1", 0.30
         self.polls_left, self.outcome = job_polls_to_finish, outcome
         self.finetune_bodies: list[dict] = []
         self.solvers: list[str] = []
+        self.bodies: list[dict] = []
 
     def __call__(self, request: httpx.Request) -> httpx.Response:
         if request.url.path == "/allocate":
             body = json.loads(request.content)
             self.solvers.append(body["solver"])
+            self.bodies.append(body)
             reference = sum(user["task_size"] for user in body["users"]) / 1e6
             delay = reference * (1 + self.gap) if body["solver"] == "lognn" else reference
+            inference_ms = 2.0
+            if body["solver"] == "lognn-refine":
+                inference_ms = 4.0 if "warm_start" in body else 10.0
             return httpx.Response(
                 200,
                 json={
                     "model_version": self.version,
                     "solver": body["solver"],
-                    "allocations": [],
+                    "allocations": [
+                        {
+                            "user": user["id"],
+                            "server": body["servers"][0]["id"],
+                            "offload": 1.0,
+                            "power": 0.1,
+                            "cpu": 1.0,
+                        }
+                        for user in body["users"]
+                    ],
                     "users": [],
-                    "predicted_delay": {"mean": delay, "total": delay, "max": delay},
-                    "inference_ms": 2.0,
+                    "unserved": [],
+                    "predicted_delay": {"mean": delay, "total": delay, "max": delay, "served": len(body["users"])},
+                    "inference_ms": inference_ms,
                 },
             )
         if request.url.path == "/models/active":
@@ -156,6 +194,9 @@ def run_controller(service: FakeService, **options) -> tuple:
             "cooldown": 2,
             "finetune_steps": 7,
             "poll_interval_s": 0.0,
+            "min_finetune_cells": 2,
+            "finetune_cells": 4,
+            "wait_for_finetune": False,
             **options,
         }
     )
@@ -166,7 +207,11 @@ def run_controller(service: FakeService, **options) -> tuple:
 def test_controller_fine_tunes_when_the_gap_grows_and_picks_up_the_new_version():
     service = FakeService()
     result, _ = run_controller(service)
-    assert service.finetune_bodies == [{"use_recent_traffic": True, "steps": 7}]
+    [body] = service.finetune_bodies
+    assert body["use_recent_traffic"] is False and body["steps"] == 7
+    # The last cells the controller saw (slots 0 and 1), as /allocate bodies.
+    lognn = [cell for cell in service.bodies if cell["solver"] == "lognn"]
+    assert len(body["scenarios"]) == 2 and body["scenarios"][1]["users"] == lognn[1]["users"]
     [event] = result.finetunes
     # Two compared slots (0 and 1) fill the window; the job starts at slot 1 and finishes two polls later.
     assert (event.start_slot, event.end_slot, event.status, event.model_version) == (1, 3, "succeeded", "2")
@@ -175,6 +220,46 @@ def test_controller_fine_tunes_when_the_gap_grows_and_picks_up_the_new_version()
     assert {r.model_version for r in result.records[4:]} == {"2"}
     assert all(r.gap == pytest.approx(0.02) for r in result.records[4:])
     assert "started" in result.records[1].event and "succeeded" in result.records[3].event
+    assert result.gap_by_version() == {"1": pytest.approx(0.30), "2": pytest.approx(0.02)}
+    assert result.summary()["mean_gap_by_version"] == result.gap_by_version()
+
+
+def test_by_default_the_controller_waits_for_its_fine_tune_and_keeps_going():
+    service = FakeService(job_polls_to_finish=3)
+    result, _ = run_controller(service, wait_for_finetune=True)
+    [event] = result.finetunes
+    assert event.start_slot == event.end_slot == 1 and event.status == "succeeded"
+    assert {r.model_version for r in result.records[2:]} == {"2"}
+    assert len(result.records) == 12
+
+
+def test_a_fine_tune_waits_for_enough_cells():
+    service = FakeService()
+    result, _ = run_controller(service, min_finetune_cells=4, finetune_cells=4)
+    [event] = result.finetunes
+    assert event.start_slot == 3 and len(service.finetune_bodies[0]["scenarios"]) == 4
+
+
+def test_every_slot_sends_the_previous_association_as_warm_start():
+    service = FakeService()
+    run_controller(service, compare_every=0, max_finetunes=0)
+    lognn = [body for body in service.bodies if body["solver"] == "lognn"]
+    assert "warm_start" not in lognn[0]
+    first_server = lognn[0]["servers"][0]["id"]
+    assert lognn[1]["warm_start"] == [{"user": user["id"], "server": first_server} for user in lognn[0]["users"]]
+    service = FakeService()
+    run_controller(service, compare_every=0, max_finetunes=0, warm_start=False)
+    assert not any("warm_start" in body for body in service.bodies)
+
+
+def test_compared_slots_time_lognn_refine_cold_and_warm():
+    service = FakeService()
+    result, _ = run_controller(service, compare_every=2, max_finetunes=0)
+    timed = [r for r in result.records if not math.isnan(r.refine_cold_ms)]
+    assert [r.slot for r in timed] == [2, 4, 6, 8, 10]  # slot 0 has no previous association
+    figures = result.summary()["warm_start"]
+    assert figures["median_time_ratio"] == pytest.approx(0.4) and figures["warm_no_worse"] == 1.0
+    assert figures["slots"] == 5
 
 
 def test_controller_honours_the_fine_tune_budget_and_schedule():
@@ -249,7 +334,7 @@ def test_controller_survives_a_refused_fine_tune(status, finetune_calls, note):
     client = LognnClient(
         http_client=httpx.Client(transport=httpx.MockTransport(refuse_finetune), base_url="http://fake")
     )
-    config = ControllerConfig(steps=8, compare_every=0, finetune_every=2, cooldown=2)
+    config = ControllerConfig(steps=8, compare_every=0, finetune_every=2, cooldown=2, min_finetune_cells=2)
     result = EdgeController(client, MecCell(5, 2, seed=0), config).run()
     assert len(refusals) == finetune_calls and not result.finetunes and note in result.notes[0]
     assert len(result.records) == 8

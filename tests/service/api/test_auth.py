@@ -48,9 +48,32 @@ def test_auth_is_checked_before_the_body(guarded):
     assert response.status_code == 401
 
 
-def test_open_routes_stay_open(guarded):
-    for path in ("/healthz", "/readyz", "/metrics", "/models", "/models/active", "/docs", "/openapi.json"):
+def test_probes_and_docs_stay_open(guarded):
+    for path in ("/healthz", "/readyz", "/docs", "/redoc", "/openapi.json"):
         assert guarded.get(path).status_code == 200, path
+    assert guarded.head("/healthz").status_code == guarded.head("/readyz").status_code == 200
+
+
+@pytest.mark.parametrize("path", ["/models", "/models/active", "/metrics"])
+def test_read_routes_take_either_token_once_tokens_are_set(guarded, path):
+    missing = guarded.get(path)
+    assert missing.status_code == 401 and missing.json()["error"]["code"] == "unauthorized"
+    assert guarded.get(path, headers=bearer("guess")).status_code == 403
+    assert guarded.get(path, headers=bearer(API)).status_code == 200
+    assert guarded.get(path, headers=bearer(ADMIN)).status_code == 200
+
+
+def test_read_routes_can_be_made_public(make_client):
+    client = make_client(api_token=API, admin_token=ADMIN, public_routes={"metrics"})
+    assert client.get("/metrics").status_code == 200
+    assert client.get("/models").status_code == 401
+
+
+def test_with_only_the_admin_token_read_routes_need_it(make_client):
+    client = make_client(admin_token=ADMIN)
+    assert client.post("/allocate", json=dense_body(3, 2)).status_code == 200
+    assert client.get("/models").status_code == 401
+    assert client.get("/models", headers=bearer(ADMIN)).status_code == 200
 
 
 def test_without_tokens_everything_is_open(client):

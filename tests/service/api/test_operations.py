@@ -7,7 +7,8 @@ from tests.service.api.payloads import dense_body
 
 
 def test_health_and_readiness(client):
-    assert client.get("/healthz").json() == {"status": "ok", "model_version": None, "detail": None}
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.head("/healthz").status_code == 200
     ready = client.get("/readyz")
     assert ready.status_code == 200 and ready.json()["model_version"] == "1"
 
@@ -30,22 +31,84 @@ def test_without_a_model_readiness_fails_and_allocate_falls_back(tmp_path, make_
     assert client.post("/finetune", json={}).status_code == 503
 
 
+def scrape(client, **headers) -> dict:
+    """Every sample of /metrics, parsed by prometheus_client's own parser: (name, labels) -> value."""
+    samples = {}
+    for family in text_string_to_metric_families(client.get("/metrics", headers=headers).text):
+        for sample in family.samples:
+            samples[(sample.name, tuple(sorted(sample.labels.items())))] = sample.value
+    return samples
+
+
 def test_metrics_cover_latency_inference_in_flight_jobs_and_version(client):
     client.post("/allocate", json=dense_body(4, 2))
     client.post("/allocate", json=dense_body(4, 2, solver="equal-split"))
-    samples = {}
-    for family in text_string_to_metric_families(client.get("/metrics").text):
-        for sample in family.samples:
-            samples[(sample.name, tuple(sorted(sample.labels.items())))] = sample.value
-    allocate = (("method", "POST"), ("route", "/allocate"), ("solver", "lognn"), ("status", "200"))
-    assert samples[("lognn_http_request_duration_seconds_count", allocate)] == 1.0
-    equal_split = (("method", "POST"), ("route", "/allocate"), ("solver", "equal-split"), ("status", "200"))
+    samples = scrape(client)
+    lognn = [
+        dict(labels)
+        for name, labels in samples
+        if name == "lognn_http_request_duration_seconds_count" and dict(labels).get("solver") == "lognn"
+    ]
+    assert len(lognn) == 1 and lognn[0]["route"] == "/allocate" and lognn[0]["status"] == "200"
+    pipeline = lognn[0]["pipeline"]
+    assert pipeline in ("network", "best-snr floor")
+    equal_split = (
+        ("method", "POST"),
+        ("pipeline", ""),
+        ("route", "/allocate"),
+        ("solver", "equal-split"),
+        ("status", "200"),
+    )
     assert samples[("lognn_http_request_duration_seconds_count", equal_split)] == 1.0
-    assert samples[("lognn_inference_seconds_count", (("solver", "lognn"),))] == 1.0
+    assert samples[("lognn_inference_seconds_count", (("pipeline", pipeline), ("solver", "lognn")))] == 1.0
+    assert samples[("lognn_pipeline_wins_total", (("pipeline", pipeline),))] == 1.0
     assert samples[("lognn_http_requests_in_flight", ())] == 1.0  # the /metrics request itself
-    info = [labels for name, labels in samples if name == "lognn_active_model_info"]
-    assert len(info) == 1 and dict(info[0])["version"] == "1"
+    info = [dict(labels) for name, labels in samples if name == "lognn_active_model_info"]
+    assert info == [{"version": "1", "parent": "none", "created_at": info[0]["created_at"]}]
+    assert info[0]["created_at"] not in ("None", "none")
     assert samples[("lognn_ready", ())] == 1.0
+    assert samples[("lognn_finetune_running", ())] == 0.0
+
+
+def test_metrics_have_no_created_series_and_include_process_and_platform(client):
+    names = {name for name, _ in scrape(client)}
+    assert not [name for name in names if name.endswith("_created")]
+    assert {"process_resident_memory_bytes", "process_cpu_seconds_total", "python_info"} <= names
+    assert all("None" not in value for _, labels in scrape(client) for _, value in labels)
+
+
+def test_errors_are_counted_by_route_status_and_code(client):
+    client.post("/allocate", json={"users": []})
+    client.post("/allocate", json=dense_body(3, 2, model_version="99"))
+    client.get("/nowhere")
+    samples = scrape(client)
+    errors = {labels: value for (name, labels), value in samples.items() if name == "lognn_http_errors_total"}
+    assert errors[(("code", "invalid_input"), ("route", "/allocate"), ("status", "422"))] == 1.0
+    assert errors[(("code", "model_version_not_found"), ("route", "/allocate"), ("status", "404"))] == 1.0
+    assert errors[(("code", "not_found"), ("route", "unmatched"), ("status", "404"))] == 1.0
+
+
+def test_quality_gap_is_sampled_off_the_request_path(make_client):
+    client = make_client(quality_sample=1.0)
+    for seed in range(3):
+        assert client.post("/allocate", json=dense_body(9, 3, seed=seed)).status_code == 200
+        client.app.state.service.quality.drain()
+    assert client.post("/allocate", json=dense_body(9, 3, solver="local-search")).status_code == 200
+    samples = scrape(client)
+    measured = samples[("lognn_quality_samples_total", (("outcome", "measured"), ("solver", "lognn")))]
+    skipped = samples.get(("lognn_quality_samples_total", (("outcome", "skipped"), ("solver", "lognn"))), 0.0)
+    assert measured + skipped == 3.0 and measured >= 1
+    assert samples[("lognn_quality_gap_ratio_count", (("solver", "lognn"),))] == measured
+    # lognn's answer keeps the best of its candidates, local-search runs longer: the gap is small.
+    assert -0.5 < samples[("lognn_quality_gap", (("solver", "lognn"),))] < 1.0
+    assert not [
+        labels for name, labels in samples if name == "lognn_quality_gap" and ("solver", "local-search") in labels
+    ]
+
+
+def test_quality_sampling_is_off_by_default(client):
+    client.post("/allocate", json=dense_body(4, 2))
+    assert not [name for name, _ in scrape(client) if name.startswith("lognn_quality_samples")]
 
 
 def test_openapi_documents_the_request_bodies(client):

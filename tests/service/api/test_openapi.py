@@ -1,0 +1,114 @@
+"""The OpenAPI document: valid, described, generator-friendly, and served with offline docs pages."""
+
+import jsonschema
+import pytest
+from openapi_spec_validator import validate
+
+from tests.service.api.payloads import dense_body, sparse_from_dense
+
+PROTECTED = {
+    ("post", "/allocate"): [{"apiToken": []}],
+    ("post", "/allocate/batch"): [{"apiToken": []}],
+    ("post", "/finetune"): [{"adminToken": []}],
+    ("get", "/finetune/{job_id}"): [{"adminToken": []}],
+    ("delete", "/finetune/{job_id}"): [{"adminToken": []}],
+    ("post", "/models/{version}/activate"): [{"adminToken": []}],
+    ("get", "/models"): [{"apiToken": []}, {"adminToken": []}],
+    ("get", "/models/active"): [{"apiToken": []}, {"adminToken": []}],
+    ("get", "/metrics"): [{"apiToken": []}, {"adminToken": []}],
+}
+
+
+@pytest.fixture
+def schema(client) -> dict:
+    return client.get("/openapi.json").json()
+
+
+def operations(schema: dict):
+    for path, methods in schema["paths"].items():
+        for method, operation in methods.items():
+            yield method, path, operation
+
+
+def test_the_schema_is_valid_openapi(schema):
+    validate(schema)
+
+
+def test_every_schema_and_field_has_a_description(schema):
+    missing = [
+        f"{name}.{field}" if field else name
+        for name, component in schema["components"]["schemas"].items()
+        for field, spec in [(None, component), *component.get("properties", {}).items()]
+        if not spec.get("description")
+    ]
+    assert missing == []
+
+
+@pytest.mark.parametrize(
+    "model, field, unit",
+    [
+        ("UserIn", "task_size", "bits"),
+        ("UserIn", "local_cpu", "cycles/s"),
+        ("ServerIn", "cpu", "cycles/s"),
+        ("LinkIn", "gain", "linear"),
+        ("ParamsIn", "bandwidth", "Hz"),
+        ("ParamsIn", "noise_power", "W"),
+        ("ParamsIn", "p_max", "W"),
+        ("AllocateRequest", "time_budget_ms", "ms"),
+        ("AllocationOut", "power", "W"),
+        ("AllocationOut", "cpu", "cycles/s"),
+        ("UserDelayOut", "delay", " s"),
+        ("DelaySummary", "mean", " s"),
+        ("AllocateResponse", "inference_ms", "ms"),
+    ],
+)
+def test_quantities_state_their_unit(schema, model, field, unit):
+    assert unit in schema["components"]["schemas"][model]["properties"][field]["description"]
+
+
+def test_the_two_link_forms_are_one_of(schema):
+    document = {"$ref": "#/components/schemas/AllocateRequest", "components": schema["components"]}
+    validator = jsonschema.Draft202012Validator(document)
+    dense = dense_body(3, 2)
+    sparse = sparse_from_dense(dense)
+    both = {**dense, "links": sparse["links"]}
+    neither = {key: value for key, value in dense.items() if key != "channel_gains"}
+    assert validator.is_valid(dense) and validator.is_valid(sparse)
+    assert not validator.is_valid(both) and not validator.is_valid(neither)
+    assert not validator.is_valid({**dense, "colour": "red"})
+
+
+def test_protected_routes_declare_their_bearer_scheme(schema):
+    schemes = schema["components"]["securitySchemes"]
+    assert schemes["apiToken"] == {**schemes["apiToken"], "type": "http", "scheme": "bearer"}
+    assert schemes["adminToken"]["scheme"] == "bearer"
+    for method, path, operation in operations(schema):
+        assert operation.get("security") == PROTECTED.get((method, path)), (method, path)
+
+
+def test_operation_ids_are_stable_and_readable(schema):
+    ids = {(method, path): operation["operationId"] for method, path, operation in operations(schema)}
+    assert len(set(ids.values())) == len(ids)
+    assert ids[("post", "/allocate")] == "allocate"
+    assert ids[("post", "/allocate/batch")] == "allocateBatch"
+    assert ids[("get", "/models")] == "listModels"
+    assert all("_" not in operation_id for operation_id in ids.values())
+
+
+def test_error_answers_use_the_error_body(schema):
+    assert "HTTPValidationError" not in schema["components"]["schemas"]
+    for method, path, operation in operations(schema):
+        for status, answer in operation["responses"].items():
+            if status.startswith(("4", "5")):
+                body = answer["content"]["application/json"]["schema"]
+                assert body == {"$ref": "#/components/schemas/ErrorResponse"}, (method, path, status)
+
+
+@pytest.mark.parametrize("page, asset", [("/docs", "swagger-ui-bundle.js"), ("/redoc", "redoc.standalone.js")])
+def test_docs_pages_load_their_assets_from_the_service(client, page, asset):
+    html = client.get(page).text
+    assert f"/docs-assets/{asset}" in html
+    assert "http://" not in html and "https://" not in html
+    script = client.get(f"/docs-assets/{asset}")
+    assert script.status_code == 200 and len(script.content) > 100_000
+    assert client.get("/docs-assets/swagger-ui.css").status_code == 200

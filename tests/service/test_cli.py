@@ -1,0 +1,52 @@
+"""The ``lognn`` console script: every flag documented with its default, and --version."""
+
+import argparse
+import subprocess
+import sys
+
+import pytest
+
+from service.cli import build_parser, version_text
+from tests.conftest import REPO_ROOT
+
+
+def parsers(parser: argparse.ArgumentParser, name: str = "lognn"):
+    yield name, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub, child in action.choices.items():
+                yield from parsers(child, f"{name} {sub}")
+
+
+ALL = list(parsers(build_parser()))
+
+
+@pytest.mark.parametrize("name, parser", ALL, ids=[name for name, _ in ALL])
+def test_every_flag_has_help_and_the_help_shows_defaults(name, parser):
+    undocumented = [
+        action.option_strings or action.dest
+        for action in parser._actions
+        if not isinstance(action, argparse._SubParsersAction) and not action.help
+    ]
+    assert undocumented == []
+    assert isinstance(parser.formatter_class(name), argparse.ArgumentDefaultsHelpFormatter)
+
+
+def test_help_text_names_the_defaults():
+    help_text = " ".join(dict(ALL)["lognn simulate"].format_help().split())
+    assert "--steps STEPS" in help_text and "(default: 80)" in help_text
+    assert "(default: runs/simulate)" in help_text
+
+
+def test_version_prints_and_exits_zero():
+    done = subprocess.run(
+        [sys.executable, "-m", "service.cli", "--version"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0
+    assert done.stdout.strip() == version_text() and done.stdout.startswith("lognn ")
+
+
+def test_bench_paper_writes_under_runs_by_default():
+    paper = dict(ALL)["lognn bench paper"]
+    assert "runs/bench-paper-" in paper.format_help()
+    assert paper.parse_args([]).out is None  # resolved to a fresh runs/bench-paper-<timestamp>
