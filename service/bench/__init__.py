@@ -1,12 +1,12 @@
-"""``lognn bench ...``: quality, http, paper and solver benchmarks (docs/BENCHMARKS.md)."""
+"""``lognn bench ...``: quality, http, batch, paper and solver benchmarks (docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
 import argparse
 
-from . import http, paper, quality, solvers
+from . import batch, http, paper, quality, solvers
 
-BENCH_MODULES = (quality, http, paper, solvers)
+BENCH_MODULES = (quality, http, batch, paper, solvers)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -18,7 +18,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_simulate_runs_slots_and_one_finetune_against_a_live_server(start_service, model_store_copy, tmp_path):
-    live_server = start_service(model_store_copy.root).url
+    service = start_service(model_store_copy.root)
+    live_server = service.url
     command = [
         sys.executable,
         "-m",
@@ -67,6 +68,9 @@ def test_simulate_runs_slots_and_one_finetune_against_a_live_server(start_servic
     assert summary["slots"] == 4 and re.fullmatch(r"\S+:(succeeded|rejected)", summary["finetunes"][0])
     assert "# mean gap of model version 1:" in finished.stdout and summary["warm_start"]["slots"] == 1
     assert (tmp_path / "simulation.png").read_bytes()[:4] == b"\x89PNG"
+    # The server's whole output so far, a fine-tune job included, is one JSON object per line.
+    lines = service.log().splitlines()
+    assert lines and all(isinstance(json.loads(line), dict) for line in lines)
 
 
 def test_the_integration_example_and_the_async_client_work(start_service, model_store_copy):
