@@ -1,6 +1,7 @@
 # The LOGNN allocation service on CPU torch, serving the model store baked into the image.
 #   docker build -t lognn .
-#   docker run -p 8000:8000 lognn
+#   docker run -p 8000:8000 -e LOGNN_API_TOKEN=... -e LOGNN_ADMIN_TOKEN=... lognn
+# Set both tokens: the image listens on every interface (docs/OPERATIONS.md, "Docker").
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -8,16 +9,22 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
+# tini runs as PID 1: it forwards signals to the service and reaps the fine-tune job processes.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends tini \
+    && rm -rf /var/lib/apt/lists/*
+
 WORKDIR /app
 
 # The CPU wheel first, from PyTorch's CPU index: PyPI's torch would pull a multi-GB CUDA build.
 RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
 
-COPY pyproject.toml README.md ./
+# Every other dependency at the exact version of constraints.txt (the tested set).
+COPY constraints.txt pyproject.toml README.md ./
 COPY service ./service
 COPY clients ./clients
 COPY model_store ./model_store
-RUN pip install . \
+RUN pip install -c constraints.txt . \
     && useradd --create-home --uid 10001 lognn \
     && rm -rf /app/model_store/jobs \
     && chown -R lognn:lognn /app/model_store
@@ -31,7 +38,9 @@ ENV LOGNN_HOST=0.0.0.0 \
 USER lognn
 EXPOSE 8000
 
-HEALTHCHECK --interval=15s --timeout=3s --start-period=30s --retries=3 \
-    CMD python -c "import os, urllib.request; urllib.request.urlopen(f'http://127.0.0.1:{os.environ.get(\"LOGNN_PORT\", \"8000\")}/healthz', timeout=2)"
+# Healthy once the model is loaded and warmed up (/readyz), not merely when the process answers.
+HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
+    CMD python -c "import os, urllib.request; urllib.request.urlopen(f'http://127.0.0.1:{os.environ.get(\"LOGNN_PORT\", \"8000\")}/readyz', timeout=2)"
 
+ENTRYPOINT ["/usr/bin/tini", "--"]
 CMD ["lognn", "serve"]

@@ -1,4 +1,4 @@
-"""The versioned model store (SPEC section 4). The shipped versions live beside this file."""
+"""The versioned model store (docs/OPERATIONS.md, "The model store"). The shipped versions live beside this file."""
 
 from pathlib import Path
 

@@ -137,7 +137,7 @@ def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_P
       network's power for that link, scaled up per server until its strongest sender is at
       p_max (never worse: :func:`service.core.problem.fill_server_power`); every other link
       is exactly 0, CPU by KKT;
-    - ``full-power``: as associate, but at p_max (the SPEC's reference post-processing);
+    - ``full-power``: as associate, but at p_max (the reference recipe of the paper's code);
     - ``improve`` (default): as associate, after ``IMPROVE_ROUNDS`` rounds (per
       ``ROUND_USERS`` users) of exact improving single-user moves at the network's powers;
     - ``power-control``: ``POLISH_ROUNDS`` rounds of moves, then per-server power control.

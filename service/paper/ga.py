@@ -6,7 +6,7 @@ It decodes to an allocation the way the paper's softmax heads do: x and w are no
 over each user's links and its local option, p over each user's links (then scaled to
 p_max), f over each server's links (scaled to the server's CPU), and
 :func:`service.core.problem.make_feasible` turns that into an exactly feasible allocation
-with the given CPU shares. Fitness is therefore the exact objective of SPEC section 1.
+with the given CPU shares. Fitness is therefore the exact objective of docs/API.md ("The model").
 The GA runs in canonical units (:func:`service.core.problem.normalise`; fitness there is the
 true mean delay times a per-scenario constant, so selection is unchanged) and maps its
 answer back with ``denormalise``.

@@ -1,4 +1,5 @@
-"""``local-search``: the classical solver built on the structure of SPEC section 1.
+"""``local-search``: the classical solver built on the structure of the problem
+(docs/API.md, "The model").
 
 Some optimum sends every task whole to one server (or to the device), and once the
 association is fixed the servers decouple: each needs only its own power control, and the
@@ -75,7 +76,7 @@ def choice_from_servers(scenario: Scenario, servers: Sequence[int | None] | torc
     that names SERVERS: ``servers[i]`` is user i's server index in the previous slot, -1
     (LOCAL) when it computed on its device, or None when there is no preference.
 
-    This is how a previous slot's association (``"warm_start"`` of SPEC 3b, ids already
+    This is how a previous slot's association (``"warm_start"`` of docs/API.md, ids already
     mapped to indices) becomes a start for :func:`local_search`. A user keeps the named
     option when it still exists: a link from it to that server, or a local CPU for -1. Every
     other user (None, an unknown index, a server it has no link to, -1 without a local CPU)

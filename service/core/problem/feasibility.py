@@ -1,4 +1,4 @@
-"""Feasibility: the check of SPEC section 1's constraints, and the repair of any network
+"""Feasibility: the check of the constraints of docs/API.md, and the repair of any network
 output into a feasible allocation with finite delay.
 
 Shapes: U users, S servers, E links of a :class:`Batch` (or N users of a

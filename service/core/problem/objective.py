@@ -1,4 +1,4 @@
-"""The objective of SPEC section 1 (with local computing, 3b) on edge lists, and its
+"""The objective of docs/API.md, "The model" (local computing included) on edge lists, and its
 smooth training relaxation.
 
 Shapes: U users, S servers, E links, B scenarios of a :class:`Batch`. Every function is

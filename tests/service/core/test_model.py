@@ -140,7 +140,7 @@ def test_block_weighted_sum_matches_plain_loops(users, servers, seed):
 
 
 def reference_features(scenario: Scenario) -> tuple[list[list[float]], list[list[float]], list[list[float]]]:
-    """SPEC's quantities with plain loops, straight from the docstring of regime_features:
+    """The features' quantities with plain loops, straight from the docstring of regime_features:
     (user rows, server rows, link rows), each row a node's or link's feature list."""
     p = scenario.params
     n, m = scenario.num_users, scenario.num_servers
@@ -278,7 +278,7 @@ def test_regime_features_by_hand():
 
 @pytest.mark.parametrize("feature_set", ["regime", "minimal"])
 def test_features_are_unit_free(feature_set):
-    # SPEC's scale rules: gain and noise together, p_max and noise together, CPU, local CPU
+    # The scale rules of docs/API.md ("Units"): gain and noise together, p_max and noise together, CPU, local CPU
     # and cycles per bit together, bandwidth and CPU together, and task sizes (relative to
     # their mean) all cancel in every feature.
     generator = torch.Generator().manual_seed(3)

@@ -409,7 +409,7 @@ def test_benchmark_rows_are_consistent():
 
 
 def test_real_units_give_the_same_association():
-    # SPEC "Scale": the same cell in bits, cycles/s and 1e-10 gains has the same optimum.
+    # Scale invariance (docs/API.md, "Units"): the same cell in bits, cycles/s and 1e-10 gains has the same optimum.
     scenario = random_scenario(15, 5, 11, local=0.5)
     params = Params(bandwidth=1e6, noise_power=1e-9 * 1e-10 * 0.5, cycles_per_bit=100.0, p_max=0.5)
     real = Scenario.from_links(

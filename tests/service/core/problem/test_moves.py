@@ -20,7 +20,7 @@ LN2 = math.log(2.0)
 
 
 def brute_totals(batch: Batch, choice: list[int], power: list[float]) -> list[float]:
-    """Each scenario's total delay, SPEC section 1 with one-hot offload, idle links silent
+    """Each scenario's total delay, the objective of docs/API.md with one-hot offload, idle links silent
     and the KKT CPU split, by plain loops."""
     totals = []
     for b in range(batch.num_scenarios):

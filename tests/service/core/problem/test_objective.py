@@ -149,7 +149,7 @@ def test_loudest_link_hears_the_exact_interference():
 
 
 def reference_user_delays(scenario: Scenario, allocation: Allocation) -> list[float]:
-    """SPEC section 1 with plain loops over the dense N x M matrix."""
+    """The objective of docs/API.md ("The model") with plain loops over the dense N x M matrix."""
     n, m = scenario.num_users, scenario.num_servers
     p = scenario.params
     gain = [[0.0] * m for _ in range(n)]

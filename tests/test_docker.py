@@ -1,0 +1,43 @@
+"""The Docker image's recipe: locked dependencies, an init process, a readiness health check.
+
+No Docker engine runs on the development machines, so these check the recipe itself.
+"""
+
+import re
+import tomllib
+
+from tests.conftest import REPO_ROOT
+
+DOCKERFILE = (REPO_ROOT / "Dockerfile").read_text()
+
+
+def normalised(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def locked() -> dict[str, str]:
+    lines = (REPO_ROOT / "constraints.txt").read_text().splitlines()
+    pins = [line.split("==") for line in lines if line and not line.startswith("#")]
+    return {normalised(name): version for name, version in pins}
+
+
+def test_every_runtime_dependency_is_pinned_exactly():
+    project = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["project"]
+    names = [normalised(re.split(r"[<>=!~ \[;]", requirement)[0]) for requirement in project["dependencies"]]
+    pins = locked()
+    assert [name for name in names if name not in pins] == []
+    assert pins["torch"] == "2.13.0"
+
+
+def test_the_image_installs_the_locked_versions():
+    assert "pip install -c constraints.txt ." in DOCKERFILE
+    assert "COPY constraints.txt" in DOCKERFILE
+
+
+def test_the_image_runs_under_an_init_and_checks_readiness():
+    assert (
+        'ENTRYPOINT ["/usr/bin/tini", "--"]' in DOCKERFILE and "install -y --no-install-recommends tini" in DOCKERFILE
+    )
+    healthcheck = DOCKERFILE[DOCKERFILE.index("HEALTHCHECK") :]
+    assert "/readyz" in healthcheck.split("\n\n")[0] and "/healthz" not in healthcheck.split("\n\n")[0]
+    assert "USER lognn" in DOCKERFILE
