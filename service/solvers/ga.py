@@ -19,7 +19,7 @@ def _solve(scenario: Scenario, context: SolverContext) -> SolverAnswer:
     answer = ga_allocation(scenario, seed=context.seed, time_budget_s=context.time_budget_s)
     if context.warm_start is None:
         return SolverAnswer(answer)
-    warm = local_search(scenario, time_budget_s=0.0, warm_start=context.warm_start, max_rounds=0)
+    warm = local_search(scenario, time_budget_s=None, warm_start=context.warm_start, max_rounds=0)
     return SolverAnswer(min((answer, warm), key=lambda allocation: evaluate(scenario, allocation).mean))
 
 

@@ -66,6 +66,9 @@ from .base import SolverAnswer, SolverContext, SolverSpec
 DEFAULT_TIME_BUDGET_S = 0.3
 # Power-control iterations when polishing the final answer.
 POLISH_STEPS = 40
+# Under a time budget the greedy start gets this share of it, and checks the clock this often.
+START_SHARE = 0.5
+DEADLINE_CHECK_EVERY = 16
 # A move must lower the canonical objective by this fraction of it: power control is
 # iterative, so smaller "improvements" are noise and could make the search cycle.
 MIN_RELATIVE_IMPROVEMENT = 1e-9
@@ -132,7 +135,9 @@ def _checked_choice(scenario: Scenario, choice: torch.Tensor | Sequence[int]) ->
     return choice
 
 
-def greedy_association(cell: CanonicalCell, seed: int, fixed: torch.Tensor | None = None) -> torch.Tensor:
+def greedy_association(
+    cell: CanonicalCell, seed: int, fixed: torch.Tensor | None = None, deadline: float | None = None
+) -> torch.Tensor:
     """[N] start: each user, largest task first (a seeded random order unless seed is 0),
     joins the server whose estimated cost rises least (its private server included).
 
@@ -140,6 +145,8 @@ def greedy_association(cell: CanonicalCell, seed: int, fixed: torch.Tensor | Non
     others are placed greedily. The computing change is exact; the transmission change is
     estimated with every member of a shared server received at equal power, i.e. each at
     SINR 1/(n-1) among n users, and a lone user at its full-power SNR (0 on a private server).
+    Past ``deadline`` (a ``time.perf_counter`` value) the users not yet placed go, all at once,
+    to the option that would cost them least alone (:func:`lone_best`).
     """
     if seed == 0:
         order = torch.argsort(cell.task, descending=True, stable=True)
@@ -162,7 +169,11 @@ def greedy_association(cell: CanonicalCell, seed: int, fixed: torch.Tensor | Non
         shared = bits / torch.log2(1 + 1 / (count - 1).clamp(min=1))
         estimate = torch.where(count == 1, lone, torch.where(count > 1, shared, 0.0))
         order = order[association[order] < 0]
-    for user in order.tolist():
+    for position, user in enumerate(order.tolist()):
+        if deadline is not None and position % DEADLINE_CHECK_EVERY == 0 and time.perf_counter() > deadline:
+            rest = order[position:]
+            association[rest] = lone_best(cell, rest)
+            break
         task, root = cell.task[user], cell.root[user]
         shared = (bits + task) / torch.log2(1 + 1 / count.clamp(min=1))
         joined = torch.where(count == 0, cell.alone[user], shared)
@@ -174,6 +185,13 @@ def greedy_association(cell: CanonicalCell, seed: int, fixed: torch.Tensor | Non
         load[server] += root
         estimate[server] = joined[server]
     return association
+
+
+def lone_best(cell: CanonicalCell, users: torch.Tensor) -> torch.Tensor:
+    """[U] each of ``users``' options (columns of ``cell``) with the least delay if it were
+    alone there: full-power transmission plus the server's whole CPU."""
+    cost = cell.alone[users] + cell.task[users].unsqueeze(-1) / cell.cpu
+    return torch.argmin(cost.masked_fill(~cell.present[users], math.inf), dim=-1)
 
 
 def search_association(
@@ -224,14 +242,16 @@ def _apply_best(search: Search, threshold: float, left: int | None) -> int:
     return 0
 
 
-def _polished(canonical: Batch, scale: Scale, cell: CanonicalCell, association: torch.Tensor) -> Allocation:
+def _polished(
+    canonical: Batch, scale: Scale, cell: CanonicalCell, association: torch.Tensor, steps: int = POLISH_STEPS
+) -> Allocation:
     """The allocation of ``association`` in the scenario's own units: every real server's
-    power control run for POLISH_STEPS (its first SEARCH_STEPS iterates are those the search
-    scored, and the best iterate is kept, so it never ends worse than the search believed),
-    the CPU split by KKT, local users on their device."""
+    power control run for ``steps`` (POLISH_STEPS; its first SEARCH_STEPS iterates are those
+    the search scored, and the best iterate is kept, so it never ends worse than the search
+    believed), the CPU split by KKT, local users on their device."""
     choice = cell.choice(association)
     offload, local = one_hot(canonical, choice)
-    power = offload * member_power(cell, association, POLISH_STEPS)[canonical.link_user]
+    power = offload * member_power(cell, association, steps)[canonical.link_user]
     return denormalise(Allocation(offload, power, kkt_cpu_split(canonical, offload), local), scale)
 
 
@@ -253,8 +273,10 @@ def local_search(
     local CPU too weak for float64, see problem.normalise): those users are placed greedily.
     From a given start the answer is compared exactly with the start (at full power, the
     CPU split by KKT: problem.allocation_from_choice) and is never worse. ``seed`` picks the
-    greedy start's order (0: largest task first). ``time_budget_s`` bounds the search rounds
-    (None: until a local optimum); the start and the final power polish always run.
+    greedy start's order (0: largest task first). ``time_budget_s`` bounds the whole call
+    (None: search until a local optimum): the greedy start gets half of it (users it has not
+    placed by then take their best lone option), the search rounds what is left minus the
+    polish; when a greedy start alone used up the budget, the power polish is cut to one step.
     ``max_rounds`` bounds the number of moves, swaps, displacements and exchanges.
     """
     started = time.perf_counter()
@@ -275,11 +297,18 @@ def local_search(
         dropped = (start_choice != LOCAL) & (mapped < 0)
         fixed = cell.association(mapped, canonical.link_server)
         fixed = torch.where(dropped, -1, fixed)
-    association = greedy_association(cell, seed, fixed)
     deadline = None if time_budget_s is None else started + time_budget_s
+    start_deadline = None if time_budget_s is None else started + START_SHARE * time_budget_s
+    association = greedy_association(cell, seed, fixed, start_deadline)
+    polish_steps = POLISH_STEPS
     if deadline is None or time.perf_counter() < deadline:
         association = search_association(cell, association, deadline, max_rounds)
-    best = _polished(canonical, scale, cell, association)
+    elif start_choice is None:
+        # A cold start on a cell too large for the budget: the best so far is the start at
+        # about full power. From a given start the polish runs whole, so the answer is never
+        # worse than the polished answer that start came from.
+        polish_steps = 1
+    best = _polished(canonical, scale, cell, association, polish_steps)
     if start_choice is None:
         return best
     # Every applied step lowered the search's figures, and the polish starts from full power

@@ -27,6 +27,7 @@ from service.solvers.local_search import (
     choice_of,
     greedy_association,
     local_search,
+    lone_best,
     multi_start,
     search_association,
 )
@@ -427,3 +428,19 @@ def test_real_units_give_the_same_association():
     assert torch.equal(normalised.local_offload, in_real_units.local_offload)
     assert torch.allclose(in_real_units.power, normalised.power * 0.5, rtol=1e-9)
     assert_feasible(real, in_real_units)
+
+
+def test_a_greedy_start_past_its_deadline_places_everyone_on_their_best_lone_option():
+    scenario = paper_scenario(12, 4, torch.Generator().manual_seed(3))
+    canonical, _ = normalise(scenario.as_batch())
+    cell = CanonicalCell.from_canonical(canonical)
+    late = greedy_association(cell, 0, deadline=0.0)
+    assert late.tolist() == lone_best(cell, torch.arange(12)).tolist()
+    assert greedy_association(cell, 0, deadline=None).tolist() == greedy_association(cell, 0).tolist()
+
+
+def test_an_exhausted_budget_still_answers_feasibly():
+    scenario = paper_scenario(60, 20, torch.Generator().manual_seed(4))
+    answer = local_search(scenario, time_budget_s=0.0)
+    assert feasibility_violations(scenario, answer) == []
+    assert evaluate(scenario, answer).finite
