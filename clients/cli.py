@@ -471,6 +471,7 @@ def _register_simulate(subparsers: argparse._SubParsersAction, parent: argparse.
     add("--gap-window", type=_positive_int(1000), default=defaults.gap_window, help="compared slots averaged")
     add("--finetune-every", type=int, default=defaults.finetune_every, help="also fine-tune every S slots (0: off)")
     add("--finetune-steps", type=_positive_int(100_000), default=defaults.finetune_steps, help="steps per job")
+    add("--finetune-learning-rate", type=float, help="learning rate of each job (default: the service's, 1e-4)")
     add(
         "--finetune-cells", type=_positive_int(2048), default=defaults.finetune_cells, help="last cells a job trains on"
     )
@@ -534,6 +535,7 @@ def _simulate(args: argparse.Namespace, client: LognnClient) -> int:
             gap_window=args.gap_window,
             finetune_every=args.finetune_every,
             finetune_steps=args.finetune_steps,
+            finetune_learning_rate=args.finetune_learning_rate,
             finetune_cells=args.finetune_cells,
             min_finetune_cells=args.min_finetune_cells,
             max_finetunes=args.max_finetunes,

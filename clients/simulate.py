@@ -45,6 +45,7 @@ class ControllerConfig:
     gap_window: int = 3
     finetune_every: int = 0
     finetune_steps: int = 50
+    finetune_learning_rate: float | None = None  # None: the service's default
     max_finetunes: int = 3
     cooldown: int = 5
     # The fine-tune trains on the last ``finetune_cells`` cells; it starts only once it has
@@ -285,7 +286,10 @@ class EdgeController:
         if reason is None:
             return
         request = FinetuneRequest(
-            scenarios=list(self._cells), use_recent_traffic=False, steps=self.config.finetune_steps
+            scenarios=list(self._cells),
+            use_recent_traffic=False,
+            steps=self.config.finetune_steps,
+            learning_rate=self.config.finetune_learning_rate,
         )
         try:
             accepted = self.client.finetune(request)

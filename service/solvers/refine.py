@@ -34,8 +34,9 @@ def refine(
     """Exactly feasible allocation of ``scenario`` (its own units), never worse than
     ``allocate(model, ...)`` alone, nor than a given ``warm_start``.
 
-    The search starts from the better (exactly) of the network's association and the warm
-    start (server per user, see :func:`choice_from_servers`). ``time_budget_s`` covers the
+    The search starts from the warm start when one is given (server per user, see
+    :func:`choice_from_servers`), else from the network's association; the network's answer
+    is always a candidate of the final exact comparison. ``time_budget_s`` covers the
     network pass and the search (None: search until a local optimum). ``seed`` is handed to
     the search, which draws nothing from it from a given start: the answer depends only on
     the input (and, when the budget runs out, on the machine's speed).
@@ -45,11 +46,15 @@ def refine(
     with torch.no_grad():
         network = allocate(model, batch).scenario(batch, 0)
     candidates = [network]
+    start = choice_of(scenario, network)
     if warm_start is not None:
-        candidates.append(allocation_from_choice(batch, choice_from_servers(scenario, warm_start)))
-    start = min(candidates, key=lambda allocation: evaluate(scenario, allocation).mean)
+        # The search starts from the warm start itself: its answer then includes the warm
+        # association with the whole power polish, so it is never worse than the polished
+        # answer of the slot the warm start came from; the network stays a candidate.
+        start = choice_from_servers(scenario, warm_start)
+        candidates.append(allocation_from_choice(batch, start))
     remaining = None if time_budget_s is None else max(0.0, time_budget_s - (time.perf_counter() - started))
-    refined = local_search(scenario, time_budget_s=remaining, seed=seed, initial_choice=choice_of(scenario, start))
+    refined = local_search(scenario, time_budget_s=remaining, seed=seed, initial_choice=start)
     return min([*candidates, refined], key=lambda allocation: evaluate(scenario, allocation).mean)
 
 

@@ -96,7 +96,7 @@ def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_serv
         assert {a.headers["X-Model-Version"] for a in answers} <= {"2", "3"}
         after = client.post("/allocate", json=dense, headers=API)
         assert after.headers["X-Model-Version"] == after.json()["model_version"] == "3"
-        versions = {v["version"]: v for v in client.get("/models").json()["versions"]}
+        versions = {v["version"]: v for v in client.get("/models", headers=API).json()["versions"]}
         assert versions["3"]["lineage"] == ["3", "2"] and versions["3"]["active"]
         assert versions["3"]["metrics"]["held_out_mean_delay"] == promoted["validation"]["candidate"]
 
@@ -124,7 +124,7 @@ def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_serv
     with server.client() as client:
         answer = client.post("/allocate", json=TRAFFIC, headers={**API, "X-Request-ID": "e2e-trace"})
         assert answer.status_code == 200 and answer.headers["X-Model-Version"] == "2"
-        listing = client.get("/models").json()
+        listing = client.get("/models", headers=API).json()
         assert listing["active"] == "3" and listing["serving"] == "2"
     server.stop()
     lines = [json.loads(line) for line in server.log().splitlines() if line.startswith("{")]
