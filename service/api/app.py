@@ -63,11 +63,36 @@ def _openapi(app: FastAPI) -> Callable[[], dict]:
                 body = model.model_json_schema(ref_template="#/components/schemas/{model}")
                 components.update(body.pop("$defs", {}))
                 components[model.__name__] = body
+            split_link_forms(components)
             _use_the_error_body(schema)
             app.openapi_schema = schema
         return app.openapi_schema
 
     return build
+
+
+LINK_FORMS = {
+    "DenseCell": ("channel_gains", "links", "One cell with dense gains: channel_gains, N×M."),
+    "SparseCell": ("links", "channel_gains", "One cell with sparse links: the links that exist."),
+}
+
+
+def split_link_forms(components: dict) -> None:
+    """``AllocateRequest`` as ``oneOf`` its two forms, each a whole object schema: DenseCell has
+    ``channel_gains`` (required) and no ``links``, SparseCell the reverse. Neither admits
+    unknown fields, so a body with both forms, or with neither, matches no branch."""
+    request = components["AllocateRequest"]
+    for name, (kept, dropped, description) in LINK_FORMS.items():
+        form = {key: value for key, value in request.items() if key not in ("examples", "title", "description")}
+        form["properties"] = {key: value for key, value in request["properties"].items() if key != dropped}
+        form["required"] = [*request.get("required", []), kept]
+        components[name] = {"title": name, "description": description, **form}
+    components["AllocateRequest"] = {
+        "title": "AllocateRequest",
+        "description": request["description"],
+        "oneOf": [{"$ref": f"#/components/schemas/{name}"} for name in LINK_FORMS],
+        "examples": request.get("examples", []),
+    }
 
 
 def _use_the_error_body(schema: dict) -> None:

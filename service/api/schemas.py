@@ -100,23 +100,16 @@ EXAMPLE_CELL = {
     "channel_gains": [[0.31, 0.05], [0.12, 0.6]],
 }
 
-# "Exactly one of channel_gains and links", for readers and generators of the schema.
-# A body with both matches both branches, so oneOf refuses it as the service does.
-ONE_LINK_FORM = [
-    {"title": "DenseCell", "required": ["channel_gains"]},
-    {"title": "SparseCell", "required": ["links"]},
-]
-
-
-def _one_link_form(schema: dict[str, Any]) -> None:
-    schema["oneOf"] = ONE_LINK_FORM
+def _examples(schema: dict[str, Any]) -> None:
     schema["examples"] = [EXAMPLE_CELL]
 
 
 class AllocateRequest(RequestModel):
     """One cell. Give exactly one of ``channel_gains`` (dense N×M) and ``links`` (sparse)."""
 
-    model_config = ConfigDict(json_schema_extra=_one_link_form)
+    # /openapi.json splits this schema into DenseCell and SparseCell (one of them), see
+    # service.api.app.split_link_forms: generators then build a type for each form.
+    model_config = ConfigDict(json_schema_extra=_examples)
 
     users: list[UserIn] = Field(min_length=1, description="the users; their order is the rows of channel_gains")
     servers: list[ServerIn] = Field(

@@ -54,7 +54,8 @@ def test_every_schema_and_field_has_a_description(schema):
         ("ParamsIn", "bandwidth", "Hz"),
         ("ParamsIn", "noise_power", "W"),
         ("ParamsIn", "p_max", "W"),
-        ("AllocateRequest", "time_budget_ms", "ms"),
+        ("DenseCell", "time_budget_ms", "ms"),
+        ("SparseCell", "links", "sparse"),
         ("AllocationOut", "power", "W"),
         ("AllocationOut", "cpu", "cycles/s"),
         ("UserDelayOut", "delay", " s"),
@@ -66,7 +67,18 @@ def test_quantities_state_their_unit(schema, model, field, unit):
     assert unit in schema["components"]["schemas"][model]["properties"][field]["description"]
 
 
-def test_the_two_link_forms_are_one_of(schema):
+def test_the_two_link_forms_are_one_of_two_whole_schemas(schema):
+    components = schema["components"]["schemas"]
+    assert components["AllocateRequest"]["oneOf"] == [
+        {"$ref": "#/components/schemas/DenseCell"},
+        {"$ref": "#/components/schemas/SparseCell"},
+    ]
+    assert "channel_gains" in components["DenseCell"]["required"] and "links" not in components["DenseCell"]["properties"]
+    assert "links" in components["SparseCell"]["required"] and "channel_gains" not in components["SparseCell"]["properties"]
+    assert components["BatchRequest"]["properties"]["cells"]["items"] == {"$ref": "#/components/schemas/AllocateRequest"}
+
+
+def test_a_body_validates_against_the_schema_as_the_service_decides(schema):
     document = {"$ref": "#/components/schemas/AllocateRequest", "components": schema["components"]}
     validator = jsonschema.Draft202012Validator(document)
     dense = dense_body(3, 2)

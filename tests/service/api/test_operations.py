@@ -116,7 +116,7 @@ def test_openapi_documents_the_request_bodies(client):
     schema = client.get("/openapi.json").json()
     body = schema["paths"]["/allocate"]["post"]["requestBody"]["content"]["application/json"]["schema"]
     assert body == {"$ref": "#/components/schemas/AllocateRequest"}
-    assert "channel_gains" in schema["components"]["schemas"]["AllocateRequest"]["properties"]
+    assert "channel_gains" in schema["components"]["schemas"]["DenseCell"]["properties"]
     assert "UserIn" in schema["components"]["schemas"]
 
 
