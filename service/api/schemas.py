@@ -100,6 +100,7 @@ EXAMPLE_CELL = {
     "channel_gains": [[0.31, 0.05], [0.12, 0.6]],
 }
 
+
 def _examples(schema: dict[str, Any]) -> None:
     schema["examples"] = [EXAMPLE_CELL]
 

@@ -73,9 +73,16 @@ def test_the_two_link_forms_are_one_of_two_whole_schemas(schema):
         {"$ref": "#/components/schemas/DenseCell"},
         {"$ref": "#/components/schemas/SparseCell"},
     ]
-    assert "channel_gains" in components["DenseCell"]["required"] and "links" not in components["DenseCell"]["properties"]
-    assert "links" in components["SparseCell"]["required"] and "channel_gains" not in components["SparseCell"]["properties"]
-    assert components["BatchRequest"]["properties"]["cells"]["items"] == {"$ref": "#/components/schemas/AllocateRequest"}
+    assert (
+        "channel_gains" in components["DenseCell"]["required"] and "links" not in components["DenseCell"]["properties"]
+    )
+    assert (
+        "links" in components["SparseCell"]["required"]
+        and "channel_gains" not in components["SparseCell"]["properties"]
+    )
+    assert components["BatchRequest"]["properties"]["cells"]["items"] == {
+        "$ref": "#/components/schemas/AllocateRequest"
+    }
 
 
 def test_a_body_validates_against_the_schema_as_the_service_decides(schema):
