@@ -182,7 +182,7 @@ def solve_error(error: Exception, parsed: ParsedScenario, prefix: str) -> ApiErr
     "/allocate/batch",
     response_model=BatchResponse,
     tags=["allocate"],
-    responses={**ERRORS, 200: {"description": "one answer or error per cell, in order"}},
+    responses={**errors(401, 403, 413, 415, 422, 429), 200: {"description": "one answer or error per cell, in order"}},
     openapi_extra={
         "requestBody": {
             "required": True,

@@ -5,10 +5,18 @@ post-processing pipeline) is the start of :func:`service.solvers.local_search.lo
 which runs for whatever is left of the time budget. Both answers are scored with the exact
 objective (problem.evaluate) and the better one is returned, so the result is never
 worse than the network alone.
+
+**Budgets shorter than the network pass.** The pass costs the same whatever the budget (about
+8 ms at 30 x 8 and 250-330 ms at 400 x 100 on one CPU thread). :data:`PACE` remembers how long
+it took for each size class of cell; when a given budget (a request's ``time_budget_ms``, or
+``LOGNN_SOLVER_TIME_BUDGETS``; not the default) is shorter than that, the pass is skipped and the answer is the local search alone, from the warm start (or its
+greedy start) within the budget: the best answer the budget allows, no longer bounded by the
+network's. The first request of a size class always runs the pass (there is nothing to go on).
 """
 
 from __future__ import annotations
 
+import threading
 import time
 
 import torch
@@ -21,6 +29,34 @@ from .base import SolverAnswer, SolverContext, SolverSpec, require_model
 from .local_search import choice_from_servers, choice_of, local_search
 
 DEFAULT_TIME_BUDGET_S = 0.02
+# Weight of the newest pass in each size class's moving average.
+PACE_SMOOTHING = 0.3
+
+
+class NetworkPace:
+    """Seconds the network pass took, per size class of cell (its link count's bit length, so
+    each class spans a factor of two), as a moving average of the passes this process ran."""
+
+    def __init__(self) -> None:
+        self._seconds: dict[int, float] = {}
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def size_class(links: int) -> int:
+        return max(links, 1).bit_length()
+
+    def expected(self, links: int) -> float | None:
+        with self._lock:
+            return self._seconds.get(self.size_class(links))
+
+    def record(self, links: int, seconds: float) -> None:
+        key = self.size_class(links)
+        with self._lock:
+            previous = self._seconds.get(key)
+            self._seconds[key] = seconds if previous is None else previous + PACE_SMOOTHING * (seconds - previous)
+
+
+PACE = NetworkPace()
 
 
 def refine(
@@ -45,6 +81,7 @@ def refine(
     batch = scenario.as_batch()
     with torch.no_grad():
         network = allocate(model, batch).scenario(batch, 0)
+    PACE.record(scenario.num_links, time.perf_counter() - started)
     candidates = [network]
     start = choice_of(scenario, network)
     if warm_start is not None:
@@ -59,8 +96,14 @@ def refine(
 
 
 def _solve(scenario: Scenario, context: SolverContext) -> SolverAnswer:
-    budget = DEFAULT_TIME_BUDGET_S if context.time_budget_s is None else context.time_budget_s
     model = require_model(context, "lognn-refine")
+    budget = context.time_budget_s
+    expected = PACE.expected(scenario.num_links)
+    if budget is not None and expected is not None and expected > budget:
+        # The request's budget is shorter than the network pass: the search alone (see the module doc).
+        search = local_search(scenario, time_budget_s=budget, seed=context.seed, warm_start=context.warm_start)
+        return SolverAnswer(search)
+    budget = DEFAULT_TIME_BUDGET_S if budget is None else budget
     return SolverAnswer(refine(model, scenario, time_budget_s=budget, seed=context.seed, warm_start=context.warm_start))
 
 

@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from service.bench.solvers import benchmark_refine
+from service.core.data import paper_scenario
 from service.core.model import LOGNN, LOGNNConfig
 from service.core.postprocess import allocate
 from service.core.problem import Scenario, evaluate, feasibility_violations
@@ -86,3 +87,34 @@ def test_benchmark_rows_are_consistent(model):
     assert (row["servers"], row["users"], row["instances"]) == (3, 6, 2)
     assert row["lognn_refine_mean_delay"] <= row["lognn_mean_delay"]
     assert row["lognn_refine_ratio"] == pytest.approx(row["lognn_refine_mean_delay"] / row["local_search_mean_delay"])
+
+
+def test_network_pace_averages_per_size_class():
+    from service.solvers.refine import NetworkPace
+
+    pace = NetworkPace()
+    assert pace.expected(1000) is None
+    pace.record(1000, 0.010)
+    pace.record(1023, 0.020)  # same class as 1000 (bit length 10)
+    assert pace.expected(600) == pytest.approx(0.013)
+    assert pace.expected(1024) is None and pace.size_class(0) == pace.size_class(1)
+
+
+def test_a_budget_shorter_than_the_network_pass_skips_it(model, monkeypatch):
+    import service.solvers.refine as refine_module
+
+    scenario = paper_scenario(12, 4, torch.Generator().manual_seed(9))
+    pace = refine_module.NetworkPace()
+    pace.record(scenario.num_links, 10.0)
+    monkeypatch.setattr(refine_module, "PACE", pace)
+
+    def no_network(*args, **kwargs):
+        raise AssertionError("the network pass ran")
+
+    monkeypatch.setattr(refine_module, "allocate", no_network)
+    spec = get_solver("lognn-refine")
+    warm = torch.zeros(scenario.num_users, dtype=torch.int64)
+    answer = spec.solve(scenario, SolverContext(model=model, time_budget_s=0.05, warm_start=warm)).allocation
+    assert feasibility_violations(scenario, answer) == []
+    with pytest.raises(AssertionError, match="the network pass ran"):
+        spec.solve(scenario, SolverContext(model=model))  # no budget given: the pass runs
