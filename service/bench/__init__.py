@@ -1,12 +1,12 @@
-"""``lognn bench ...``: quality, http, paper and solver benchmarks (docs/BENCHMARKS.md)."""
+"""``lognn bench ...``: quality, http, batch, paper and solver benchmarks (docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
 import argparse
 
-from . import adapt, http, paper, quality, solvers
+from . import adapt, batch, http, paper, quality, solvers
 
-BENCH_MODULES = (quality, adapt, http, paper, solvers)
+BENCH_MODULES = (quality, adapt, http, batch, paper, solvers)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -27,6 +27,7 @@ from service.solvers.local_search import (
     choice_of,
     greedy_association,
     local_search,
+    lone_best,
     multi_start,
     search_association,
 )
@@ -409,7 +410,7 @@ def test_benchmark_rows_are_consistent():
 
 
 def test_real_units_give_the_same_association():
-    # SPEC "Scale": the same cell in bits, cycles/s and 1e-10 gains has the same optimum.
+    # Scale invariance (docs/API.md, "Units"): the same cell in bits, cycles/s and 1e-10 gains has the same optimum.
     scenario = random_scenario(15, 5, 11, local=0.5)
     params = Params(bandwidth=1e6, noise_power=1e-9 * 1e-10 * 0.5, cycles_per_bit=100.0, p_max=0.5)
     real = Scenario.from_links(
@@ -427,3 +428,19 @@ def test_real_units_give_the_same_association():
     assert torch.equal(normalised.local_offload, in_real_units.local_offload)
     assert torch.allclose(in_real_units.power, normalised.power * 0.5, rtol=1e-9)
     assert_feasible(real, in_real_units)
+
+
+def test_a_greedy_start_past_its_deadline_places_everyone_on_their_best_lone_option():
+    scenario = paper_scenario(12, 4, torch.Generator().manual_seed(3))
+    canonical, _ = normalise(scenario.as_batch())
+    cell = CanonicalCell.from_canonical(canonical)
+    late = greedy_association(cell, 0, deadline=0.0)
+    assert late.tolist() == lone_best(cell, torch.arange(12)).tolist()
+    assert greedy_association(cell, 0, deadline=None).tolist() == greedy_association(cell, 0).tolist()
+
+
+def test_an_exhausted_budget_still_answers_feasibly():
+    scenario = paper_scenario(60, 20, torch.Generator().manual_seed(4))
+    answer = local_search(scenario, time_budget_s=0.0)
+    assert feasibility_violations(scenario, answer) == []
+    assert evaluate(scenario, answer).finite
