@@ -1,8 +1,8 @@
 """An independent judge of /allocate answers, written with plain loops over the request's JSON.
 
 It shares no code with the service: it rebuilds the cell from the request body (dense or
-sparse, params defaulted as docs/API.md says), checks every constraint of SPEC section 1
-on the returned numbers, and recomputes every user's delay from SPEC's formulas in exact
+sparse, params defaulted as docs/API.md says), checks every constraint of docs/API.md
+on the returned numbers, and recomputes every user's delay from the formulas of docs/API.md in exact
 rational arithmetic (only the rate's logarithm is a float), so its figures do not depend
 on the cell's units. A sound answer is feasible, finite, serves every served user with a
 positive delay, and reports the delays the judge recomputes.
@@ -14,9 +14,9 @@ import math
 import re
 from fractions import Fraction
 
-# The paper's defaults (SPEC section 1), restated here so the judge does not import the service.
+# The paper's defaults (docs/API.md), restated here so the judge does not import the service.
 DEFAULT_PARAMS = {"bandwidth": 1.0, "noise_power": 1e-9, "cycles_per_bit": 1.0, "p_max": 1.0}
-# The feasibility tolerance of SPEC's constraints, relative.
+# The feasibility tolerance of the documented constraints, relative.
 TOLERANCE = 1e-9
 # How close a reported delay must be to the recomputed one, relative.
 DELAY_REL_TOL = 1e-8
@@ -122,7 +122,7 @@ def judge(body: dict, answer: dict) -> list[str]:
 def recompute_delays(
     rows: list[dict], gains: dict, tasks: dict, bandwidth: float, noise: float, cycles: float
 ) -> dict[str, tuple[float, float]]:
-    """user id → (transmission, computing) from SPEC's formulas, with plain loops.
+    """user id → (transmission, computing) from the formulas of docs/API.md, with plain loops.
 
     Products, sums and quotients are exact (fractions), so no intermediate overflows or
     underflows; only the logarithm of the rate is taken in floats. Every link with power

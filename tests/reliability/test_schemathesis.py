@@ -3,7 +3,7 @@ schema-violating requests, bounded in examples.
 
 The server is the product's entry point (``lognn serve`` on a free loopback port) with
 short solver budgets and at most 2 fine-tune steps, so fuzzed bodies cannot make a request
-run for minutes. Every answer must be below 500 and have the SPEC error body when it is an
+run for minutes. Every answer must be below 500 and have the documented error body (docs/API.md) when it is an
 error; a 200 of /allocate or /allocate/batch must be sound (tests/reliability/soundness.py);
 responses must match their declared schemas. The default run draws a few examples per
 operation; the ``slow`` run (make test-all) many more. ``-s`` prints the tally.
