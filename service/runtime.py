@@ -23,6 +23,8 @@ from typing import Any, TypeVar
 import torch
 
 from model_store import ModelStore, StoreError
+from service.admission import Admission
+from service.batching import MicroBatcher, Work
 from service.core.data import paper_scenario
 from service.core.model import LOGNN
 from service.core.postprocess import decide
@@ -36,6 +38,7 @@ from service.core.problem import (
     delay_range_error,
     normalise,
 )
+from service.isolation import Job, SolverPool, pack_cell, unpack_allocation
 from service.jobs import JobRunner
 from service.metrics import Metrics
 from service.quality import QualitySampler
@@ -107,12 +110,17 @@ class Service:
         self.store.clean_temporaries()
         self.metrics = metrics
         self.device = resolve_device(settings.device)
-        self.solvers: dict[str, SolverSpec] = dict(SOLVERS)
+        enabled = settings.solvers_enabled
+        self.solvers: dict[str, SolverSpec] = {
+            name: spec for name, spec in SOLVERS.items() if enabled is None or name in enabled
+        }
         self.serving: Serving | None = None
         self.ready = False
         self.not_ready_reason = "the model is loading"
         self.recent_traffic: deque[Scenario] = deque(maxlen=settings.recent_traffic)
-        self.allocate_in_flight = 0
+        self.admission = Admission(
+            "/allocate", settings.max_concurrent_requests, settings.queue_length, settings.queue_wait_ms / 1000
+        )
         self._activation = threading.Lock()
         self._pinned: OrderedDict[str, Serving] = OrderedDict()
         self._pinned_lock = threading.Lock()
@@ -121,6 +129,23 @@ class Service:
             thread_name_prefix="solver",
             initializer=torch.set_num_threads,
             initargs=(settings.torch_threads,),
+        )
+        self.batcher = MicroBatcher(
+            self._solve_work,
+            window_s=settings.batch_window_ms / 1000,
+            max_batch=settings.max_batch,
+            max_links=settings.max_links,
+            expected=lambda: self.admission.in_flight,
+            initializer=lambda: torch.set_num_threads(settings.torch_threads),
+        )
+        self.solver_pool = SolverPool(
+            store_root=settings.model_store,
+            processes=settings.solver_processes,
+            threads=settings.torch_threads,
+            niceness=settings.solver_niceness,
+            concurrency={name: limit for name, limit in settings.solver_concurrency.items() if name in self.solvers},
+            queue_length=settings.solver_queue_length,
+            queue_wait_s=settings.solver_queue_wait_ms / 1000,
         )
         self.jobs = JobRunner(
             settings.jobs_dir,
@@ -154,6 +179,8 @@ class Service:
         self.not_ready_reason = "the model is warming up"
         started = time.perf_counter()
         self._warm_up(loaded.model)
+        if self.settings.solver_prestart:
+            self.solver_pool.start(list(self.solvers), loaded.version)
         self.ready = True
         self.metrics.ready.set(1)
         log.info(
@@ -270,10 +297,9 @@ class Service:
     ) -> tuple[Solution | None, list[str], NumericalRangeError | None]:
         """The solver's checked answer, or None, the constraints it breaks and, when its delay
         is out of float64's range in the cell's own units, that error."""
-        budget = options.time_budget_s if spec.iterative else None
         context = SolverContext(
             model=serving.model if serving else None,
-            time_budget_s=budget or self.settings.solver_time_budgets.get(spec.name),
+            time_budget_s=self._budget(spec, options),
             warm_start=options.warm_start if spec.iterative else None,
         )
         started = time.perf_counter()
@@ -281,13 +307,99 @@ class Service:
             normalise(scenario.as_batch())  # raises NumericalRangeError as the other solvers do
         answer = spec.solve(scenario, context)
         elapsed = time.perf_counter() - started
-        self._observe(spec.name, answer.pipeline, elapsed)
-        exact = answer.allocation.to(torch.float64)
+        return self._answer(spec, scenario, serving, answer.allocation, elapsed, answer.pipeline)
+
+    def _budget(self, spec: SolverSpec, options: SolveOptions) -> float | None:
+        budget = options.time_budget_s if spec.iterative else None
+        return budget or self.settings.solver_time_budgets.get(spec.name)
+
+    def _answer(
+        self,
+        spec: SolverSpec,
+        scenario: Scenario,
+        serving: Serving | None,
+        allocation: Allocation,
+        elapsed: float,
+        pipeline: str | None,
+    ) -> tuple[Solution | None, list[str], NumericalRangeError | None]:
+        """A solver's allocation checked (see :meth:`_timed`)."""
+        self._observe(spec.name, pipeline, elapsed)
+        exact = allocation.to(torch.float64)
         report, problems, out_of_range = _checked(scenario, exact)
         if report is None:
             return None, problems, out_of_range
         version = serving.version if serving and spec.needs_model else self.model_version
-        return Solution(spec.name, version, exact, report, elapsed, answer.pipeline), problems, None
+        return Solution(spec.name, version, exact, report, elapsed, pipeline), problems, None
+
+    async def solve_iterative(self, scenario: Scenario, solver_name: str, options: SolveOptions) -> Solution:
+        """An iterative solver's checked answer, solved in its solver's processes
+        (:mod:`service.isolation`) within that solver's concurrency limit; the fallback and the
+        errors as in :meth:`solve`. Raises :class:`service.admission.Overloaded` when the
+        solver's queue is full or too slow."""
+        spec = self.solvers[solver_name]
+        serving = self.serving_for(options.model_version) if spec.needs_model else None
+        if spec.needs_model and serving is None:
+            spec = self.fallback_solver()
+            self.metrics.fallbacks.labels("model_not_ready").inc()
+        if not spec.normalises:
+            normalise(scenario.as_batch())  # raises NumericalRangeError as the other solvers do
+        warm = None if options.warm_start is None else options.warm_start.numpy()
+        version = serving.version if serving is not None and spec.needs_model else None
+        job = Job(spec.name, pack_cell(scenario), 0, self._budget(spec, options), warm, version)
+        outcome = await self.solver_pool.solve(job, lambda: serving.model if serving else None)
+        allocation = unpack_allocation(outcome.allocation)
+        solution, problems, out_of_range = self._answer(
+            spec, scenario, serving, allocation, outcome.elapsed_s, outcome.pipeline
+        )
+        if solution is not None:
+            return solution
+        fallback = self.fallback_solver()
+        if fallback.name != spec.name:
+            log.error(
+                "solver %s returned an infeasible allocation (%s); answering with %s",
+                spec.name,
+                "; ".join(problems[:3]),
+                fallback.name,
+            )
+            self.metrics.fallbacks.labels("infeasible").inc()
+            solution, problems, out_of_range = await self.run(self._timed, fallback, scenario, serving, options)
+            if solution is not None:
+                return solution
+        if out_of_range is not None:
+            raise out_of_range
+        raise UnanswerableCell(f"no feasible allocation with a finite delay: {'; '.join(problems[:3])}")
+
+    async def solve_lognn_batched(self, cells: list[tuple[Scenario, SolveOptions, Callable[[Solution], T]]]) -> list:
+        """``lognn`` answers of one request's cells through the micro-batcher: each item is
+        ``finish(solution)`` (run on the batcher thread) or the cell's exception."""
+        links = sum(scenario.num_links for scenario, _, _ in cells)
+        return await asyncio.wrap_future(self.batcher.submit(cells, links))
+
+    def _solve_work(self, batch: list[Work]) -> None:
+        """The batcher's solve: every request's cells, grouped by pinned model version, each
+        group in one :meth:`solve_lognn_together`; each request's future gets its items."""
+        items = [(work, index, cell) for work in batch for index, cell in enumerate(work.payload)]
+        results: dict[int, list] = {id(work): [None] * len(work.payload) for work in batch}
+        groups: dict[str | None, list] = {}
+        for item in items:
+            groups.setdefault(item[2][1].model_version, []).append(item)
+        for group in groups.values():
+            try:
+                solutions = self.solve_lognn_together(
+                    [cell[0] for _, _, cell in group], [cell[1] for _, _, cell in group]
+                )
+            except Exception as error:  # an unknown pinned version fails its group
+                solutions = [error] * len(group)
+            for (work, index, cell), solution in zip(group, solutions, strict=True):
+                if isinstance(solution, Exception):
+                    results[id(work)][index] = solution
+                    continue
+                try:
+                    results[id(work)][index] = cell[2](solution)
+                except Exception as error:
+                    results[id(work)][index] = error
+        for work in batch:
+            work.future.set_result(results[id(work)])
 
     def solve_lognn_together(
         self, scenarios: list[Scenario], options: list[SolveOptions]
@@ -335,6 +447,8 @@ class Service:
     def shutdown(self) -> None:
         self.quality.shutdown()
         self.jobs.shutdown()
+        self.batcher.close()
+        self.solver_pool.shutdown()
         self.executor.shutdown(wait=True, cancel_futures=True)
 
 

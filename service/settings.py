@@ -33,12 +33,38 @@ class Settings(BaseSettings):
         19, ge=0, le=19, description="scheduling niceness of the fine-tune process; 19 yields the CPU to /allocate"
     )
 
-    max_users: int = Field(1000, ge=1)
-    max_servers: int = Field(200, ge=1)
+    # Limits by work: links bound the solver's time and memory (linear in links), so users and
+    # servers only guard against absurd shapes (docs/OPERATIONS.md, "Limits").
+    max_users: int = Field(20_000, ge=1)
+    max_servers: int = Field(5_000, ge=1)
     max_links: int = Field(100_000, ge=1, description="dense N*M entries or sparse list length")
-    max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)
-    max_concurrent_requests: int = Field(8, ge=1, description="in-flight /allocate calls before 429")
+    max_body_bytes: int = Field(16 * 1024 * 1024, ge=1024)
+    max_concurrent_requests: int = Field(8, ge=1, description="/allocate calls at work before they queue")
+    queue_length: int = Field(64, ge=0, description="/allocate calls that may wait for a slot before a 429")
+    queue_wait_ms: float = Field(2000.0, ge=0, description="longest wait in that queue before a 429")
     retry_after_s: int = Field(1, ge=1)
+
+    batch_window_ms: float = Field(
+        1.0, ge=0, description="how long the lognn batcher waits for more cells while other requests are at work"
+    )
+    max_batch: int = Field(32, ge=1, description="most requests solved in one batched lognn forward pass")
+    workers: int = Field(1, ge=1, description="server processes on this host, each with its own model copy")
+
+    solvers_enabled: list[str] | None = Field(
+        None, description="solver names /allocate accepts (default: all); e.g. switch ga off"
+    )
+    solver_processes: bool = Field(
+        True, description="run the iterative solvers in their own processes, apart from lognn (false: threads)"
+    )
+    solver_prestart: bool = Field(True, description="start those processes with the server, not at first use")
+    solver_niceness: int = Field(10, ge=0, le=19, description="niceness of those processes")
+    solver_concurrency: dict[str, int] = Field(
+        {"local-search": 2, "lognn-refine": 1, "ga": 1},
+        description="iterative solves of each solver at once, each solver in its own processes; "
+        "more wait in that solver's queue",
+    )
+    solver_queue_length: int = Field(8, ge=0, description="requests that may wait for each iterative solver")
+    solver_queue_wait_ms: float = Field(10_000.0, ge=0, description="longest wait in a solver's queue before a 429")
 
     api_token: SecretStr | None = None
     admin_token: SecretStr | None = None
@@ -86,6 +112,18 @@ class Settings(BaseSettings):
 
     warmup_sizes: list[tuple[int, int]] = [(6, 2), (30, 10), (90, 30)]
     log_level: str = "info"
+
+    @field_validator("solvers_enabled")
+    @classmethod
+    def _known_solvers(cls, value: list[str] | None) -> list[str] | None:
+        from service.solvers import SOLVERS
+
+        unknown = sorted(set(value or ()) - set(SOLVERS))
+        if unknown:
+            raise ValueError(f"unknown solvers {unknown}; known: {sorted(SOLVERS)}")
+        if value is not None and "lognn" not in value:
+            raise ValueError("lognn cannot be switched off: it is the default solver")
+        return value
 
     @field_validator("api_token", "admin_token", mode="before")
     @classmethod

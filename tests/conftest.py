@@ -28,7 +28,13 @@ from service.storage import REFERENCE_FILE, open_store
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 # Small warm-up sizes keep server start-up short in tests.
-TEST_SETTINGS = {"LOGNN_WARMUP_SIZES": "[[6, 2]]", "LOGNN_TORCH_THREADS": "1", "LOGNN_FINETUNE_THREADS": "1"}
+TEST_SETTINGS = {
+    "LOGNN_WARMUP_SIZES": "[[6, 2]]",
+    "LOGNN_TORCH_THREADS": "1",
+    "LOGNN_FINETUNE_THREADS": "1",
+    # Solver processes start at first use: most tests never call an iterative solver.
+    "LOGNN_SOLVER_PRESTART": "false",
+}
 
 
 def publish_fresh(

@@ -7,17 +7,24 @@ literals) are enforced before any parsing, and every failure gets the error body
 
 from __future__ import annotations
 
+import asyncio
+from collections.abc import AsyncIterator, Awaitable
+from contextlib import asynccontextmanager
+from functools import partial
 from typing import Any, TypeVar
 
+import orjson
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from model_store.store import CorruptVersion, UnknownVersion
+from service.admission import Admission, Overloaded
 from service.core.problem import NumericalRangeError
 from service.core.training import PublishGate, split_held_out
+from service.isolation import SolverCrashed
 from service.jobs import JobConflict, JobFinished, JobRecord, JobSpec, UnknownJob
-from service.runtime import Service, SolveOptions, UnanswerableCell, UnknownModelVersion
+from service.runtime import Service, Solution, SolveOptions, UnanswerableCell, UnknownModelVersion
 from service.settings import Settings
 
 from .answers import response_body
@@ -112,36 +119,84 @@ def parse_body(raw: bytes, model: type[Body], allow_empty: bool = False) -> Body
 )
 async def allocate(request: Request, service: ServiceDep) -> Response:
     """Allocate offload, power and CPU for one cell with the chosen solver."""
-    settings = service.settings
-    if service.allocate_in_flight >= settings.max_concurrent_requests:
-        raise ApiError(
-            429,
-            f"{service.allocate_in_flight} /allocate requests are in flight, the limit is "
-            f"{settings.max_concurrent_requests}; retry later",
-            headers={"Retry-After": str(settings.retry_after_s)},
-        )
-    service.allocate_in_flight += 1
-    try:
-        raw = await read_raw_body(request, settings)
-        parsed, answer = await service.run(_allocate, service, raw)
-    finally:
-        service.allocate_in_flight -= 1
+    async with admitted(service.admission):
+        raw = await read_raw_body(request, service.settings)
+        parsed, solver, options = await service.run(_prepare, service, raw)
+        if not service.solvers[solver].iterative:
+            answer = await _fast_answer(service, parsed, solver, options)
+    # An iterative solver waits in its own queue, holding none of the /allocate slots.
+    if service.solvers[solver].iterative:
+        answer = await _iterative_answer(service, parsed, solver, options)
     service.remember(parsed.scenario)
     request.state.solver = answer["solver"]
     request.state.pipeline = answer["pipeline"]
-    return JSONResponse(answer, headers={"X-Model-Version": answer["model_version"] or "none"})
+    return json_response(answer, answer["model_version"])
 
 
-def _allocate(service: Service, raw: bytes) -> tuple[ParsedScenario, dict]:
-    """Parse, check, solve and evaluate, all on a solver thread (large bodies stay off the loop)."""
-    return answer_cell(service, parse_body(raw, AllocateRequest))
-
-
-def answer_cell(service: Service, body: AllocateRequest, prefix: str = "") -> tuple[ParsedScenario, dict]:
-    """One cell's answer, or an :class:`ApiError` naming what is wrong with it."""
-    parsed, options = prepare_cell(service, body, prefix)
+@asynccontextmanager
+async def admitted(admission: Admission) -> AsyncIterator[None]:
+    """Hold an admission slot; a refusal is a 429 with an honest Retry-After (docs/API.md)."""
     try:
-        solution = service.solve(parsed.scenario, body.solver, options)
+        slot = admission.slot()
+        await slot.__aenter__()
+    except Overloaded as error:
+        raise ApiError(429, str(error), headers={"Retry-After": str(error.retry_after_s)}) from None
+    try:
+        yield
+    finally:
+        await slot.__aexit__(None, None, None)
+
+
+def json_response(body: dict, model_version: str | None) -> Response:
+    """``body`` serialised by orjson (several times faster than json, with the same
+    round-tripping float text), with the answering model's X-Model-Version."""
+    return Response(
+        orjson.dumps(body), media_type="application/json", headers={"X-Model-Version": model_version or "none"}
+    )
+
+
+def _prepare(service: Service, raw: bytes) -> tuple[ParsedScenario, str, SolveOptions]:
+    """Parse and check one body on a solver thread (large bodies stay off the loop)."""
+    body = parse_body(raw, AllocateRequest)
+    parsed, options = prepare_cell(service, body)
+    return parsed, body.solver, options
+
+
+async def _fast_answer(service: Service, parsed: ParsedScenario, solver: str, options: SolveOptions) -> dict:
+    """A lognn answer through the micro-batcher, or another quick solver's on a solver thread."""
+    if solver == "lognn":
+        [result] = await service.solve_lognn_batched(
+            [(parsed.scenario, options, partial(_lognn_body, service, parsed))]
+        )
+        if isinstance(result, Exception):
+            raise _cell_error(result, parsed, "")
+        return result
+    return (await service.run(answer_cell, service, parsed, solver, options))[1]
+
+
+def _lognn_body(service: Service, parsed: ParsedScenario, solution: Solution) -> dict:
+    """A lognn answer's body, offered to the quality sampler first (on the batcher thread)."""
+    service.quality.offer(parsed.scenario, solution)
+    return response_body(parsed, solution)
+
+
+async def _iterative_answer(service: Service, parsed: ParsedScenario, solver: str, options: SolveOptions) -> dict:
+    try:
+        solution = await service.solve_iterative(parsed.scenario, solver, options)
+    except Overloaded as error:
+        raise ApiError(429, str(error), headers={"Retry-After": str(error.retry_after_s)}) from None
+    except (UnknownModelVersion, NumericalRangeError, UnanswerableCell, SolverCrashed) as error:
+        raise _cell_error(error, parsed, "") from None
+    service.quality.offer(parsed.scenario, solution)
+    return response_body(parsed, solution)
+
+
+def answer_cell(
+    service: Service, parsed: ParsedScenario, solver: str, options: SolveOptions, prefix: str = ""
+) -> tuple[ParsedScenario, dict]:
+    """One cell's answer by a solver run here, or an :class:`ApiError` naming what is wrong with it."""
+    try:
+        solution = service.solve(parsed.scenario, solver, options)
     except (UnknownModelVersion, NumericalRangeError, UnanswerableCell) as error:
         raise solve_error(error, parsed, prefix) from None
     service.quality.offer(parsed.scenario, solution)
@@ -159,6 +214,17 @@ def prepare_cell(service: Service, body: AllocateRequest, prefix: str = "") -> t
         raise invalid([(f"{prefix}users", message)])
     budget = None if body.time_budget_ms is None else body.time_budget_ms / 1000.0
     return parsed, SolveOptions(body.model_version, budget, parsed.warm_start)
+
+
+def _cell_error(error: Exception, parsed: ParsedScenario, prefix: str) -> Exception:
+    """A solver's exception as the cell's error answer (an ApiError); anything else as it is."""
+    if isinstance(error, ApiError):
+        return error
+    if isinstance(error, (UnknownModelVersion, NumericalRangeError, UnanswerableCell)):
+        return solve_error(error, parsed, prefix)
+    if isinstance(error, SolverCrashed):
+        return ApiError(503, str(error), headers={"Retry-After": "1"})
+    return error
 
 
 def solve_error(error: Exception, parsed: ParsedScenario, prefix: str) -> ApiError:
@@ -192,62 +258,79 @@ def solve_error(error: Exception, parsed: ParsedScenario, prefix: str) -> ApiErr
     dependencies=[Depends(require_api_token)],
 )
 async def allocate_batch(request: Request, service: ServiceDep) -> Response:
-    """Allocate several cells at once; lognn cells share batched forward passes."""
-    settings = service.settings
-    if service.allocate_in_flight >= settings.max_concurrent_requests:
-        raise ApiError(
-            429,
-            f"{service.allocate_in_flight} /allocate requests are in flight, the limit is "
-            f"{settings.max_concurrent_requests}; retry later",
-            headers={"Retry-After": str(settings.retry_after_s)},
+    """Allocate several cells at once; lognn cells share batched forward passes (with each other
+    and with concurrent /allocate calls)."""
+    async with admitted(service.admission):
+        raw = await read_raw_body(request, service.settings)
+        cells, results = await service.run(_prepare_batch, service, raw)
+        lognn = [(index, parsed, options) for index, (parsed, solver, options) in cells.items() if solver == "lognn"]
+        answers = await service.solve_lognn_batched(
+            [(parsed.scenario, options, partial(_lognn_body, service, parsed)) for _, parsed, options in lognn]
         )
-    service.allocate_in_flight += 1
-    try:
-        raw = await read_raw_body(request, settings)
-        answered, results = await service.run(_allocate_batch, service, raw)
-    finally:
-        service.allocate_in_flight -= 1
-    for parsed in answered:
-        service.remember(parsed.scenario)
+        for (index, _, _), answer in zip(lognn, answers, strict=True):
+            results[index] = answer
+        others = [
+            (index, parsed, solver, options) for index, (parsed, solver, options) in cells.items() if solver != "lognn"
+        ]
+        for index, parsed, solver, options in others:
+            if not service.solvers[solver].iterative:
+                results[index] = await _batch_item(_fast_answer(service, parsed, solver, options))
+    iterative = [
+        (index, parsed, solver, options)
+        for index, parsed, solver, options in others
+        if service.solvers[solver].iterative
+    ]
+    answered = await asyncio.gather(
+        *(
+            _batch_item(_iterative_answer(service, parsed, solver, options))
+            for index, parsed, solver, options in iterative
+        )
+    )
+    for (index, *_), answer in zip(iterative, answered, strict=True):
+        results[index] = answer
+    for index, (parsed, _, _) in cells.items():
+        results[index] = _item_body(results[index], parsed, index)
+        if "error" not in results[index]:
+            service.remember(parsed.scenario)
     request.state.solver = "batch"
-    return JSONResponse({"results": results}, headers={"X-Model-Version": service.model_version or "none"})
+    return json_response({"results": results}, service.model_version)
 
 
-def _allocate_batch(service: Service, raw: bytes) -> tuple[list[ParsedScenario], list[dict]]:
-    """Every cell's answer or error; the lognn cells of one model are solved together. The
-    envelope is parsed first and each cell on its own, so one malformed cell is that cell's error."""
+async def _batch_item(answer: Awaitable[dict]) -> dict | Exception:
+    try:
+        return await answer
+    except ApiError as error:
+        return error
+
+
+def _item_body(result: dict | Exception, parsed: ParsedScenario, index: int) -> dict:
+    """A batch item's answer, or the error body of that cell alone."""
+    if isinstance(result, dict):
+        return result
+    error = _cell_error(result, parsed, f"cells[{index}].")
+    if isinstance(error, ApiError):
+        return error_body(error)
+    raise error
+
+
+def _prepare_batch(service: Service, raw: bytes) -> tuple[dict[int, tuple[ParsedScenario, str, SolveOptions]], list]:
+    """Every cell parsed and checked: (the good cells by index, the results list with each bad
+    cell's error body in place). The envelope is parsed first and each cell on its own, so one
+    malformed cell is that cell's error."""
     envelope = parse_body(raw, RawBatch)
     check_batch_limits(envelope.cells, service.settings)
-    results: list[dict | None] = [None] * len(envelope.cells)
-    answered: list[ParsedScenario] = []
-    together: dict[str | None, list[tuple[int, ParsedScenario, SolveOptions]]] = {}
+    results: list = [None] * len(envelope.cells)
+    cells: dict[int, tuple[ParsedScenario, str, SolveOptions]] = {}
     for index, raw_cell in enumerate(envelope.cells):
         prefix = f"cells[{index}]."
         try:
             cell = read_cell(raw_cell, prefix)
-            if cell.solver == "lognn":
-                parsed, options = prepare_cell(service, cell, prefix)
-                together.setdefault(cell.model_version, []).append((index, parsed, options))
-                continue
-            parsed, answer = answer_cell(service, cell, prefix)
+            parsed, options = prepare_cell(service, cell, prefix)
         except ApiError as error:
             results[index] = error_body(error)
             continue
-        answered.append(parsed)
-        results[index] = answer
-    for group in together.values():
-        try:
-            solutions = service.solve_lognn_together([p.scenario for _, p, _ in group], [o for _, _, o in group])
-        except UnknownModelVersion as error:  # the group's pinned version: every cell of it
-            solutions = [error] * len(group)
-        for (index, parsed, _), solution in zip(group, solutions, strict=True):
-            if isinstance(solution, Exception):
-                results[index] = error_body(solve_error(solution, parsed, f"cells[{index}]."))
-            else:
-                service.quality.offer(parsed.scenario, solution)
-                answered.append(parsed)
-                results[index] = response_body(parsed, solution)
-    return answered, [result for result in results if result is not None]
+        cells[index] = (parsed, cell.solver, options)
+    return cells, results
 
 
 class RawBatch(BaseModel):
@@ -503,20 +586,10 @@ async def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.head("/healthz", tags=["operations"], response_class=Response)
-async def healthz_head() -> Response:
-    """Liveness for probes that send HEAD: 200, no body."""
-    return Response()
-
-
-def _check_ready(service: Service) -> None:
-    if not service.ready:
-        raise ApiError(503, service.not_ready_reason, headers={"Retry-After": str(service.settings.retry_after_s)})
-
-
 @router.get("/readyz", response_model=ReadinessOut, tags=["operations"], responses=errors(503))
 async def readyz(service: ServiceDep) -> dict:
-    """Readiness: 503 until the model is loaded and warmed up."""
+    """Readiness: 503 until the model is loaded and warmed up, and while /allocate is overloaded
+    (every slot at work and its queue full), so a load balancer sends new traffic elsewhere."""
     _check_ready(service)
     return {"status": "ready", "model_version": service.model_version}
 
@@ -526,6 +599,25 @@ async def readyz_head(service: ServiceDep) -> Response:
     """Readiness for probes that send HEAD: 200 or 503, no body."""
     _check_ready(service)
     return Response()
+
+
+@router.head("/healthz", tags=["operations"], response_class=Response)
+async def healthz_head() -> Response:
+    """Liveness for probes that send HEAD: 200, no body."""
+    return Response()
+
+
+def _check_ready(service: Service) -> None:
+    if not service.ready:
+        raise ApiError(503, service.not_ready_reason, headers={"Retry-After": str(service.settings.retry_after_s)})
+    admission = service.admission
+    if admission.saturated:
+        raise ApiError(
+            503,
+            f"overloaded: {admission.in_flight} /allocate requests at work and {admission.waiting} queued",
+            code="overloaded",
+            headers={"Retry-After": str(admission.retry_after_s())},
+        )
 
 
 @router.get(

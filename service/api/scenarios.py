@@ -16,6 +16,7 @@ import torch
 from service.api.errors import ApiError, invalid
 from service.api.schemas import AllocateRequest, UserIn
 from service.core.problem import NumericalRangeError, Params, Scenario
+from service.core.problem.types import stable_order
 from service.settings import Settings
 
 # A warm start's "no hint" for a user, and its "computes locally" (solvers.base.SolverContext).
@@ -28,7 +29,9 @@ class ParsedScenario:
     """The core's scenario of one request and how its indices map back to the request.
 
     ``user_ids`` and ``user_positions`` are the served users (in scenario order) and their
-    positions in ``users``; ``link_fields`` names each scenario link's place in the body.
+    positions in ``users``; ``link_origin`` [E] is each scenario link's place in the body: the
+    flat index i M + j of ``channel_gains[i][j]`` when ``dense_columns`` is M, else its index
+    in ``links`` (field names are only formed for an error, not per request).
     ``warm_start`` is [N] server index per served user, -1 local, -2 no hint, or None.
     """
 
@@ -37,9 +40,18 @@ class ParsedScenario:
     server_ids: list[str]
     unserved: list[str]
     user_positions: list[int]
-    link_fields: list[str]
+    link_origin: torch.Tensor
+    dense_columns: int | None
     prefix: str = ""
     warm_start: torch.Tensor | None = None
+
+    def link_field(self, index: int) -> str:
+        """The request field of scenario link ``index``."""
+        origin = int(self.link_origin[index])
+        if self.dense_columns is not None:
+            row, column = divmod(origin, self.dense_columns)
+            return f"{self.prefix}channel_gains[{row}][{column}]"
+        return f"{self.prefix}links[{origin}].gain"
 
     def field_of(self, error: NumericalRangeError) -> str | None:
         """The request field that a numerical-range error of the scenario points at."""
@@ -56,7 +68,7 @@ class ParsedScenario:
             # "gain" at a server: the gains of its column together overflow, not one field.
             server = f"{self.prefix}servers[{index}]"
             return f"{server}.cpu" if error.quantity == "cpu" else server
-        return self.link_fields[index] if index < len(self.link_fields) else None
+        return self.link_field(index) if index < self.link_origin.shape[0] else None
 
 
 def read_scenario(body: AllocateRequest, settings: Settings, prefix: str = "") -> ParsedScenario:
@@ -71,12 +83,12 @@ def read_scenario(body: AllocateRequest, settings: Settings, prefix: str = "") -
         problems = _dense_shape_problems(body.channel_gains, len(body.users), len(server_ids), prefix)
         if problems:
             raise invalid(problems)
-        users, servers, gains, fields = _dense_links(body.channel_gains, prefix)
+        users, servers, gains, origin = _dense_links(body.channel_gains)
+        columns: int | None = len(server_ids)
     else:
-        users, servers, gains, fields, problems = _sparse_links(body, server_ids, prefix)
-        if problems:
-            raise invalid(problems)
-    return _served_scenario(body, server_ids, users, servers, gains, fields, prefix)
+        users, servers, gains, origin = _sparse_links(body, server_ids, prefix)
+        columns = None
+    return _served_scenario(body, server_ids, users, servers, gains, origin, columns, prefix)
 
 
 def check_limits(body: AllocateRequest, settings: Settings, prefix: str = "") -> None:
@@ -102,7 +114,8 @@ def _served_scenario(
     users: torch.Tensor,
     servers: torch.Tensor,
     gains: torch.Tensor,
-    fields: list[str],
+    origin: torch.Tensor,
+    columns: int | None,
     prefix: str,
 ) -> ParsedScenario:
     """The scenario of the served users: linked users and users with a local CPU."""
@@ -110,18 +123,35 @@ def _served_scenario(
     linked = torch.zeros(len(body.users), dtype=torch.bool)
     linked[users] = True
     served = linked | (local > 0)
-    positions = torch.nonzero(served).flatten()
-    renumber = torch.full((len(body.users),), -1, dtype=torch.int64)
-    renumber[positions] = torch.arange(positions.shape[0])
-    task = torch.tensor([user.task_size for user in body.users], dtype=torch.float64)[positions]
+    everyone = bool(served.all())
+    positions = torch.arange(len(body.users)) if everyone else torch.nonzero(served).flatten()
+    task = torch.tensor([user.task_size for user in body.users], dtype=torch.float64)
     cpu = torch.tensor([server.cpu for server in body.servers], dtype=torch.float64)
     params = Params(**body.params.model_dump()) if body.params else Params()
-    scenario = Scenario.from_links(task, cpu, renumber[users], servers, gains, params, local[positions])
-    order = torch.argsort(renumber[users] * max(len(server_ids), 1) + servers, stable=True).tolist()
-    user_ids = [body.users[i].id for i in positions.tolist()]
-    unserved = [user.id for user, ok in zip(body.users, served.tolist(), strict=True) if not ok]
+    if everyone:
+        link_user = users
+    else:
+        renumber = torch.full((len(body.users),), -1, dtype=torch.int64)
+        renumber[positions] = torch.arange(positions.shape[0])
+        task, local, link_user = task[positions], local[positions], renumber[users]
+    # Scenario.from_links sorts the links by (user, server); the same stable order maps them back.
+    order = stable_order(link_user * max(len(server_ids), 1) + servers)
+    scenario = Scenario.from_links(task, cpu, link_user, servers, gains, params, local)
+    user_ids = [user.id for user in body.users]
+    unserved: list[str] = []
+    if not everyone:
+        kept = positions.tolist()
+        unserved = [user_ids[i] for i in torch.nonzero(~served).flatten().tolist()]
+        user_ids = [user_ids[i] for i in kept]
     parsed = ParsedScenario(
-        scenario, user_ids, server_ids, unserved, positions.tolist(), [fields[k] for k in order], prefix
+        scenario,
+        user_ids,
+        server_ids,
+        unserved,
+        positions.tolist(),
+        origin if order is None else origin[order],
+        columns,
+        prefix,
     )
     if body.warm_start:
         return _with_warm_start(parsed, body)
@@ -147,17 +177,19 @@ def _with_warm_start(parsed: ParsedScenario, body: AllocateRequest) -> ParsedSce
         parsed.server_ids,
         parsed.unserved,
         parsed.user_positions,
-        parsed.link_fields,
+        parsed.link_origin,
+        parsed.dense_columns,
         parsed.prefix,
         hint,
     )
 
 
-def _dense_links(gains: list[list[float]], prefix: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[str]]:
+def _dense_links(gains: list[list[float]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(users, servers, gains, flat index i M + j) [E] of the positive entries of an N x M matrix."""
     matrix = torch.tensor(gains, dtype=torch.float64)
-    users, servers = torch.nonzero(matrix > 0, as_tuple=True)
-    fields = [f"{prefix}channel_gains[{i}][{j}]" for i, j in zip(users.tolist(), servers.tolist(), strict=True)]
-    return users, servers, matrix[users, servers], fields
+    flat = torch.nonzero(matrix.reshape(-1) > 0).flatten()
+    columns = matrix.shape[1]
+    return flat // columns, flat % columns, matrix.reshape(-1)[flat], flat
 
 
 def _link_form_problems(body: AllocateRequest, prefix: str) -> list[tuple[str | None, str]]:
@@ -201,39 +233,51 @@ def _dense_shape_problems(
 
 def _sparse_links(
     body: AllocateRequest, server_ids: list[str], prefix: str
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[str], list[tuple[str | None, str]]]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(users, servers, gains, index in ``links``) [E] of the positive-gain links; 422 naming
+    every unknown id and repeated pair. Ids are mapped by one dict lookup per link in list
+    comprehensions and repeats found by one sort, with no per-link Python loop body."""
+    links = body.links or []
     user_index = {user.id: i for i, user in enumerate(body.users)}
     server_index = {sid: j for j, sid in enumerate(server_ids)}
+    users = torch.tensor([user_index.get(link["user"], -1) for link in links], dtype=torch.int64)
+    servers = torch.tensor([server_index.get(link["server"], -1) for link in links], dtype=torch.int64)
+    gains = torch.tensor([link["gain"] for link in links], dtype=torch.float64)
+    key = users * max(len(server_ids), 1) + servers
+    order = stable_order(key)
+    ordered = key if order is None else key[order]
+    unknown = bool((users < 0).any()) or bool((servers < 0).any())
+    if unknown or (ordered.shape[0] > 1 and bool((ordered[1:] == ordered[:-1]).any())):
+        raise invalid(_sparse_problems(links, user_index, server_index, prefix))
+    keep = torch.nonzero(gains > 0).flatten()
+    return users[keep], servers[keep], gains[keep], keep
+
+
+def _sparse_problems(
+    links: list, user_index: dict[str, int], server_index: dict[str, int], prefix: str
+) -> list[tuple[str | None, str]]:
+    """Every unknown id and repeated pair of ``links``, in order (the error path only)."""
     seen: dict[tuple[int, int], int] = {}
-    users, servers, gains, fields = [], [], [], []
     problems: list[tuple[str | None, str]] = []
-    for k, link in enumerate(body.links or ()):
+    for k, link in enumerate(links):
         field = f"{prefix}links[{k}]"
-        i, j = user_index.get(link.user), server_index.get(link.server)
+        i, j = user_index.get(link["user"]), server_index.get(link["server"])
         if i is None:
-            problems.append((f"{field}.user", f"{field}.user {link.user!r} is not one of the users' ids"))
+            problems.append((f"{field}.user", f"{field}.user {link['user']!r} is not one of the users' ids"))
         if j is None:
-            problems.append((f"{field}.server", f"{field}.server {link.server!r} is not one of the servers' ids"))
+            problems.append((f"{field}.server", f"{field}.server {link['server']!r} is not one of the servers' ids"))
         if i is None or j is None:
             continue
         if (i, j) in seen:
             problems.append(
-                (field, f"{field} repeats the pair ({link.user!r}, {link.server!r}) of {prefix}links[{seen[i, j]}]")
+                (
+                    field,
+                    f"{field} repeats the pair ({link['user']!r}, {link['server']!r}) of {prefix}links[{seen[i, j]}]",
+                )
             )
             continue
         seen[i, j] = k
-        if link.gain > 0:
-            users.append(i)
-            servers.append(j)
-            gains.append(link.gain)
-            fields.append(f"{field}.gain")
-    return (
-        torch.tensor(users, dtype=torch.int64),
-        torch.tensor(servers, dtype=torch.int64),
-        torch.tensor(gains, dtype=torch.float64),
-        fields,
-        problems,
-    )
+    return problems
 
 
 def check_solver(name: str, known: list[str], field: str = "solver") -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
+from typing_extensions import TypedDict
 
 from service.core.problem import Params
 
@@ -57,12 +58,19 @@ class ServerIn(RequestModel):
     cpu: Positive = Field(description="f_j, the server's CPU capacity in cycles/s, shared by the users it serves")
 
 
-class LinkIn(RequestModel):
-    """One user-server link of the sparse form; an absent pair has no link."""
+class LinkIn(TypedDict):
+    """One user-server link of the sparse form; an absent pair has no link.
 
-    user: Identifier = Field(description="a users[].id")
-    server: Identifier = Field(description="a servers[].id")
-    gain: Gain = Field(description="h_ij, the channel power gain (linear and dimensionless, not dB); 0 means no link")
+    A TypedDict rather than a model: a large cell lists 10^4-10^5 links, and validating them
+    into plain dicts is about 5x faster than building a model instance per link (docs/BENCHMARKS.md)."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)  # type: ignore[misc]
+
+    user: Annotated[Identifier, Field(description="a users[].id")]
+    server: Annotated[Identifier, Field(description="a servers[].id")]
+    gain: Annotated[
+        Gain, Field(description="h_ij, the channel power gain (linear and dimensionless, not dB); 0 means no link")
+    ]
 
 
 class WarmStartIn(RequestModel):

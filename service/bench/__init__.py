@@ -1,12 +1,12 @@
-"""``lognn bench ...``: quality, http, batch, paper and solver benchmarks (docs/BENCHMARKS.md)."""
+"""``lognn bench ...``: quality, adapt, http, batch, scale, profile, paper and solver benchmarks (docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
 import argparse
 
-from . import adapt, batch, http, paper, quality, solvers
+from . import adapt, batch, http, paper, profile, quality, scale, solvers
 
-BENCH_MODULES = (quality, adapt, http, batch, paper, solvers)
+BENCH_MODULES = (quality, adapt, http, batch, scale, profile, paper, solvers)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -1,10 +1,21 @@
-"""``lognn serve``: run the service under uvicorn with the ``LOGNN_`` settings."""
+"""``lognn serve``: run the service under uvicorn with the ``LOGNN_`` settings.
+
+With ``LOGNN_WORKERS`` > 1, uvicorn runs that many server processes on the port, each with
+its own model copy, solver processes and recent-traffic buffer, all over the same store
+(the store's writes are atomic, so any worker may publish). Each worker reads the settings
+from the environment, so the command-line overrides are passed on through it; torch threads
+are capped so that workers x threads does not exceed the cores.
+"""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 
 from service.settings import Settings
+
+log = logging.getLogger(__name__)
 
 
 def register(subparsers) -> None:
@@ -13,6 +24,16 @@ def register(subparsers) -> None:
     parser.add_argument("--port", type=int, help="override LOGNN_PORT")
     parser.add_argument("--model-store", help="override LOGNN_MODEL_STORE")
     parser.set_defaults(handler=serve)
+
+
+def worker_app():
+    """The app of one worker process (uvicorn's factory when LOGNN_WORKERS > 1)."""
+    from service.api.app import create_app
+    from service.api.logs import configure_logging
+
+    settings = Settings()
+    configure_logging(settings.log_level)
+    return create_app(settings)
 
 
 def serve(args: argparse.Namespace) -> int:
@@ -28,13 +49,29 @@ def serve(args: argparse.Namespace) -> int:
     }
     settings = Settings(**overrides)
     configure_logging(settings.log_level)
-    uvicorn.run(
-        create_app(settings),
-        host=settings.host,
-        port=settings.port,
-        log_config=None,
-        access_log=False,
-        log_level=settings.log_level,
-        timeout_graceful_shutdown=15,
-    )
+    options = {
+        "host": settings.host,
+        "port": settings.port,
+        "log_config": None,
+        "access_log": False,
+        "log_level": settings.log_level,
+        "timeout_graceful_shutdown": 15,
+    }
+    if settings.workers == 1:
+        uvicorn.run(create_app(settings), **options)
+        return 0
+    cores = os.cpu_count() or 1
+    threads = settings.torch_threads
+    if settings.workers * threads > cores:
+        threads = max(1, cores // settings.workers)
+        log.warning(
+            "%d workers x %d torch threads exceed %d cores: %d thread(s) each",
+            settings.workers,
+            settings.torch_threads,
+            cores,
+            threads,
+        )
+    os.environ.update({f"LOGNN_{name.upper()}": str(value) for name, value in overrides.items()})
+    os.environ["LOGNN_TORCH_THREADS"] = str(threads)
+    uvicorn.run("service.commands.serve:worker_app", factory=True, workers=settings.workers, **options)
     return 0

@@ -36,6 +36,7 @@ from service.core.problem import (
     one_hot,
     user_delays,
 )
+from service.core.problem.compiled_moves import association_totals
 from service.core.problem.segment import segment_max, segment_softmax, segment_sum
 
 PIPELINES = ("paper", "kkt", "associate", "full-power", "improve", "power-control")
@@ -102,10 +103,11 @@ def paper_allocation(canonical: Batch, scores: LinkOutputs) -> Allocation:
     return Allocation(offload, power, share * canonical.cpu[canonical.link_server], local)
 
 
-def rounds_for(canonical: Batch, base: int) -> int:
-    """Move rounds for a batch: ``base`` per ROUND_USERS users of its largest scenario."""
-    largest = int((canonical.user_offsets[1:] - canonical.user_offsets[:-1]).max())
-    return min(MAX_ROUNDS, math.ceil(base * max(1.0, largest / ROUND_USERS)))
+def rounds_for(canonical: Batch, base: int) -> torch.Tensor:
+    """[B] move rounds per scenario: ``base`` per ROUND_USERS users, at most MAX_ROUNDS. Per
+    scenario, so a cell gets the same rounds (and answer) alone or batched with bigger ones."""
+    users = (canonical.user_offsets[1:] - canonical.user_offsets[:-1]).to(torch.float64)
+    return torch.ceil(base * torch.clamp(users / ROUND_USERS, min=1.0)).to(torch.int64).clamp(max=MAX_ROUNDS)
 
 
 def one_hot_allocation(canonical: Batch, choice: torch.Tensor, power: torch.Tensor) -> Allocation:
@@ -114,18 +116,31 @@ def one_hot_allocation(canonical: Batch, choice: torch.Tensor, power: torch.Tens
     return Allocation(offload, torch.where(offload > 0, power, 0.0), kkt_cpu_split(canonical, offload), local)
 
 
-def polish(canonical: Batch, choice: torch.Tensor, power: torch.Tensor, pipeline: str) -> Allocation:
-    """One-hot post-processing of an association ``choice`` [U] with candidate powers [E]
-    (the power each link would use), by ``pipeline`` (see :func:`postprocess`)."""
+def polish_association(
+    canonical: Batch, choice: torch.Tensor, power: torch.Tensor, pipeline: str
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(association [U], per-link powers [E]) after the one-hot post-processing of an
+    association ``choice`` [U] with candidate powers ``power`` [E] (the power each link would
+    use) by ``pipeline`` (see :func:`postprocess`); only the chosen links' powers matter."""
     if pipeline == "full-power":
-        return one_hot_allocation(canonical, choice, canonical.per_link(canonical.p_max))
+        return choice, canonical.per_link(canonical.p_max)
     if pipeline in ("improve", "power-control"):
         rounds = rounds_for(canonical, IMPROVE_ROUNDS if pipeline == "improve" else POLISH_ROUNDS)
         choice = improve(canonical, choice, power, rounds)
     filled = fill_server_power(canonical, choice, power)
     if pipeline == "power-control":
         filled = grouped_power(canonical, choice, filled, POWER_CONTROL_STEPS)
-    return one_hot_allocation(canonical, choice, filled)
+    return choice, filled
+
+
+def polish(canonical: Batch, choice: torch.Tensor, power: torch.Tensor, pipeline: str) -> Allocation:
+    """The allocation of :func:`polish_association`."""
+    return one_hot_allocation(canonical, *polish_association(canonical, choice, power, pipeline))
+
+
+def network_association(canonical: Batch, scores: LinkOutputs, pipeline: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(association [U], powers [E]) of a one-hot ``pipeline`` from the network's ``scores``."""
+    return polish_association(canonical, network_choice(canonical, scores), link_power(canonical, scores), pipeline)
 
 
 def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_PIPELINE) -> Allocation:
@@ -148,7 +163,7 @@ def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_P
         soft = paper_allocation(canonical, scores)
         cpu = soft.cpu_share if pipeline == "paper" else None
         return make_feasible(canonical, soft.offload, soft.local_offload, soft.power, cpu)
-    return polish(canonical, network_choice(canonical, scores), link_power(canonical, scores), pipeline)
+    return one_hot_allocation(canonical, *network_association(canonical, scores, pipeline))
 
 
 @dataclass(frozen=True)
@@ -160,27 +175,65 @@ class Decision:
     source: list[str]
 
 
+def floor_association(canonical: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """The safety floor's association and powers: every user on its best-SNR option
+    (:func:`service.core.problem.best_snr_choice`) at full power. Cheap, deterministic, and
+    never starving a user that has a usable option: a lone user on a server is at full power,
+    and no choice depends on the model. (Filling each server's power to p_max, the
+    ``associate`` step, leaves full powers as they are.)"""
+    return best_snr_choice(canonical), canonical.per_link(canonical.p_max)
+
+
 def floor_allocation(canonical: Batch) -> Allocation:
-    """The safety floor in canonical units: every user on its best-SNR option
-    (:func:`service.core.problem.best_snr_choice`) at full power, the power filled per server
-    and the CPU split by KKT. Cheap, deterministic, and never starving a user that has a
-    usable option: a lone user on a server is at full power, and no choice depends on the model."""
-    return polish(canonical, best_snr_choice(canonical), canonical.per_link(canonical.p_max), "associate")
+    """The safety floor in canonical units (:func:`floor_association`), CPU split by KKT."""
+    return one_hot_allocation(canonical, *floor_association(canonical))
+
+
+def safe_association(
+    canonical: Batch, choice: torch.Tensor, power: torch.Tensor, pipeline: str
+) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+    """(association [U], powers [E], source per scenario): the one-hot answer ``choice`` at
+    ``power`` per scenario, unless the floor's exact delay is lower there: then the floor's
+    association, polished by the same pipeline's moves (still no worse than the floor).
+    Delays are association totals (:func:`association_totals`), one compiled O(E) pass each."""
+    floor_choice, floor_power = floor_association(canonical)
+    network_total = association_totals(canonical, choice, power)
+    floor_total = association_totals(canonical, floor_choice, floor_power)
+    use_floor = ~(network_total <= floor_total)
+    if not bool(use_floor.any()):
+        return choice, power, [NETWORK] * canonical.num_scenarios
+    if pipeline in ("improve", "power-control"):
+        polished_choice, polished_power = polish_association(canonical, floor_choice, floor_power, pipeline)
+        better = association_totals(canonical, polished_choice, polished_power) <= floor_total
+        floor_choice, floor_power = _merge_association(
+            canonical, better, (polished_choice, polished_power), (floor_choice, floor_power)
+        )
+    choice, power = _merge_association(canonical, use_floor, (floor_choice, floor_power), (choice, power))
+    return choice, power, [FLOOR if flag else NETWORK for flag in use_floor.tolist()]
+
+
+def _merge_association(
+    canonical: Batch,
+    take: torch.Tensor,
+    first: tuple[torch.Tensor, torch.Tensor],
+    second: tuple[torch.Tensor, torch.Tensor],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``first`` (association, powers) in the scenarios where ``take`` [B] is True, ``second`` elsewhere."""
+    return (
+        torch.where(take[canonical.user_scenario], first[0], second[0]),
+        torch.where(take[canonical.link_scenario], first[1], second[1]),
+    )
 
 
 def safe_decision(canonical: Batch, allocation: Allocation, pipeline: str) -> tuple[Allocation, list[str]]:
-    """``allocation`` per scenario, unless the floor's exact delay is lower there: then the
-    floor's association, polished by the same pipeline's moves (still no worse than the floor)."""
+    """``allocation`` (of the soft ``paper`` or ``kkt`` pipeline) per scenario, unless the
+    floor's exact delay is lower there: then the floor's allocation."""
     floor = floor_allocation(canonical)
     network_delay = user_delays(canonical, allocation).mean()
     floor_delay = user_delays(canonical, floor).mean()
     use_floor = ~(network_delay <= floor_delay)
     if not bool(use_floor.any()):
         return allocation, [NETWORK] * canonical.num_scenarios
-    if pipeline in ("improve", "power-control"):
-        polished = polish(canonical, best_snr_choice(canonical), canonical.per_link(canonical.p_max), pipeline)
-        better = user_delays(canonical, polished).mean() <= floor_delay
-        floor = _merge(canonical, better, polished, floor)
     return _merge(canonical, use_floor, floor, allocation), [FLOOR if flag else NETWORK for flag in use_floor.tolist()]
 
 
@@ -201,12 +254,20 @@ def decide(model: LOGNN, batch: Batch, pipeline: str = DEFAULT_PIPELINE, floor: 
     ``floor`` never worse on the exact objective than the safety floor
     (:func:`floor_allocation`). Benchmarks turn the floor off to show what a pipeline alone buys."""
     canonical, scale = normalise(batch)
-    with torch.no_grad():
+    # inference_mode skips autograd's bookkeeping entirely (0-13% of the forward in
+    # lognn bench profile --forward, within its noise); the scores are only read afterwards.
+    with torch.inference_mode():
         scores = link_scores(model, canonical)
-    allocation = postprocess(canonical, scores, pipeline)
     source = [NETWORK] * canonical.num_scenarios
-    if floor:
-        allocation, source = safe_decision(canonical, allocation, pipeline)
+    if pipeline in ONE_HOT_PIPELINES:
+        choice, power = network_association(canonical, scores, pipeline)
+        if floor:
+            choice, power, source = safe_association(canonical, choice, power, pipeline)
+        allocation = one_hot_allocation(canonical, choice, power)
+    else:
+        allocation = postprocess(canonical, scores, pipeline)
+        if floor:
+            allocation, source = safe_decision(canonical, allocation, pipeline)
     return Decision(denormalise(allocation, scale), source)
 
 

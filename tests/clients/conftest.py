@@ -62,7 +62,7 @@ def _app_client(root: Path, **settings):
     from service.api.app import create_app
     from service.settings import Settings
 
-    app = create_app(Settings(model_store=root, warmup_sizes=[(3, 1)], **settings))
+    app = create_app(Settings(model_store=root, warmup_sizes=[(3, 1)], solver_prestart=False, **settings))
     return TestClient(app)
 
 

@@ -37,9 +37,14 @@ RESPONSES = [
 ]
 
 
+def fields(model) -> set[str]:
+    """A model's or a TypedDict's field names (the service's LinkIn is a TypedDict, for speed)."""
+    return set(getattr(model, "model_fields", None) or model.__annotations__)
+
+
 @pytest.mark.parametrize(("mine", "theirs"), REQUESTS, ids=lambda model: model.__name__)
 def test_request_models_have_the_same_fields(mine, theirs):
-    assert set(mine.model_fields) == set(theirs.model_fields)
+    assert fields(mine) == fields(theirs)
 
 
 @pytest.mark.parametrize(("mine", "theirs"), RESPONSES, ids=lambda model: model.__name__)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .compiled_moves import compiled_improve
 from .power import LN2, exclusive_sum, group_largest, member_links
 from .segment import segment_argmax, segment_sum
 from .types import LOCAL, Batch
@@ -257,8 +258,17 @@ def _total_delay(batch: Batch, choice: torch.Tensor, members: _Members, local_co
     )
 
 
-def improve(batch: Batch, choice: torch.Tensor, link_power: torch.Tensor, rounds: int) -> torch.Tensor:
-    """[U] association after up to ``rounds`` rounds of simultaneous improving single-user moves.
+def improve(batch: Batch, choice: torch.Tensor, link_power: torch.Tensor, rounds: int | torch.Tensor) -> torch.Tensor:
+    """[U] association after up to ``rounds`` rounds (one count, or [B] one per scenario) of
+    simultaneous improving single-user moves: :func:`improve_vectorised`'s rounds, run by the
+    compiled kernel of :mod:`.compiled_moves` (the same moves up to float noise in exact ties,
+    10-20x faster at the sizes served: docs/BENCHMARKS.md)."""
+    return compiled_improve(batch, choice, link_power, rounds, RELATIVE_THRESHOLD, SELECTION_PASSES)
+
+
+def improve_vectorised(batch: Batch, choice: torch.Tensor, link_power: torch.Tensor, rounds: int) -> torch.Tensor:
+    """[U] association after up to ``rounds`` rounds of simultaneous improving single-user moves,
+    in torch tensor operations (the specification :func:`improve`'s kernel is tested against).
 
     Each round prices every move exactly (:func:`move_table`) and applies a set of improving
     moves whose touched servers (home and target; local touches none) are pairwise

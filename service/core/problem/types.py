@@ -46,6 +46,15 @@ class Params:
                 raise ValueError(f"params.{name} must be finite and > 0, got {value}")
 
 
+def stable_order(key: torch.Tensor) -> torch.Tensor | None:
+    """[E] int64 keys → the stable sorting permutation, or None when they are already in order:
+    the common case (controllers list links user by user), where one O(E) comparison saves
+    a sort that costs milliseconds at 10^4-10^5 links."""
+    if key.shape[0] < 2 or bool((key[1:] >= key[:-1]).all()):
+        return None
+    return torch.argsort(key, stable=True)
+
+
 def _vector(values: Sequence[float] | torch.Tensor, dtype: torch.dtype = torch.float64) -> torch.Tensor:
     return torch.as_tensor(values, dtype=dtype).reshape(-1)
 
@@ -101,8 +110,10 @@ class Scenario:
         local = torch.zeros_like(task) if local_cpu is None else _vector(local_cpu)
         keep = gains > 0
         users, servers, gains = users[keep], servers[keep], gains[keep]
-        order = torch.argsort(users * max(capacity.shape[0], 1) + servers, stable=True)
-        scenario = cls(task, capacity, users[order], servers[order], gains[order], local, params or Params())
+        order = stable_order(users * max(capacity.shape[0], 1) + servers)
+        if order is not None:
+            users, servers, gains = users[order], servers[order], gains[order]
+        scenario = cls(task, capacity, users, servers, gains, local, params or Params())
         scenario.check()
         return scenario
 

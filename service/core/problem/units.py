@@ -60,6 +60,8 @@ from .types import Allocation, Batch
 
 # The smallest normal float64: below it a value has lost precision (or is 0).
 TINY = torch.finfo(torch.float64).tiny
+# Canonical values in this range can never reach a criterion below (see _fast_normalise).
+SAFE_LOW, SAFE_HIGH = 1e-60, 1e60
 # The smallest delay reported: 2^-1044 (5.3e-315), a subnormal whose spacing is still 2^-30
 # (1e-9, the feasibility checks' tolerance) of its value. Below it a delay is mostly rounding.
 DELAY_FLOOR = TINY * 2.0**-22
@@ -78,6 +80,10 @@ class NumericalRangeError(ValueError):
     def __init__(self, entity: str, index: int | None, quantity: str, message: str, scenario: int = 0) -> None:
         super().__init__(message)
         self.entity, self.index, self.quantity, self.message, self.scenario = entity, index, quantity, message, scenario
+
+    def __reduce__(self) -> tuple:
+        # Pickled with every field, so it crosses to and from solver processes intact.
+        return (type(self), (self.entity, self.index, self.quantity, self.message, self.scenario))
 
 
 def _representable(values: torch.Tensor) -> torch.Tensor:
@@ -181,15 +187,33 @@ def _check_params(batch: Batch) -> None:
     )
 
 
-def _canonical_tasks(batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(task [U], task_peak [B], task_mean_ratio [B]) with task = d / (2 peak mean_ratio)."""
+def _task_values(batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(task [U], task_peak [B], task_mean_ratio [B]) with task = d / (2 peak mean_ratio), unchecked."""
     scenarios = batch.num_scenarios
     peak = segment_max(batch.task_size, batch.user_scenario, scenarios)
     peak = torch.where(torch.isfinite(peak), peak, torch.ones_like(peak))  # a scenario without users
     ratio = batch.task_size / batch.per_user(peak)
     counts = (batch.user_offsets[1:] - batch.user_offsets[:-1]).clamp(min=1).to(ratio.dtype)
     mean_ratio = segment_sum(ratio, batch.user_scenario, scenarios) / counts
-    task = ratio / batch.per_user(2 * mean_ratio)
+    return ratio / batch.per_user(2 * mean_ratio), peak, mean_ratio
+
+
+def _cpu_values(batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """(cpu [S], local_cpu [U]) divided by c b, unchecked."""
+    cycle_rate = (batch.cycles_per_bit, batch.bandwidth)
+    cpu = _times(batch.cpu, divisors=[v[batch.server_scenario] for v in cycle_rate])
+    return cpu, _times(batch.local_cpu, divisors=[v[batch.user_scenario] for v in cycle_rate])
+
+
+def _gain_values(batch: Batch) -> torch.Tensor:
+    """[E] canonical gains g p_max / sigma2, unchecked."""
+    scenario = batch.link_scenario
+    return _times(batch.gain, (batch.p_max[scenario],), (batch.noise_power[scenario],))
+
+
+def _canonical_tasks(batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(task [U], task_peak [B], task_mean_ratio [B]) with task = d / (2 peak mean_ratio)."""
+    task, peak, mean_ratio = _task_values(batch)
     _raise_first(
         ~_representable(task),
         "user",
@@ -206,8 +230,7 @@ def _canonical_tasks(batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Te
 
 def _canonical_cpus(batch: Batch, task: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(cpu [S], local_cpu [U]) divided by c b; unusable local CPUs become 0."""
-    cycle_rate = (batch.cycles_per_bit, batch.bandwidth)
-    cpu = _times(batch.cpu, divisors=[v[batch.server_scenario] for v in cycle_rate])
+    cpu, local = _cpu_values(batch)
     _raise_first(
         ~_representable(cpu),
         "server",
@@ -219,7 +242,6 @@ def _canonical_cpus(batch: Batch, task: torch.Tensor) -> tuple[torch.Tensor, tor
             f"is {float(cpu[j])!r}, outside float64's normal range"
         ),
     )
-    local = _times(batch.local_cpu, divisors=[v[batch.user_scenario] for v in cycle_rate])
     _raise_first(
         torch.isinf(local),
         "user",
@@ -238,7 +260,7 @@ def _canonical_gains(
     """(gain [E], usable [E] bool, alone_transmission [E]): canonical gains, which links can
     serve a task at all, and the whole-task transmission delay alone at full power."""
     scenario = batch.link_scenario
-    gain = _times(batch.gain, (batch.p_max[scenario],), (batch.noise_power[scenario],))
+    gain = _gain_values(batch)
     _raise_first(
         torch.isinf(gain),
         "link",
@@ -269,6 +291,67 @@ def normalise(batch: Batch) -> tuple[Batch, Scale]:
     local_cpu is 0 or normal positive, and every user has a safe option.
     """
     batch = batch.to(torch.float64)
+    return _fast_normalise(batch) or _robust_normalise(batch)
+
+
+def _fast_normalise(batch: Batch) -> tuple[Batch, Scale] | None:
+    """:func:`normalise` of a float64 batch whose canonical values all lie in the safe range
+    [SAFE_LOW, SAFE_HIGH] (with normal positive params and positive tasks), else None.
+
+    In that range no criterion of the module docstring can fire and nothing is dropped. For
+    up to 1e9 links: a worst-case SINR is at least SAFE_LOW / (1e9 SAFE_HIGH + 1) > 1e-130, so a
+    whole task's transmission takes under SAFE_HIGH x 1e130 = 1e190; half a KKT share is at
+    least SAFE_LOW sqrt(SAFE_LOW) / (2e9 sqrt(SAFE_HIGH)) > 1e-130 of the CPU, so computing
+    takes under 1e190 too; local computing under 1e120; every server's gains sum to under
+    1e70. All far below DELAY_LIMIT, so the robust path (:func:`_robust_normalise`, tested
+    equal) would return exactly this; skipping its checks saves most of the cost.
+    """
+    params = torch.cat([batch.bandwidth, batch.cycles_per_bit, batch.p_max, batch.noise_power])
+    if not bool(_representable(params).all()) or not bool((batch.task_size > 0).all()):
+        return None
+    task, peak, mean_ratio = _task_values(batch)
+    cpu, local = _cpu_values(batch)
+    gain = _gain_values(batch)
+    # A device without a CPU (0) is fine; any other local value must be in range too.
+    values = torch.cat([task, cpu, gain, torch.where(batch.local_cpu == 0, 1.0, local)])
+    if not bool(((values >= SAFE_LOW) & (values <= SAFE_HIGH)).all()):
+        return None
+    ones = torch.ones(batch.num_scenarios, dtype=torch.float64)
+    canonical = Batch(
+        task,
+        cpu,
+        local,
+        batch.link_user,
+        batch.link_server,
+        gain,
+        batch.user_scenario,
+        batch.server_scenario,
+        batch.link_scenario,
+        ones,
+        ones.clone(),
+        ones.clone(),
+        ones.clone(),
+        batch.user_offsets,
+        batch.server_offsets,
+        batch.link_offsets,
+    )
+    every_link = torch.arange(batch.num_links)
+    scale = Scale(
+        peak,
+        mean_ratio,
+        batch.bandwidth,
+        batch.cycles_per_bit,
+        batch.p_max,
+        every_link,
+        batch.link_scenario,
+        batch.link_offsets,
+        batch.num_links,
+    )
+    return canonical, scale
+
+
+def _robust_normalise(batch: Batch) -> tuple[Batch, Scale]:
+    """:func:`normalise` of a float64 batch by the criteria of the module docstring, checked in order."""
     _check_params(batch)
     scenarios = batch.num_scenarios
     task, peak, mean_ratio = _canonical_tasks(batch)
@@ -377,6 +460,8 @@ def denormalise(allocation: Allocation, scale: Scale) -> Allocation:
             )
 
     def spread(values: torch.Tensor) -> torch.Tensor:
+        if scale.link_index.shape[0] == scale.num_links:  # nothing was dropped
+            return values
         out = torch.zeros(scale.num_links, dtype=torch.float64)
         out[scale.link_index] = values
         return out

@@ -22,7 +22,8 @@ def make_client(model_store_copy):
     clients = []
 
     def make(wait: bool = True, **overrides) -> TestClient:
-        values = {"model_store": model_store_copy.root, "warmup_sizes": [(6, 2)], **overrides}
+        # Solver processes start at first use: most tests never call an iterative solver.
+        values = {"model_store": model_store_copy.root, "warmup_sizes": [(6, 2)], "solver_prestart": False, **overrides}
         client = TestClient(create_app(Settings(**values)))
         client.__enter__()
         clients.append(client)

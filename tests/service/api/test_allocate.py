@@ -98,7 +98,8 @@ def test_configured_solver_time_budgets_reach_the_solver(make_client, monkeypatc
         return real(scenario, seed=seed, time_budget_s=time_budget_s)
 
     monkeypatch.setattr(ga, "ga_allocation", recording)
-    client = make_client(solver_time_budgets={"ga": 0.05})
+    # Threads (no solver processes), so the recording stand-in runs where the test sees it.
+    client = make_client(solver_time_budgets={"ga": 0.05}, solver_processes=False)
     assert client.post("/allocate", json=dense_body(4, 2, seed=3, solver="ga")).status_code == 200
     assert client.post("/allocate", json=dense_body(4, 2, seed=3, solver="equal-split")).status_code == 200
     assert budgets == [0.05]

@@ -120,18 +120,18 @@ def test_openapi_documents_the_request_bodies(client):
     assert "UserIn" in schema["components"]["schemas"]
 
 
-def test_concurrency_limit_answers_429_with_retry_after(make_client):
-    client = make_client(max_concurrent_requests=1, retry_after_s=3)
+def test_concurrency_limit_without_a_queue_answers_429_with_retry_after(make_client):
+    client = make_client(max_concurrent_requests=1, queue_length=0)
     service = client.app.state.service
     release, entered = threading.Event(), threading.Event()
-    solve = service.solve
+    solve = service.solve_lognn_together
 
-    def slow_solve(scenario, solver, options):
+    def slow_solve(scenarios, options):
         entered.set()
         release.wait(10)
-        return solve(scenario, solver, options)
+        return solve(scenarios, options)
 
-    service.solve = slow_solve
+    service.solve_lognn_together = slow_solve
     first: dict = {}
     worker = threading.Thread(target=lambda: first.update(response=client.post("/allocate", json=dense_body(4, 2))))
     worker.start()
@@ -140,17 +140,17 @@ def test_concurrency_limit_answers_429_with_retry_after(make_client):
     release.set()
     worker.join(10)
     assert rejected.status_code == 429
-    assert rejected.headers["Retry-After"] == "3"
+    assert int(rejected.headers["Retry-After"]) >= 1
     assert rejected.json()["error"]["code"] == "overloaded"
     assert first["response"].status_code == 200
     assert client.post("/allocate", json=dense_body(4, 2)).status_code == 200
 
 
 def test_an_unexpected_error_is_a_500_in_the_error_body_with_the_headers(client):
-    def broken(scenario, solver, options):
+    def broken(scenarios, options):
         raise RuntimeError("solver exploded")
 
-    client.app.state.service.solve = broken
+    client.app.state.service.solve_lognn_together = broken
     response = client.post("/allocate", json=dense_body(4, 2), headers={"X-Request-ID": "boom-1"})
     assert response.status_code == 500
     assert response.json()["error"]["code"] == "internal_error"

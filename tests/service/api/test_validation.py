@@ -266,7 +266,7 @@ def test_bad_input_changes_no_state_and_the_service_keeps_answering(client):
     for _, raw, _, _ in RAW:
         client.post("/allocate", content=raw, headers={"Content-Type": "application/json"})
     assert len(service.recent_traffic) == 0
-    assert service.allocate_in_flight == 0
+    assert service.admission.in_flight == 0 and service.admission.waiting == 0
     assert client.post("/allocate", json=BASE).status_code == 200
     assert len(service.recent_traffic) == 1
 

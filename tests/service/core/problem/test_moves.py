@@ -13,7 +13,15 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.core.problem.moves import RELATIVE_THRESHOLD, best_snr_choice, improve, move_table, single_move_deltas
+from service.core.problem.compiled_moves import association_totals
+from service.core.problem.moves import (
+    RELATIVE_THRESHOLD,
+    best_snr_choice,
+    improve,
+    improve_vectorised,
+    move_table,
+    single_move_deltas,
+)
 from service.core.problem.types import LOCAL, Batch, Params, Scenario, collate
 
 LN2 = math.log(2.0)
@@ -258,3 +266,31 @@ def test_totals_and_deltas_agree_with_the_objective_module(cell):
             if int(batch.user_scenario[user]) == scenario and moved[user] != choice[user]
         )
         assert_close(float(change[scenario]), mine, float(base[scenario]))
+
+
+@settings(max_examples=80, deadline=None)
+@given(cells(), st.integers(1, 6))
+def test_the_compiled_rounds_make_the_vectorised_rounds_moves(cell, rounds):
+    batch, choice, power = cell
+    assert torch.equal(improve(batch, choice, power, rounds), improve_vectorised(batch, choice, power, rounds))
+
+
+@settings(max_examples=40, deadline=None)
+@given(cells())
+def test_per_scenario_rounds_move_each_scenario_as_it_would_alone(cell):
+    batch, choice, power = cell
+    rounds = torch.tensor([1 + b % 3 for b in range(batch.num_scenarios)])
+    together = improve(batch, choice, power, rounds)
+    for b in range(batch.num_scenarios):
+        users = slice(int(batch.user_offsets[b]), int(batch.user_offsets[b + 1]))
+        alone = improve(batch, choice, power, int(rounds[b]))
+        assert torch.equal(together[users], alone[users])
+
+
+@settings(max_examples=60, deadline=None)
+@given(cells())
+def test_association_totals_are_the_brute_force_totals(cell):
+    batch, choice, power = cell
+    totals = association_totals(batch, choice, power).tolist()
+    for value, expected in zip(totals, brute_totals(batch, choice.tolist(), power.tolist()), strict=True):
+        assert_close(value, expected, expected)

@@ -358,3 +358,50 @@ def test_delay_units_beyond_float64_still_convert_small_delays():
     assert scale.task_unit.tolist() == [math.inf]
     expected = 2e-10 * (1e308 / 3 + 1.5e308 / 3 + 1e308 / 3)
     assert scale.true_delay(torch.tensor([1e-10], dtype=torch.float64)).tolist() == pytest.approx([expected], rel=1e-14)
+
+
+def assert_same_normalisation(batch: Batch) -> None:
+    from service.core.problem.units import _fast_normalise, _robust_normalise
+
+    batch = batch.to(torch.float64)
+    fast = _fast_normalise(batch)
+    assert fast is not None
+    robust = _robust_normalise(batch)
+    for name in CANONICAL_FIELDS:
+        assert torch.equal(getattr(fast[0], name), getattr(robust[0], name)), name
+    for name in ("task_peak", "task_mean_ratio", "link_index", "link_scenario", "link_offsets"):
+        assert torch.equal(getattr(fast[1], name), getattr(robust[1], name)), name
+    assert fast[1].num_links == robust[1].num_links
+
+
+@PROPERTY
+@given(seed=st.integers(0, 2**31), scenarios=st.integers(1, 3))
+def test_the_fast_path_normalises_exactly_as_the_robust_path(seed, scenarios):
+    assert_same_normalisation(random_batch(seed, scenarios))
+
+
+@pytest.mark.parametrize("scale", [1e-40, 1.0, 1e40])
+def test_the_fast_path_holds_across_its_range_and_leaves_the_rest_to_the_robust_path(scale):
+    from service.core.problem.units import _fast_normalise
+
+    real = Params(bandwidth=1e7, noise_power=1e-13 * scale, cycles_per_bit=500.0, p_max=0.2)
+    inside = Scenario.from_dense([1e6, 3e6], [2e10, 4e9], [[1e-11 * scale, 3e-13 * scale]] * 2, real)
+    assert_same_normalisation(inside.as_batch())
+    # An SNR of 1e80 is outside the fast range: the robust path (which still accepts it) decides.
+    loud = Scenario.from_dense([1.0, 2.0], [1.0], [[1e71], [1.0]], Params())
+    assert _fast_normalise(loud.as_batch().to(torch.float64)) is None
+    assert normalise(loud.as_batch())[1].num_links == 2
+
+
+def test_a_range_error_pickles_with_every_field():
+    import pickle
+
+    error = NumericalRangeError("link", 3, "gain", "link 3 of scenario 1: too loud", scenario=1)
+    copy = pickle.loads(pickle.dumps(error))
+    assert (copy.entity, copy.index, copy.quantity, copy.message, copy.scenario) == (
+        "link",
+        3,
+        "gain",
+        error.message,
+        1,
+    )
