@@ -112,6 +112,12 @@ class Settings(BaseSettings):
 
     warmup_sizes: list[tuple[int, int]] = [(6, 2), (30, 10), (90, 30)]
     log_level: str = "info"
+    shutdown_timeout_s: int = Field(
+        15,
+        gt=0,
+        description="on SIGTERM, how long open requests may take to finish before the server closes them; "
+        "a running fine-tune is then stopped and recorded failed (interrupted)",
+    )
 
     @field_validator("solvers_enabled")
     @classmethod

@@ -23,7 +23,7 @@ from service.admission import Admission, Overloaded
 from service.core.problem import NumericalRangeError
 from service.core.training import PublishGate, split_held_out
 from service.isolation import SolverCrashed
-from service.jobs import JobConflict, JobFinished, JobRecord, JobSpec, UnknownJob
+from service.jobs import JobConflict, JobFinished, JobRecord, JobSpec, StoreUnwritable, UnknownJob
 from service.runtime import Service, Solution, SolveOptions, UnanswerableCell, UnknownModelVersion
 from service.settings import Settings
 
@@ -56,7 +56,7 @@ ERROR_MEANINGS = {
     415: "the body is not application/json",
     422: "invalid input; details name every field",
     429: "too many requests in flight; see Retry-After",
-    503: "no model is ready; see Retry-After",
+    503: "no model is ready, or the model store cannot be written; see Retry-After",
 }
 
 
@@ -408,6 +408,8 @@ async def start_finetune(request: Request, service: ServiceDep) -> Response:
         record = service.jobs.submit(spec)
     except JobConflict:
         raise _conflict() from None
+    except StoreUnwritable as error:
+        raise _unwritable(str(error)) from None
     url = f"/finetune/{record.job_id}"
     return JSONResponse({"job_id": record.job_id, "status_url": url}, status_code=202, headers={"Location": url})
 
@@ -467,6 +469,13 @@ def _job_spec(service: Service, raw: bytes) -> JobSpec:
         data,
         settings.finetune_niceness,
         PublishGate(settings.finetune_min_held_out, settings.finetune_margin, settings.finetune_reference_tolerance),
+    )
+
+
+def _unwritable(reason: str) -> ApiError:
+    """503 for a store that cannot be written (read-only or full), with the reason."""
+    return ApiError(
+        503, f"the model store cannot be written: {reason}", code="store_unwritable", headers={"Retry-After": "30"}
     )
 
 
@@ -562,7 +571,11 @@ async def active_model(service: ServiceDep) -> dict:
     "/models/{version}/activate",
     response_model=ModelOut,
     tags=["models"],
-    responses={**errors(401, 403, 404, 409), 409: {"model": ErrorResponse, "description": "the version is corrupt"}},
+    responses={
+        **errors(401, 403, 404, 409, 503),
+        409: {"model": ErrorResponse, "description": "the version is corrupt"},
+        503: {"model": ErrorResponse, "description": "the model store cannot be written (store_unwritable)"},
+    },
     dependencies=[Depends(require_admin_token)],
 )
 async def activate_model(version: str, service: ServiceDep) -> dict:
@@ -573,6 +586,8 @@ async def activate_model(version: str, service: ServiceDep) -> dict:
         raise ApiError(404, str(error)) from None
     except CorruptVersion as error:
         raise ApiError(409, f"version {version} cannot be activated: {error}", code="version_corrupt") from None
+    except OSError as error:  # the pointer could not be written; the serving model is unchanged
+        raise _unwritable(f"{error.strerror or error}") from None
     entries = await service.run(service.store.versions)
     return next(_model_out(entry, version) for entry in entries if entry["version"] == version)
 

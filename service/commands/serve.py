@@ -55,7 +55,7 @@ def serve(args: argparse.Namespace) -> int:
         "log_config": None,
         "access_log": False,
         "log_level": settings.log_level,
-        "timeout_graceful_shutdown": 15,
+        "timeout_graceful_shutdown": settings.shutdown_timeout_s,
     }
     if settings.workers == 1:
         uvicorn.run(create_app(settings), **options)

@@ -3,7 +3,7 @@ and the job records (:mod:`.records`)."""
 
 from .child import JobSpec
 from .records import FINAL_STATUSES, JobRecord, JobStatus
-from .runner import JobConflict, JobFinished, JobRunner, UnknownJob
+from .runner import JobConflict, JobFinished, JobRunner, StoreUnwritable, UnknownJob
 
 __all__ = [
     "FINAL_STATUSES",
@@ -13,5 +13,6 @@ __all__ = [
     "JobRunner",
     "JobSpec",
     "JobStatus",
+    "StoreUnwritable",
     "UnknownJob",
 ]

@@ -1,12 +1,16 @@
 """The fine-tune job's child process: run the recipe, report over a queue, publish on acceptance.
 
 It publishes into the model store (not activated: the parent activates it). It stops without
-publishing when the job is cancelled or when its parent, the service, is gone.
+publishing when the job is cancelled or when its parent, the service, is gone. Publishing is
+one guarded step (:class:`PublishGuard`): under a lock shared with the parent, the child checks
+for a cancel and for its parent at the last moment and marks the job committed; a cancel that
+finds the job committed is refused, so a job whose cancel was accepted never publishes.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,10 +40,49 @@ class JobSpec:
     gate: PublishGate = PublishGate()
 
 
-def run_training_process(spec: JobSpec, messages: Any, cancelled: Any, parent_pid: int) -> None:
+class PublishGuard:
+    """The cancel flag, a lock and a committed flag shared by the parent and the job's child.
+
+    The child commits (:meth:`commit`) before it publishes; the parent cancels
+    (:meth:`cancel`) only while the job is not committed. Both take the lock, so exactly one
+    of the two wins.
+    """
+
+    def __init__(self, context: Any) -> None:
+        self.cancelled = context.Event()
+        self._lock = context.Lock()
+        self._committed = context.Value("b", 0, lock=False)
+
+    def cancel(self, timeout: float) -> bool:
+        """Ask the job to stop; False when it has already committed to publishing (or the
+        lock could not be had within ``timeout`` seconds, which means the same)."""
+        if not self._lock.acquire(timeout=timeout):
+            return False
+        try:
+            if self._committed.value:
+                return False
+            self.cancelled.set()
+            return True
+        finally:
+            self._lock.release()
+
+    def commit(self, parent_alive: Callable[[], bool]) -> bool:
+        """Commit to publishing: False when a cancel came first or the parent is gone."""
+        with self._lock:
+            if self.cancelled.is_set() or not parent_alive():
+                return False
+            self._committed.value = 1
+            return True
+
+    @property
+    def committed(self) -> bool:
+        return bool(self._committed.value)
+
+
+def run_training_process(spec: JobSpec, messages: Any, guard: PublishGuard, parent_pid: int) -> None:
     """Entry point of the spawned child: fine-tune, compare on the held-out part, maybe publish."""
     try:
-        messages.put(_fine_tune(spec, messages, cancelled, parent_pid))
+        messages.put(_fine_tune(spec, messages, guard, parent_pid))
     except Exception as error:  # report, then exit; the parent turns it into a failed job
         messages.put({"kind": "done", "status": "failed", "error": f"{type(error).__name__}: {error}"})
 
@@ -56,14 +99,18 @@ class _Report(Callback):
         self.messages.put({"kind": "step", "step": step, "total": total, "loss": loss})
 
     def should_stop(self) -> bool:
-        # An orphaned child (the service was killed) stops instead of training on.
-        return bool(self.cancelled.is_set()) or os.getppid() != self.parent_pid
+        return bool(self.cancelled.is_set()) or not self.parent_alive()
+
+    def parent_alive(self) -> bool:
+        """The service that started this process still runs: an orphaned child (the service
+        was killed) is re-parented, and stops instead of training on or publishing."""
+        return os.getppid() == self.parent_pid
 
 
-def _fine_tune(spec: JobSpec, messages: Any, cancelled: Any, parent_pid: int) -> dict:
+def _fine_tune(spec: JobSpec, messages: Any, guard: PublishGuard, parent_pid: int) -> dict:
     torch.set_num_threads(spec.threads)
     os.nice(spec.niceness)
-    report = _Report(messages, cancelled, parent_pid)
+    report = _Report(messages, guard.cancelled, parent_pid)
     store = open_store(Path(spec.store_root))
     base = store.load(spec.base_version)
     if not isinstance(base.model, LOGNN):
@@ -91,6 +138,8 @@ def _fine_tune(spec: JobSpec, messages: Any, cancelled: Any, parent_pid: int) ->
         return {"kind": "done", "status": "cancelled"}
     if not outcome.accepted:
         return {"kind": "done", "status": "rejected", "error": outcome.report.reason}
+    if not guard.commit(report.parent_alive):
+        return {"kind": "done", "status": "cancelled"}
     return {"kind": "done", "status": "succeeded", "version": _publish(spec, outcome)}
 
 

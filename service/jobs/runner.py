@@ -31,7 +31,7 @@ from pydantic import ValidationError
 
 from model_store.files import atomic_write
 
-from .child import JobSpec, run_training_process
+from .child import JobSpec, PublishGuard, run_training_process
 from .records import JobRecord, JobStatus, Progress, Validation, now
 
 log = logging.getLogger(__name__)
@@ -49,8 +49,12 @@ class UnknownJob(LookupError):
     pass
 
 
+class StoreUnwritable(OSError):
+    """The job's record could not be written (a read-only or full store): no job was made."""
+
+
 class JobFinished(Exception):
-    """The job has already ended and cannot be cancelled."""
+    """The job has already ended, or committed to publishing, and cannot be cancelled."""
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -78,6 +82,7 @@ class JobRunner:
         self._lock = threading.Lock()
         self._records: dict[str, JobRecord] = {}
         self._current: _RunningJob | None = None
+        self.shutting_down = False
         self._recover()
 
     # -- API used by the routes -----------------------------------------------------------
@@ -96,8 +101,11 @@ class JobRunner:
                 base_version=spec.base_version,
                 data=spec.data,
             )
+            try:
+                self._persist(record)
+            except OSError as error:  # nothing registered: no phantom "queued" job
+                raise StoreUnwritable(f"cannot write the job record into the model store: {error}") from error
             self._records[record.job_id] = record
-            self._persist(record)
             job = self._current = _RunningJob(self, record, spec)
         job.start()
         log.info("fine-tune job %s queued", record.job_id, extra={"job_id": record.job_id})
@@ -118,8 +126,8 @@ class JobRunner:
             if record.finished:
                 raise JobFinished(f"job {job_id} already ended: {record.status}")
             current = self._current
-        if current is not None and current.record is record:
-            current.cancel()
+        if current is not None and current.record is record and not current.cancel():
+            raise JobFinished(f"job {job_id} has already committed to publishing its candidate")
         return self.get(job_id)
 
     def busy(self) -> bool:
@@ -127,7 +135,9 @@ class JobRunner:
             return self._current is not None and not self._current.record.finished
 
     def shutdown(self, timeout: float = CANCEL_GRACE_S) -> None:
-        """Cancel the running job (if any) and wait for it to end."""
+        """Stop the running job (if any) and wait for it to end: it is recorded ``failed``
+        (interrupted), unless it had already committed to publishing, which it then finishes."""
+        self.shutting_down = True
         current = self._current
         if current is not None and self.busy():
             current.cancel()
@@ -150,7 +160,10 @@ class JobRunner:
             for name, value in changes.items():
                 setattr(record, name, value)
             if persist:
-                self._persist(record)
+                try:
+                    self._persist(record)
+                except OSError as error:  # the job goes on; GET /finetune answers from memory
+                    log.error("cannot persist fine-tune job record %s: %s", record.job_id, error)
 
     def finish(self, record: JobRecord, status: JobStatus, **changes: Any) -> None:
         self.update(record, status=status, finished_at=now(), **changes)
@@ -201,10 +214,11 @@ class _RunningJob:
         self.spec = spec
         context = multiprocessing.get_context("spawn")
         self.messages = context.Queue()
-        self.cancelled = context.Event()
+        self.guard = PublishGuard(context)
+        self.cancelled = self.guard.cancelled
         self.process = context.Process(
             target=run_training_process,
-            args=(spec, self.messages, self.cancelled, os.getpid()),
+            args=(spec, self.messages, self.guard, os.getpid()),
             name=f"finetune-{record.job_id}",
             daemon=True,
         )
@@ -217,8 +231,9 @@ class _RunningJob:
     def start(self) -> None:
         self.thread.start()
 
-    def cancel(self) -> None:
-        self.cancelled.set()
+    def cancel(self) -> bool:
+        """False when the job has already committed to publishing (see :class:`PublishGuard`)."""
+        return self.guard.cancel(timeout=CANCEL_GRACE_S)
 
     def join(self, timeout: float) -> None:
         self.thread.join(timeout)
@@ -239,6 +254,10 @@ class _RunningJob:
         if self.process.is_alive():
             self.process.terminate()
             self.process.join(CANCEL_GRACE_S)
+        # Release the queue's feeder thread and semaphores now, not at interpreter exit, where
+        # the resource tracker would print a "leaked semaphore" line into the JSON log.
+        self.messages.close()
+        self.messages.join_thread()
         self._conclude(outcome)
 
     def _drain(self) -> dict | None:
@@ -292,5 +311,7 @@ class _RunningJob:
                 )
                 return
             self.runner.finish(record, "succeeded", model_version=version, error=note)
+        elif status == "cancelled" and self.runner.shutting_down:
+            self.runner.finish(record, "failed", error="interrupted: the service shut down while the job ran")
         else:
             self.runner.finish(record, status, error=outcome.get("error"))
