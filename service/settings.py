@@ -50,6 +50,26 @@ class Settings(BaseSettings):
     max_batch: int = Field(32, ge=1, description="most requests solved in one batched lognn forward pass")
     workers: int = Field(1, ge=1, description="server processes on this host, each with its own model copy")
 
+    # Several replicas over one store (docs/DEPLOY.md): serving replicas only read models and
+    # hand writes to the one trainer (`lognn trainer`).
+    role: Literal["standalone", "replica"] = Field(
+        "standalone",
+        description="standalone: this process fine-tunes and publishes itself; replica: it serves the store's "
+        "active version and leaves fine-tunes and publishing to the trainer",
+    )
+    watch_interval_s: float = Field(1.0, gt=0, description="seconds between two polls of the store's active pointer")
+    replica_id: str | None = Field(
+        None, description="this replica's name in the store's traffic files and job records (default: hostname-pid)"
+    )
+    traffic_sample: float = Field(
+        0.1, ge=0, le=1, description="fraction of answered scenarios a replica writes to the store for fine-tuning"
+    )
+    traffic_file_cells: int = Field(64, ge=1, description="scenarios per traffic file before it is rotated")
+    traffic_max_files: int = Field(16, ge=1, description="traffic files a replica keeps in the store (oldest removed)")
+    writer_wait_s: float = Field(
+        10.0, gt=0, description="how long a replica waits for the trainer to take a job before it answers 503"
+    )
+
     solvers_enabled: list[str] | None = Field(
         None, description="solver names /allocate accepts (default: all); e.g. switch ga off"
     )
