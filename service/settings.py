@@ -67,7 +67,7 @@ class Settings(BaseSettings):
     traffic_file_cells: int = Field(64, ge=1, description="scenarios per traffic file before it is rotated")
     traffic_max_files: int = Field(16, ge=1, description="traffic files a replica keeps in the store (oldest removed)")
     writer_wait_s: float = Field(
-        10.0, gt=0, description="how long a replica waits for the trainer to take a job before it answers 503"
+        10.0, gt=0, description="longest wait of a replica for the store's writer (the trainer)"
     )
 
     solvers_enabled: list[str] | None = Field(

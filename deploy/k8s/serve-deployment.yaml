@@ -1,0 +1,168 @@
+# The serving replicas: `lognn serve` in the replica role, each pod one server process that
+# reads the shared store and follows its active pointer (docs/DEPLOY.md, "Kubernetes").
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: lognn
+  labels:
+    app.kubernetes.io/name: lognn
+    app.kubernetes.io/component: serve
+spec:
+  # No replicas field: serve-hpa.yaml owns the count (a fixed one here would reset it at
+  # every apply).
+  revisionHistoryLimit: 5
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: lognn
+      app.kubernetes.io/component: serve
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      # A new pod must pass /readyz (model loaded and warmed up) before an old one goes.
+      maxSurge: 1
+      maxUnavailable: 0
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: lognn
+        app.kubernetes.io/component: serve
+    spec:
+      # Kubernetes would otherwise set LOGNN_PORT=tcp://<ip>:80 and other LOGNN_* variables
+      # for the Service named lognn, which the settings would read as theirs.
+      enableServiceLinks: false
+      # uvicorn drains in-flight requests for up to 15 s after SIGTERM; preStop adds 5 s first.
+      terminationGracePeriodSeconds: 30
+      securityContext:
+        # The image's user (Dockerfile: useradd --uid 10001 lognn).
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        # Makes the store claim writable by that user on volumes that honour fsGroup.
+        fsGroup: 10001
+        fsGroupChangePolicy: OnRootMismatch
+        seccompProfile:
+          type: RuntimeDefault
+      initContainers:
+        # An empty claim gets the image's shipped model; a store with a pointer or a version
+        # is left as it is (model_store/seed.py).
+        - name: seed-store
+          image: lognn
+          imagePullPolicy: IfNotPresent
+          command: ["python", "-m", "model_store.seed", "/app/model_store", "/store"]
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          resources:
+            requests:
+              cpu: 100m
+              memory: 256Mi
+            limits:
+              cpu: "1"
+              memory: 512Mi
+          volumeMounts:
+            - name: store
+              mountPath: /store
+            - name: tmp
+              mountPath: /tmp
+      containers:
+        - name: lognn
+          image: lognn
+          imagePullPolicy: IfNotPresent
+          # The image's entrypoint (tini) stays; this is its CMD, spelled out.
+          args: ["lognn", "serve"]
+          ports:
+            - name: http
+              containerPort: 8000
+              protocol: TCP
+          envFrom:
+            - configMapRef:
+                name: lognn-settings
+          env:
+            - name: LOGNN_HOST
+              value: 0.0.0.0
+            - name: LOGNN_PORT
+              value: "8000"
+            - name: LOGNN_ROLE
+              value: replica
+            # One server process per pod: scale with pods (the HPA), not with workers.
+            - name: LOGNN_WORKERS
+              value: "1"
+            - name: LOGNN_REPLICA_ID
+              valueFrom:
+                fieldRef:
+                  fieldPath: metadata.name
+            - name: LOGNN_API_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: lognn-tokens
+                  key: api-token
+            - name: LOGNN_ADMIN_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: lognn-tokens
+                  key: admin-token
+            # numba caches its compiled move rounds on disk; the root filesystem is read-only
+            # and without a writable cache directory the import fails.
+            - name: NUMBA_CACHE_DIR
+              value: /tmp/numba
+          # /healthz answers once uvicorn listens (about 5 s after start on a busy 2-core VM);
+          # the allowance is 3 minutes for slow nodes and image start-up.
+          startupProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 2
+            timeoutSeconds: 2
+            failureThreshold: 90
+          # Ready once the active version is loaded and warmed up (about 40 s on that VM);
+          # until then /allocate would answer with local-search only.
+          readinessProbe:
+            httpGet:
+              path: /readyz
+              port: http
+            periodSeconds: 5
+            timeoutSeconds: 2
+            failureThreshold: 2
+          livenessProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          lifecycle:
+            # Leave the Service's endpoints before uvicorn stops accepting connections.
+            preStop:
+              exec:
+                command: ["sleep", "5"]
+          # Sized from a measured start (docs/DEPLOY.md, "Resources"): the server process
+          # about 0.45 GB RSS, and the default four iterative-solver processes (local search
+          # x2, lognn-refine, ga) about 0.3 GB each: 1.8 GB in all. One CPU per pod at the
+          # request; the limit lets a pod burst to two.
+          resources:
+            requests:
+              cpu: "1"
+              memory: 2Gi
+            limits:
+              cpu: "2"
+              memory: 3Gi
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: store
+              mountPath: /store
+            - name: tmp
+              mountPath: /tmp
+      volumes:
+        - name: store
+          persistentVolumeClaim:
+            claimName: lognn-store
+        # The only writable path besides the store: numba's cache and Python's temporaries.
+        - name: tmp
+          emptyDir:
+            sizeLimit: 256Mi
