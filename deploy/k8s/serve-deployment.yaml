@@ -107,8 +107,8 @@ spec:
             # and without a writable cache directory the import fails.
             - name: NUMBA_CACHE_DIR
               value: /tmp/numba
-          # /healthz answers once uvicorn listens (about 5 s after start on a busy 2-core VM);
-          # the allowance is 3 minutes for slow nodes and image start-up.
+          # /healthz answers once uvicorn listens (6-11 s after start on a busy 2-core VM);
+          # the allowance is 3 minutes for slower nodes.
           startupProbe:
             httpGet:
               path: /healthz
@@ -116,8 +116,8 @@ spec:
             periodSeconds: 2
             timeoutSeconds: 2
             failureThreshold: 90
-          # Ready once the active version is loaded and warmed up (about 40 s on that VM);
-          # until then /allocate would answer with local-search only.
+          # Ready once the active version is loaded and warmed up (33-76 s on that VM); until
+          # then /allocate would answer with local-search only, so no traffic comes here.
           readinessProbe:
             httpGet:
               path: /readyz
@@ -137,14 +137,14 @@ spec:
             preStop:
               exec:
                 command: ["sleep", "5"]
-          # Sized from a measured start (docs/DEPLOY.md, "Resources"): the server process
-          # about 0.45 GB RSS, and the default four iterative-solver processes (local search
-          # x2, lognn-refine, ga) about 0.3 GB each: 1.8 GB in all. One CPU per pod at the
-          # request; the limit lets a pod burst to two.
+          # Sized from `lognn bench startup` (docs/DEPLOY.md, "Resources"): the server and the
+          # five processes it starts (four iterative solvers and multiprocessing's tracker) hold
+          # about 1.0 GB PSS once ready; the server grew to 0.49 GB RSS serving a 48 000-link
+          # cell (docs/BENCHMARKS.md). One CPU per pod at the request; bursts to two.
           resources:
             requests:
               cpu: "1"
-              memory: 2Gi
+              memory: 1536Mi
             limits:
               cpu: "2"
               memory: 3Gi

@@ -1,5 +1,5 @@
 # Adds serving pods when their CPU use passes 70 % of the 1 CPU each requests. A new pod is
-# ready about 40 s after it starts (model load and warm-up; docs/DEPLOY.md, "Scaling"), so the
+# ready 30-80 s after it starts (model load and warm-up; docs/DEPLOY.md, "Scaling"), so the
 # target leaves headroom for that delay; scale-down waits 5 minutes to avoid flapping.
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler

@@ -268,7 +268,7 @@ def test_the_probes_ask_the_apps_routes_on_its_port(monkeypatch):
 def test_the_startup_allowance_covers_a_slow_model_load():
     container = main_container(workload("serve"), "serve")
     startup = container["startupProbe"]
-    # /healthz answered 5.4 s after start on the busy 2-core VM (docs/DEPLOY.md); a minute at least.
+    # /healthz answered 6-11 s after start on the busy 2-core VM (docs/DEPLOY.md); a minute at least.
     assert startup["periodSeconds"] * startup["failureThreshold"] >= 60
 
 
