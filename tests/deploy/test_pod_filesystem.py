@@ -1,13 +1,14 @@
-"""The serving pod's filesystem, reproduced on this machine: a read-only root with only /tmp
-(the emptyDir) and the store claim writable.
+"""The serving pod's filesystem, reproduced on this machine: everything read-only but a
+scratch directory (the pod's /tmp emptyDir) and the store.
 
 The process runs in a private mount namespace (``unshare -m``) in which the directories that
-hold the code, the interpreter, its packages and HOME are bind-mounted read-only and /tmp is
-a fresh tmpfs. It gets the serving container's environment from the manifests, seeds an empty
-store as the init container does, and must then become ready and answer with the model and
-with an iterative solver (whose processes are spawned). This catches a write outside /tmp and
-the store that only a read-only root reveals, as numba's on-disk cache did. Needs root (for
-the mount namespace); elsewhere it is skipped.
+hold the code, the interpreter, its packages and HOME are bind-mounted read-only, wherever
+they are (a CI clone may live under /tmp). It gets the serving container's environment from
+the manifests, seeds an empty store as the init container does, and must then become ready
+and answer with the model and with an iterative solver (whose processes are spawned). This
+catches a write outside the scratch directory and the store that only a read-only root
+reveals, as numba's on-disk cache did. Needs root (for the mount namespace); elsewhere it is
+skipped.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import os
 import shlex
 import subprocess
 import sys
+from pathlib import Path
 
 import httpx
 import pytest
@@ -24,10 +26,16 @@ from tests.conftest import REPO_ROOT, LiveService, free_port
 from tests.deploy.test_manifests import effective_env, main_container, workload
 from tests.service.api.payloads import dense_body
 
-# Everything this machine's interpreter, packages, code and HOME live under; the pod's image
-# has its own layout, but the same rule: nothing outside /tmp and the store is writable.
-READ_ONLY = ["/work", "/root", "/home", "/usr", "/etc", "/var", "/opt", "/srv"]
+# The system's directories; the code, the interpreter and HOME are added wherever they are.
+SYSTEM_DIRS = ["/work", "/root", "/home", "/usr", "/etc", "/var", "/opt", "/srv"]
 SHIPPED_STORE = REPO_ROOT / "model_store"  # stands for the image's /app/model_store
+
+
+def read_only_dirs() -> list[str]:
+    """Real directories to bind read-only, parents before children, without duplicates."""
+    wanted = [*SYSTEM_DIRS, sys.prefix, sys.base_prefix, str(REPO_ROOT), os.path.expanduser("~")]
+    real = {os.path.realpath(path) for path in wanted if os.path.isdir(path)}
+    return sorted(real, key=lambda path: (path.count(os.sep), path))
 
 
 def namespaces_available() -> bool:
@@ -37,17 +45,15 @@ def namespaces_available() -> bool:
     return probe.returncode == 0
 
 
-def pod_script(store: str) -> str:
+def pod_script(store: Path) -> str:
     """Mount the pod's layout, check it is read-only, seed the store, then exec the server."""
-    binds = " ".join(shlex.quote(path) for path in READ_ONLY if os.path.isdir(path) and not os.path.islink(path))
+    binds = " ".join(shlex.quote(path) for path in read_only_dirs())
     python = shlex.quote(sys.executable)
     return f"""
 set -e
 for dir in {binds}; do mount --bind "$dir" "$dir"; mount -o remount,bind,ro "$dir"; done
-mount -t tmpfs -o size=256m,mode=1777 tmpfs /tmp
-if touch {shlex.quote(str(REPO_ROOT))}/.read-only-probe 2>/dev/null; then echo "root is writable"; exit 3; fi
-mkdir {store}
-{python} -m model_store.seed {shlex.quote(str(SHIPPED_STORE))} {store}
+if touch {shlex.quote(str(REPO_ROOT))}/.read-only-probe 2>/dev/null; then echo "the code is writable"; exit 3; fi
+{python} -m model_store.seed {shlex.quote(str(SHIPPED_STORE))} {shlex.quote(str(store))}
 exec {python} -m service.cli serve
 """
 
@@ -58,15 +64,21 @@ def test_the_serving_pod_runs_on_a_read_only_root(tmp_path):
     container = main_container(workload("serve"), "serve")
     pod_env = effective_env(container)
     port = free_port()
-    store = "/tmp/store"  # inside the namespace's tmpfs, as the claim is a volume of its own
+    # The pod's /tmp (NUMBA_CACHE_DIR=/tmp/numba) and its store claim, both writable; the
+    # manifests' own paths are checked against the mounts in test_manifests.py.
+    scratch, store = tmp_path / "tmp", tmp_path / "store"
+    scratch.mkdir()
+    assert pod_env["NUMBA_CACHE_DIR"].startswith("/tmp/")
     environment = {
         **{name: value for name, value in os.environ.items() if not name.startswith(("LOGNN_", "NUMBA_"))},
         **pod_env,
         # loopback only on this machine, and a free port; the rest is the pod's
         "LOGNN_HOST": "127.0.0.1",
         "LOGNN_PORT": str(port),
-        "LOGNN_MODEL_STORE": store,
+        "LOGNN_MODEL_STORE": str(store),
         "LOGNN_WARMUP_SIZES": "[[6, 2]]",
+        "NUMBA_CACHE_DIR": str(scratch / pod_env["NUMBA_CACHE_DIR"].removeprefix("/tmp/")),
+        "TMPDIR": str(scratch),
         "PYTHONPATH": str(REPO_ROOT),
         "PYTHONDONTWRITEBYTECODE": "1",  # as the image sets it
     }
