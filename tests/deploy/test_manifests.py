@@ -1,7 +1,8 @@
 """deploy/k8s stays consistent with the service it deploys.
 
-No cluster or kustomize binary runs on the development machines, so these tests render the
-kustomization themselves (it only lists files and names the image, which they check), validate
+No cluster runs on the development machines, so these tests render the kustomization
+themselves (it only lists files and names the image, which they check; where kubectl is
+installed, its built-in kustomize must render the same objects), validate
 every object against the Kubernetes schemas that kubernetes-validate ships, and check the
 objects against the app: ports, probe paths and ``LOGNN_*`` variables against the settings
 model and the routes, the store claim against ``LOGNN_MODEL_STORE``, selectors against pod
@@ -12,6 +13,8 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
+import subprocess
 from functools import cache
 from pathlib import Path
 
@@ -169,6 +172,18 @@ def test_the_kustomization_lists_files_that_exist_and_parse():
     )
     names = [(item["kind"], item["metadata"]["name"]) for item in rendered()]
     assert len(names) == len(set(names))
+
+
+@pytest.mark.skipif(shutil.which("kubectl") is None, reason="kubectl (its built-in kustomize) is not installed")
+def test_this_rendering_is_what_kustomize_renders():
+    """kubectl's own kustomize gives the same objects as the rendering the other tests check."""
+    output = subprocess.run(["kubectl", "kustomize", str(K8S)], capture_output=True, text=True, timeout=120, check=True)
+    kustomized = [item for item in yaml.safe_load_all(output.stdout) if item is not None]
+
+    def key(item: dict) -> tuple[str, str]:
+        return item["kind"], item["metadata"]["name"]
+
+    assert sorted(kustomized, key=key) == sorted(rendered(), key=key)
 
 
 def test_the_manifests_are_namespace_agnostic():
