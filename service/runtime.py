@@ -274,6 +274,18 @@ class Service:
         solution, problems, out_of_range = self._timed(spec, scenario, serving, options)
         if solution is not None:
             return solution
+        return self._fall_back(spec, scenario, serving, options, problems, out_of_range)
+
+    def _fall_back(
+        self,
+        spec: SolverSpec,
+        scenario: Scenario,
+        serving: Serving | None,
+        options: SolveOptions,
+        problems: list[str],
+        out_of_range: NumericalRangeError | None,
+    ) -> Solution:
+        """The fallback solver's checked answer after ``spec``'s failed its check (see :meth:`solve`)."""
         fallback = self.fallback_solver()
         if fallback.name != spec.name:
             log.error(
@@ -353,21 +365,7 @@ class Service:
         )
         if solution is not None:
             return solution
-        fallback = self.fallback_solver()
-        if fallback.name != spec.name:
-            log.error(
-                "solver %s returned an infeasible allocation (%s); answering with %s",
-                spec.name,
-                "; ".join(problems[:3]),
-                fallback.name,
-            )
-            self.metrics.fallbacks.labels("infeasible").inc()
-            solution, problems, out_of_range = await self.run(self._timed, fallback, scenario, serving, options)
-            if solution is not None:
-                return solution
-        if out_of_range is not None:
-            raise out_of_range
-        raise UnanswerableCell(f"no feasible allocation with a finite delay: {'; '.join(problems[:3])}")
+        return await self.run(self._fall_back, spec, scenario, serving, options, problems, out_of_range)
 
     async def solve_lognn_batched(self, cells: list[tuple[Scenario, SolveOptions, Callable[[Solution], T]]]) -> list:
         """``lognn`` answers of one request's cells through the micro-batcher: each item is
