@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, fields
@@ -15,6 +16,14 @@ import torch
 from service.core.model import LOGNN, LOGNNConfig
 from service.core.problem import Scenario
 from service.core.training import SAMPLES_PER_EPOCH, Callback, FitResult, TimeLimit, TrainConfig, TrainingState, fit
+from service.core.training.distributed import (
+    ProcessGroup,
+    World,
+    close_process_group,
+    init_process_group,
+    rank_config,
+    threads_per_process,
+)
 from service.storage import Checkpointing, load_checkpoint, model_from_checkpoint, open_store, publish_model
 
 # A run of seconds for smoke tests: small groups of three small families, one held-out cell each.
@@ -111,23 +120,53 @@ def initial_model(args: argparse.Namespace, config: TrainConfig) -> LOGNN:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    """Train in this process, or as one rank of a ``torchrun`` world (docs/OPERATIONS.md,
+    "Training under torchrun"): the world comes from torchrun's environment."""
+    world = World.from_env(os.environ)
+    # The trainer runs on the CPU, so the ranks talk over gloo (nccl is for CUDA models).
+    group = init_process_group(world, torch.device("cpu"))
+    try:
+        return train_in(group, args)
+    finally:
+        group.barrier()
+        close_process_group()
+
+
+def train_in(group: ProcessGroup, args: argparse.Namespace) -> int:
+    """One rank's run: all ranks train alike; rank 0 alone shows progress, writes the run
+    directory, prints the result and publishes."""
+    world = group.world
     resume = load_checkpoint(args.out / "checkpoint.pt") if args.resume else None
+    # Every rank has read the checkpoint before rank 0 can overwrite it at its first evaluation.
+    group.barrier()
     config = config_from_args(args, resume["train_config"] if resume else None)
-    torch.set_num_threads(config.threads)
+    torch.set_num_threads(torch_threads(args, config, world))
     model = initial_model(args, config)
     validation = config.validation_set()
-    callbacks: list[Callback] = [ProgressBar(), Checkpointing(args.out, config)]
+    callbacks: list[Callback] = [ProgressBar(), Checkpointing(args.out, config)] if world.is_main else []
     if args.time_limit is not None:
         callbacks.append(TimeLimit(args.time_limit))
     started = time.monotonic()
-    result = fit(model, config.mixture(), config, validation, callbacks, resume=resume)
+    sampler = rank_config(config, world).mixture()
+    result = fit(model, sampler, config, validation, callbacks, resume=resume, group=group)
     wall = time.monotonic() - started
-    print(json.dumps({"best": result.best_metrics, "wall_s": round(wall, 1), "out": str(args.out)}))
+    if not world.is_main:
+        return 0
+    summary = {"best": result.best_metrics, "wall_s": round(wall, 1), "out": str(args.out), "processes": world.size}
+    print(json.dumps(summary))
     if args.publish is not None:
         model.load_state_dict(result.best_state)
         version = publish(model, args.publish, config, result, validation, args.bench_quick)
         print(f"published version {version} into {args.publish}")
     return 0
+
+
+def torch_threads(args: argparse.Namespace, config: TrainConfig, world: World) -> int:
+    """--threads when given; else the config's alone, or this machine's cores / K for each of
+    K > 1 torchrun processes."""
+    if args.threads is not None or not world.distributed:
+        return config.threads
+    return threads_per_process(len(os.sched_getaffinity(0)), world)
 
 
 def publish(

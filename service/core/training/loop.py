@@ -12,6 +12,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from typing import cast
 
 import torch
 
@@ -20,6 +21,7 @@ from service.core.model import LOGNN
 from service.core.problem import Batch, Scenario, collate
 
 from .config import TrainConfig
+from .distributed import ProcessGroup, World, combine_means, rank_config, rank_seed, resume_generator_state, shard
 from .loss import training_loss
 
 
@@ -55,6 +57,9 @@ class TrainingState:
     best_metrics: dict = field(default_factory=dict)
     best_state: dict = field(default_factory=dict)
     history: list = field(default_factory=list)
+    # Under data parallelism: every rank's generator state, gathered at each evaluation, so a
+    # resumed run of the same size continues every rank's own stream.
+    rank_generators: list = field(default_factory=list)
 
     def to_checkpoint(self, config: TrainConfig) -> dict:
         return {
@@ -69,18 +74,27 @@ class TrainingState:
             "best_metrics": self.best_metrics,
             "best_state": self.best_state,
             "history": self.history,
+            "rank_generators": self.rank_generators,
         }
 
-    def restore(self, checkpoint: dict) -> None:
+    def restore(self, checkpoint: dict, world: World = World()) -> None:
+        """Load ``checkpoint`` into this state; every rank of ``world`` loads the same file and
+        takes its own data stream from it (:func:`.distributed.resume_generator_state`)."""
         self.model.load_state_dict(checkpoint["state_dict"])
         self.optimizer.load_state_dict(checkpoint["optimizer"])
         self.scheduler.load_state_dict(checkpoint["scheduler"])
-        self.generator.set_state(checkpoint["generator"])
         self.step = int(checkpoint["step"])
+        generator_state = resume_generator_state(checkpoint, world)
+        if generator_state is not None:
+            self.generator.set_state(generator_state)
+        else:
+            # A rank the checkpoint has no stream for: a fresh one, away from its first steps'.
+            self.generator.manual_seed(self.generator.initial_seed() + self.step)
         self.elapsed_s = float(checkpoint.get("elapsed_s", 0.0))
         self.best_metrics = dict(checkpoint["best_metrics"])
         self.best_state = dict(checkpoint["best_state"])
         self.history = list(checkpoint["history"])
+        self.rank_generators = list(checkpoint.get("rank_generators", []))
 
 
 @dataclass
@@ -114,6 +128,7 @@ def fit(
     validation: Sequence[Scenario] = (),
     callbacks: Sequence[Callback] = (),
     resume: dict | None = None,
+    group: ProcessGroup | None = None,
 ) -> FitResult:
     """Train ``model`` in place by minimising the delay objective; keep the best validation model.
 
@@ -121,30 +136,43 @@ def fit(
     or a sampler called with the run's generator, each call returning one batch.
     Without validation scenarios the last model counts as the best. ``resume`` is a
     checkpoint written by :class:`Checkpointing`.
+
+    With a ``group`` of several processes (:mod:`.distributed`) the run is data-parallel and
+    every rank calls ``fit`` alike: the model is wrapped in DistributedDataParallel, a list
+    ``train`` is dealt out by rank and each rank draws ``batch_size / K`` of it per step, a
+    sampler must already draw this rank's part (build it from
+    :func:`.distributed.rank_config`), each rank's stream has its own seed, the logged loss
+    is the ranks' mean, the validation set is split between the ranks and its figures
+    combined, and the ranks agree on stopping. Every rank returns the same result.
     """
+    group = group or ProcessGroup(World())
+    world = group.world
     torch.manual_seed(config.seed)
-    generator = torch.Generator().manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(rank_seed(config.seed, world))
+    network = cast(LOGNN, group.wrap(model))
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _cosine(config))
     state = TrainingState(model, optimizer, scheduler, generator)
     if resume is not None:
-        state.restore(resume)
+        state.restore(resume, world)
     for callback in callbacks:
         callback.on_start(state)
     model.train()
+    part = train if callable(train) else shard(train, world)
+    cells_per_draw = rank_config(config, world).batch_size
     stopped = False
     resumed_at, started = state.elapsed_s, time.monotonic()
     while state.step < config.steps and not stopped:
-        batch = collate(_draw(train, config.batch_size, generator))
-        loss = _optimise(model, optimizer, batch, config)
+        batch = collate(_draw(part, cells_per_draw, generator))
+        loss = group.mean(_optimise(network, optimizer, batch, config, always_backward=world.distributed))
         scheduler.step()
         state.step += 1
         for callback in callbacks:
             callback.on_step(state.step, config.steps, loss)
-        stopped = any(callback.should_stop() for callback in callbacks)
+        stopped = group.any(any(callback.should_stop() for callback in callbacks))
         state.elapsed_s = resumed_at + time.monotonic() - started
         if state.step % config.eval_every == 0 or state.step == config.steps or stopped:
-            _evaluate(state, validation, config, callbacks, train_loss=loss)
+            _evaluate(state, validation, config, callbacks, train_loss=loss, group=group)
     if not state.best_state:
         state.best_state = copy.deepcopy(model.state_dict())
     for callback in callbacks:
@@ -171,17 +199,25 @@ def _draw(train: Sequence[Scenario] | Sampler, count: int, generator: torch.Gene
     return [train[int(i)] for i in picks]
 
 
-def _optimise(model: LOGNN, optimizer: torch.optim.Optimizer, batch: Batch, config: TrainConfig) -> float:
+def _optimise(
+    model: LOGNN, optimizer: torch.optim.Optimizer, batch: Batch, config: TrainConfig, always_backward: bool = False
+) -> float:
+    """One optimiser step on ``batch``; the batch's loss (NaN when it is not finite).
+
+    ``always_backward`` (data parallelism): every rank must join the gradient all-reduce of
+    every step, so a non-finite loss still goes backward; its non-finite gradients, averaged
+    into every rank's, then make all ranks skip the step together.
+    """
     optimizer.zero_grad(set_to_none=True)
     loss = training_loss(model, batch, config)
-    if not torch.isfinite(loss):
+    if not torch.isfinite(loss) and not always_backward:
         # A non-finite loss carries no usable direction; skip the step rather than poison Adam.
         return float("nan")
     loss.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip, error_if_nonfinite=False)
     if all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters()):
         optimizer.step()
-    return float(loss.detach())
+    return float(loss.detach()) if torch.isfinite(loss) else float("nan")
 
 
 def _evaluate(
@@ -190,10 +226,13 @@ def _evaluate(
     config: TrainConfig,
     callbacks: Sequence[Callback],
     train_loss: float,
+    group: ProcessGroup,
 ) -> None:
     metrics = {"step": state.step, "train_loss": train_loss, "elapsed_s": round(state.elapsed_s, 1)}
+    if group.world.distributed:
+        state.rank_generators = group.gather(state.generator.get_state())
     if validation:
-        metrics.update(validation_metrics(state.model, validation, config))
+        metrics.update(_split_validation(state.model, validation, config, group))
         if not state.best_metrics or metrics["score"] < state.best_metrics.get("score", math.inf):
             state.best_metrics = dict(metrics)
             state.best_state = copy.deepcopy(state.model.state_dict())
@@ -203,6 +242,18 @@ def _evaluate(
     state.history.append(metrics)
     for callback in callbacks:
         callback.on_evaluate(state.step, metrics)
+
+
+def _split_validation(
+    model: LOGNN, validation: Sequence[Scenario], config: TrainConfig, group: ProcessGroup
+) -> dict[str, float]:
+    """:func:`validation_metrics` on the whole set, each rank scoring its shard: the same
+    figures on every rank (up to float rounding of the combined means)."""
+    if not group.world.distributed:
+        return validation_metrics(model, validation, config)
+    mine = shard(validation, group.world)
+    part = (validation_metrics(model, mine, config), len(mine)) if mine else ({}, 0)
+    return combine_means(group.gather(part))
 
 
 class TimeLimit(Callback):
