@@ -141,11 +141,11 @@ def train_in(group: ProcessGroup, args: argparse.Namespace) -> int:
     group.barrier()
     config = config_from_args(args, resume["train_config"] if resume else None)
     torch.set_num_threads(torch_threads(args, config, world))
+    # --seed is the seed of the initial weights too: the same on every rank and every run.
+    torch.manual_seed(config.seed)
     model = initial_model(args, config)
     validation = config.validation_set()
-    callbacks: list[Callback] = [ProgressBar(), Checkpointing(args.out, config)] if world.is_main else []
-    if args.time_limit is not None:
-        callbacks.append(TimeLimit(args.time_limit))
+    callbacks = rank_callbacks(args, config, world)
     started = time.monotonic()
     sampler = rank_config(config, world).mixture()
     result = fit(model, sampler, config, validation, callbacks, resume=resume, group=group)
@@ -159,6 +159,15 @@ def train_in(group: ProcessGroup, args: argparse.Namespace) -> int:
         version = publish(model, args.publish, config, result, validation, args.bench_quick)
         print(f"published version {version} into {args.publish}")
     return 0
+
+
+def rank_callbacks(args: argparse.Namespace, config: TrainConfig, world: World) -> list[Callback]:
+    """The progress bar and the run directory's checkpoints on rank 0 alone (one writer of
+    OUT); the time limit on every rank (:func:`fit` makes the ranks agree on stopping)."""
+    callbacks: list[Callback] = [ProgressBar(), Checkpointing(args.out, config)] if world.is_main else []
+    if args.time_limit is not None:
+        callbacks.append(TimeLimit(args.time_limit))
+    return callbacks
 
 
 def torch_threads(args: argparse.Namespace, config: TrainConfig, world: World) -> int:
