@@ -2,16 +2,21 @@
 
 Each run is ``lognn train`` in subprocesses, exactly as an operator starts it: ``python -m
 service.cli train`` for one process, ``python -m torch.distributed.run --standalone
---nproc-per-node=K -m service.cli train`` for K. The runs share the config, so they take the
-same number of optimiser steps on the same global batch (K processes split each step's
-cells, docs/OPERATIONS.md "Training under torchrun"): equal steps, equal cells seen, equal
-learning-rate schedule. Torch threads: ``cores / processes`` each, so every run may use the
-whole machine; a second single-process run with one thread shows what the threads alone give.
+--nproc-per-node=K -m service.cli train`` for K. Every run sees the same number of cells in
+all (docs/OPERATIONS.md, "Training under torchrun"):
 
-For each run: the wall time of the whole command (start-up and validation included) and
-of ``fit`` alone, and the exact mean delay of its best model (default pipeline, no safety
-floor) on one fixed test set of paper cells that no run trains or selects on. The verdict
-compares the K-process run against the single-process run on all cores.
+- the single-process baseline: ``--steps`` steps of the config's batch, one torch thread (on
+  this shared 2-core VM a second intra-op thread made a step about 13 times slower,
+  docs/BENCHMARKS.md; ``--all-cores-baseline`` adds a run with a thread per core, and the
+  verdicts take the faster baseline);
+- K processes, batch "split": the same steps, each step's batch divided between the ranks
+  (the same learning-rate schedule, step for step);
+- K processes, batch "per-rank": ``--steps / K`` steps, each rank a whole batch.
+
+The K-process runs use ``cores / K`` threads each. For each run: the wall time of the whole
+command (start-up and validation included) and of ``fit`` alone, and the exact mean delay of
+its best model (default pipeline, no safety floor) on one fixed test set of paper cells that
+no run trains or selects on.
 """
 
 from __future__ import annotations
@@ -23,21 +28,21 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import service
 from service.core.data import reference_set
 from service.core.evaluation import model_mean_delay
+from service.core.training.distributed import World, threads_per_process
 from service.storage import model_from_checkpoint
 
 # The small config the runs share: paper cells only (one unit system, so mean delays are
-# comparable), about 2000 links in at most 16 cells per step.
+# comparable), about 2000 links in at most 16 cells per step; steps come from --steps.
 BENCH_CONFIG = {
-    "steps": 300,
     "learning_rate": 1e-3,
     "batch_size": 16,
     "target_links": 2000,
-    "eval_every": 100,
     "held_out": 2,
     "families": {"paper": 1.0},
     "seed": 0,
@@ -46,6 +51,7 @@ BENCH_CONFIG = {
 # reference set, so the model a run selects is scored on cells it never saw.
 TEST_SEED = 777
 TEST_CELLS = 16
+DEFAULT_STEPS = 1200
 # The held-out target: the K-process result within this fraction of the single-process one.
 TARGET_RATIO = 0.01
 # The runs import this very source tree, installed or not.
@@ -56,25 +62,49 @@ def cores() -> int:
     return len(os.sched_getaffinity(0))
 
 
-def train_command(processes: int, config_path: Path, out: Path, threads: int) -> list[str]:
-    """The ``lognn train`` command line of one run."""
-    train = ["-m", "service.cli", "train", "--config", str(config_path), "--out", str(out), "--threads", str(threads)]
-    if processes == 1:
-        return [sys.executable, *train]
-    launcher = ["-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={processes}"]
-    return [sys.executable, *launcher, *train]
+@dataclass(frozen=True)
+class RunSpec:
+    """One training run of the benchmark: who trains, with which threads, how many steps."""
+
+    name: str
+    processes: int
+    threads: int
+    steps: int
+    batch: str = "split"  # TrainConfig.data_parallel_batch
+
+    def command(self, config_path: Path, out: Path) -> list[str]:
+        """The ``lognn train`` command line of this run."""
+        train = ["-m", "service.cli", "train", "--config", str(config_path), "--out", str(out)]
+        train += [
+            "--threads",
+            str(self.threads),
+            "--steps",
+            str(self.steps),
+            "--eval-every",
+            str(eval_every(self.steps)),
+        ]
+        train += ["--data-parallel-batch", self.batch]
+        if self.processes == 1:
+            return [sys.executable, *train]
+        launcher = ["-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={self.processes}"]
+        return [sys.executable, *launcher, *train]
 
 
-def run_once(name: str, processes: int, threads: int, config_path: Path, work: Path, test_cells: list) -> dict:
+def eval_every(steps: int) -> int:
+    """Three evaluations per run, the last at the end."""
+    return max(1, steps // 3)
+
+
+def run_once(spec: RunSpec, config_path: Path, work: Path, test_cells: list) -> dict:
     """Train one run in subprocesses; its timings and its best model's mean delay on ``test_cells``."""
-    out = work / name
+    out = work / spec.name
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [SOURCE_ROOT, os.environ.get("PYTHONPATH")])))
     env.setdefault("GLOO_SOCKET_IFNAME", "lo")  # the ranks talk over loopback only
-    print(f"{name}: {processes} process(es) x {threads} thread(s)", file=sys.stderr, flush=True)
+    print(f"{spec.name}: {spec.processes} process(es) x {spec.threads} thread(s)", file=sys.stderr, flush=True)
     load_before = os.getloadavg()[0]
     started = time.monotonic()
     completed = subprocess.run(
-        train_command(processes, config_path, out, threads),
+        spec.command(config_path, out),
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
@@ -85,64 +115,84 @@ def run_once(name: str, processes: int, threads: int, config_path: Path, work: P
     summary = json.loads(completed.stdout.strip().splitlines()[-1])
     model = model_from_checkpoint(out / "best.pt").eval()
     return {
-        "name": name,
-        "processes": processes,
-        "threads": threads,
+        **asdict(spec),
         "wall_s": round(wall, 1),
-        "fit_s": summary["best"]["elapsed_s"],
+        "fit_s": summary["wall_s"],  # fit() alone, its evaluations included
         "best_step": summary["best"]["step"],
         "test_mean_delay": model_mean_delay(model, test_cells),
         "load_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
     }
 
 
-def run(processes: int, steps: int, test_count: int, single_thread: bool, work: Path) -> dict:
-    config = dict(BENCH_CONFIG, steps=steps, eval_every=max(1, steps // 3))
-    config_path = work / "config.json"
-    config_path.write_text(json.dumps(config))
-    test_cells = reference_set("paper", test_count, seed=TEST_SEED)
-    runs = [run_once("1-process", 1, cores(), config_path, work, test_cells)]
-    if single_thread and cores() > 1:
-        runs.append(run_once("1-process-1-thread", 1, 1, config_path, work, test_cells))
-    runs.append(
-        run_once(f"{processes}-process", processes, max(1, cores() // processes), config_path, work, test_cells)
-    )
-    baseline, parallel = runs[0], runs[-1]
-    ratio = parallel["test_mean_delay"] / baseline["test_mean_delay"]
-    speedup = baseline["wall_s"] / parallel["wall_s"]
+def plan(processes: int, steps: int, all_cores_baseline: bool) -> tuple[list[RunSpec], list[RunSpec]]:
+    """(single-process baselines, K-process runs). Every run sees the same cells in all:
+    "split" takes the baseline's steps, each a K-way split batch; "per-rank" takes K times
+    fewer steps of K whole batches."""
+    baselines = [RunSpec("1-process", 1, 1, steps)]
+    if all_cores_baseline and cores() > 1:
+        baselines.append(RunSpec("1-process-all-cores", 1, cores(), steps))
+    threads = threads_per_process(cores(), World(0, processes))
+    parallel = [
+        RunSpec(f"{processes}-process-split", processes, threads, steps, "split"),
+        RunSpec(f"{processes}-process-per-rank", processes, threads, max(1, steps // processes), "per-rank"),
+    ]
+    return baselines, parallel
+
+
+def verdict(run: dict, baseline: dict) -> dict:
+    ratio = run["test_mean_delay"] / baseline["test_mean_delay"]
+    speedup = baseline["wall_s"] / run["wall_s"]
     return {
-        "config": config,
-        "cores": cores(),
-        "test_cells": test_count,
-        "runs": runs,
+        "run": run["name"],
         "held_out_ratio": ratio,
         "speedup_wall": speedup,
-        "speedup_fit": baseline["fit_s"] / parallel["fit_s"],
+        "speedup_fit": baseline["fit_s"] / run["fit_s"],
         "target_met": abs(ratio - 1) <= TARGET_RATIO and speedup > 1,
+    }
+
+
+def run(processes: int, steps: int, test_count: int, all_cores_baseline: bool, work: Path) -> dict:
+    config_path = work / "config.json"
+    config_path.write_text(json.dumps(BENCH_CONFIG))
+    test_cells = reference_set("paper", test_count, seed=TEST_SEED)
+    baseline_specs, parallel_specs = plan(processes, steps, all_cores_baseline)
+    baselines = [run_once(spec, config_path, work, test_cells) for spec in baseline_specs]
+    parallel = [run_once(spec, config_path, work, test_cells) for spec in parallel_specs]
+    # The verdict is against the fastest single-process run: no speed-up from a slow baseline.
+    baseline = min(baselines, key=lambda entry: entry["wall_s"])
+    return {
+        "config": BENCH_CONFIG,
+        "steps": steps,
+        "cores": cores(),
+        "test_cells": test_count,
+        "runs": baselines + parallel,
+        "baseline": baseline["name"],
+        "verdicts": [verdict(entry, baseline) for entry in parallel],
     }
 
 
 def markdown(result: dict) -> str:
     lines = [
-        f"{result['config']['steps']} steps, {result['cores']} cores, "
+        f"{result['steps']} single-process steps, {result['cores']} cores, "
         f"test set: {result['test_cells']} paper cells (seed {TEST_SEED})",
         "",
-        "| run | processes x threads | wall s | fit s | best step | test mean delay | load (1 min) before, after |",
-        "|---|---|---|---|---|---|---|",
+        "| run | processes x threads | batch | steps | wall s | fit s | best step | test mean delay "
+        "| load (1 min) before, after |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for entry in result["runs"]:
         load = ", ".join(f"{value:.2f}" for value in entry["load_1min"])
+        batch = entry["batch"] if entry["processes"] > 1 else "-"
         lines.append(
-            f"| {entry['name']} | {entry['processes']} x {entry['threads']} | {entry['wall_s']} | {entry['fit_s']} "
-            f"| {entry['best_step']} | {entry['test_mean_delay']:.5g} | {load} |"
+            f"| {entry['name']} | {entry['processes']} x {entry['threads']} | {batch} | {entry['steps']} "
+            f"| {entry['wall_s']} | {entry['fit_s']} | {entry['best_step']} | {entry['test_mean_delay']:.5g} | {load} |"
         )
-    verdict = "met" if result["target_met"] else "missed"
-    lines += [
-        "",
-        f"Speed-up (wall): x{result['speedup_wall']:.2f}, (fit alone): x{result['speedup_fit']:.2f}; "
-        f"held-out delay ratio: {result['held_out_ratio']:.4f}. "
-        f"Target (within {TARGET_RATIO:.0%}, less wall time): **{verdict}**.",
-    ]
+    lines += ["", f"Against {result['baseline']} (target: within {TARGET_RATIO:.0%}, less wall time):", ""]
+    for entry in result["verdicts"]:
+        lines.append(
+            f"- {entry['run']}: speed-up x{entry['speedup_wall']:.2f} wall, x{entry['speedup_fit']:.2f} fit alone; "
+            f"held-out delay ratio {entry['held_out_ratio']:.4f}: **{'met' if entry['target_met'] else 'missed'}**"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -153,10 +203,12 @@ def register(kinds: argparse._SubParsersAction) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--processes", type=int, default=2, help="processes of the torchrun run")
-    parser.add_argument("--steps", type=int, default=BENCH_CONFIG["steps"], help="optimiser steps of every run")
+    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="optimiser steps of the single-process run")
     parser.add_argument("--test-cells", type=int, default=TEST_CELLS, help="paper cells every result is scored on")
     parser.add_argument(
-        "--no-single-thread", action="store_true", help="skip the single-process run with one torch thread"
+        "--all-cores-baseline",
+        action="store_true",
+        help="also train one process with a thread per core (slow on a loaded VM: docs/BENCHMARKS.md)",
     )
     parser.add_argument("--keep", type=Path, help="keep the run directories here (default: a temporary one)")
     parser.add_argument("--json-out", type=Path, help="also write the results as JSON")
@@ -167,7 +219,7 @@ def run_bench(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="lognn-bench-torchrun-") as scratch:
         work = args.keep or Path(scratch)
         work.mkdir(parents=True, exist_ok=True)
-        result = run(args.processes, args.steps, args.test_cells, not args.no_single_thread, work)
+        result = run(args.processes, args.steps, args.test_cells, args.all_cores_baseline, work)
     result["date_utc"] = time.strftime("%Y-%m-%d %H:%M", time.gmtime())
     print("## lognn bench torchrun\n\n" + markdown(result))
     if args.json_out is not None:

@@ -16,6 +16,7 @@ import torch
 from service.core.model import LOGNN, LOGNNConfig
 from service.core.problem import Scenario
 from service.core.training import SAMPLES_PER_EPOCH, Callback, FitResult, TimeLimit, TrainConfig, TrainingState, fit
+from service.core.training.config import DATA_PARALLEL_BATCHES
 from service.core.training.distributed import (
     ProcessGroup,
     World,
@@ -72,7 +73,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch-size", type=int, help="cells per optimiser step (default: the config's)")
     parser.add_argument("--seed", type=int, help="seed of the data and the initial weights (default: the config's)")
     parser.add_argument("--eval-every", type=int, help="steps between held-out evaluations (default: the config's)")
-    parser.add_argument("--threads", type=int, help="torch threads (default: the config's)")
+    parser.add_argument(
+        "--threads", type=int, help="torch threads (default: the config's; under torchrun, cores / processes)"
+    )
+    parser.add_argument(
+        "--data-parallel-batch",
+        choices=DATA_PARALLEL_BATCHES,
+        help="under torchrun: split each step's batch between the processes, or draw a whole batch per "
+        "process (default: the config's, split)",
+    )
     parser.add_argument("--quick", action="store_true", help="a tiny run that finishes in seconds (smoke tests)")
     parser.add_argument("--time-limit", type=float, help="stop after this many seconds of wall time")
     parser.add_argument("--out", type=Path, default=Path("runs/train"), help="run directory (checkpoints, history)")
@@ -91,11 +100,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run_train)
 
 
-def config_from_args(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
+def config_from_args(args: argparse.Namespace, base: dict | None = None, world: World = World()) -> TrainConfig:
     """The run's config: ``base`` (a resumed run's own), then --config, --quick, then flags.
 
     Fields of ``base`` that this version no longer knows are dropped, so a checkpoint of an
-    older trainer still resumes; a --config file must name known fields only.
+    older trainer still resumes; a --config file must name known fields only. --epochs counts
+    the samples of all ``world``'s ranks per step.
     """
     known = {f.name for f in fields(TrainConfig)}
     values: dict = {name: value for name, value in (base or {}).items() if name in known}
@@ -103,12 +113,13 @@ def config_from_args(args: argparse.Namespace, base: dict | None = None) -> Trai
         values.update(json.loads(args.config.read_text()))
     if args.quick:
         values.update(QUICK)
-    for name in ("steps", "learning_rate", "batch_size", "seed", "eval_every", "threads"):
+    for name in ("steps", "learning_rate", "batch_size", "seed", "eval_every", "threads", "data_parallel_batch"):
         if getattr(args, name) is not None:
             values[name] = getattr(args, name)
     config = TrainConfig.from_dict(values)
     if args.epochs is not None:
-        config.steps = max(1, round(args.epochs * SAMPLES_PER_EPOCH / config.batch_size))
+        ranks_drawing = world.size if config.data_parallel_batch == "per-rank" else 1
+        config.steps = max(1, round(args.epochs * SAMPLES_PER_EPOCH / (config.batch_size * ranks_drawing)))
     return config
 
 
@@ -139,7 +150,7 @@ def train_in(group: ProcessGroup, args: argparse.Namespace) -> int:
     resume = load_checkpoint(args.out / "checkpoint.pt") if args.resume else None
     # Every rank has read the checkpoint before rank 0 can overwrite it at its first evaluation.
     group.barrier()
-    config = config_from_args(args, resume["train_config"] if resume else None)
+    config = config_from_args(args, resume["train_config"] if resume else None, world)
     torch.set_num_threads(torch_threads(args, config, world))
     # --seed is the seed of the initial weights too: the same on every rank and every run.
     torch.manual_seed(config.seed)

@@ -12,6 +12,9 @@ from service.core.problem import Scenario
 # and different from the reference sets' seed, so benchmarks do not score on training's choice.
 HELD_OUT_SEED = 20240918
 
+# How a data-parallel run draws its batches (TrainConfig.data_parallel_batch).
+DATA_PARALLEL_BATCHES = ("split", "per-rank")
+
 # Paper: 2048 training samples per epoch.
 SAMPLES_PER_EPOCH = 2048
 
@@ -26,6 +29,7 @@ class TrainConfig:
     cells of every family with a positive weight form the validation set. A fine-tune with
     ``replay_links`` > 0 adds a group of about that many links of the mixture to every batch
     of its traffic (:class:`service.core.training.finetune.ReplaySampler`).
+    ``data_parallel_batch`` matters only under torchrun (docs/OPERATIONS.md).
     """
 
     steps: int = 200
@@ -45,8 +49,14 @@ class TrainConfig:
     held_out: int = 4
     replay_links: int = 0
     model: dict = field(default_factory=dict)
+    # Under K data-parallel processes (:mod:`.distributed`): "split" keeps each step's global
+    # batch and divides it between the ranks; "per-rank" has every rank draw a whole batch, so
+    # a step sees K times the cells (and K times fewer steps see the same cells).
+    data_parallel_batch: str = "split"
 
     def __post_init__(self) -> None:
+        if self.data_parallel_batch not in DATA_PARALLEL_BATCHES:
+            raise ValueError(f"data_parallel_batch must be one of {DATA_PARALLEL_BATCHES}")
         unknown = sorted(set(self.families) - set(FAMILIES))
         if unknown:
             raise ValueError(f"unknown families {unknown}; known: {sorted(FAMILIES)}")

@@ -1,12 +1,16 @@
 """Data-parallel training: the pure helpers that split a run by rank, and the process group
 handle :func:`service.core.training.fit` trains through.
 
-A run of K processes (``torchrun --nproc-per-node=K``) keeps the *global* batch of the
-single-process run and divides it: each rank draws ``batch_size / K`` cells of about
-``target_links / K`` links from its own seeded stream (a fixed list of scenarios is dealt
-out by rank instead), DistributedDataParallel averages the K gradients, and every rank takes
-the same optimiser step. So a config means the same steps, the same cells per step and the
-same learning-rate schedule at any K: K only changes who computes which part of a step.
+A run of K processes (``torchrun --nproc-per-node=K``) draws each step's data on every rank
+from the rank's own seeded stream (a fixed list of scenarios is dealt out by rank instead);
+DistributedDataParallel averages the K gradients and every rank takes the same optimiser
+step. ``TrainConfig.data_parallel_batch`` says how much each rank draws:
+
+- "split" (the default) keeps the *global* batch of the single-process run and divides it:
+  ``batch_size / K`` cells of about ``target_links / K`` links per rank. A config means the
+  same steps, cells per step and learning-rate schedule at any K;
+- "per-rank": every rank draws a whole batch, so a step sees K times the cells; the same
+  cells in K times fewer steps (``--epochs`` counts them so). The learning rate is not scaled.
 
 World size 1 is a no-op everywhere: the same seed, the same config, no process group.
 """
@@ -76,10 +80,11 @@ def rank_seed(seed: int, world: World) -> int:
 
 
 def rank_config(config: TrainConfig, world: World) -> TrainConfig:
-    """The config one rank draws its part of each step with: the per-step cells, links and
-    replayed links divided by the world size (rounded up, so the global batch is at least the
-    single-process one). Steps, learning rate and schedule stay: they are global."""
-    if not world.distributed:
+    """The config one rank draws its part of each step with. With ``data_parallel_batch``
+    "split": the per-step cells, links and replayed links divided by the world size (rounded
+    up, so the global batch is at least the single-process one); with "per-rank": the config
+    itself (each rank a whole batch). Steps, learning rate and schedule stay: they are global."""
+    if not world.distributed or config.data_parallel_batch == "per-rank":
         return config
 
     def part(value: int) -> int:

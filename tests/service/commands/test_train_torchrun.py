@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import service
-from service.commands.train import ProgressBar, rank_callbacks, register
+from service.commands.train import ProgressBar, config_from_args, rank_callbacks, register
 from service.core.training import TimeLimit, TrainConfig
 from service.core.training.distributed import World
 from service.storage import Checkpointing, load_checkpoint
@@ -31,6 +31,14 @@ def test_only_rank_zero_writes_the_run_directory_and_every_rank_keeps_the_time_l
     other = rank_callbacks(args, TrainConfig(), World(1, 2))
     assert [type(c) for c in main] == [ProgressBar, Checkpointing, TimeLimit]
     assert [type(c) for c in other] == [TimeLimit]
+
+
+def test_epochs_count_the_cells_of_every_rank_that_draws_a_whole_batch():
+    split = parse("--epochs", "1", "--batch-size", "32")
+    per_rank = parse("--epochs", "1", "--batch-size", "32", "--data-parallel-batch", "per-rank")
+    assert config_from_args(split, world=World(0, 2)).steps == 64  # 2048 cells / 32 per step
+    assert config_from_args(per_rank, world=World(0, 2)).steps == 32  # 2 ranks x 32 cells per step
+    assert config_from_args(per_rank).steps == 64
 
 
 def torchrun_train(out: Path, *flags: str) -> list[str]:

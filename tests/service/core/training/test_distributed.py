@@ -68,6 +68,13 @@ def test_a_rank_draws_its_part_of_the_global_batch_with_the_same_schedule():
     assert rank_config(TrainConfig(replay_links=10), World(0, 4)).replay_links == 3
 
 
+def test_per_rank_batches_keep_the_whole_batch_on_every_rank():
+    config = TrainConfig(batch_size=32, target_links=10_000, data_parallel_batch="per-rank")
+    assert rank_config(config, World(1, 2)) is config
+    with pytest.raises(ValueError):
+        TrainConfig(data_parallel_batch="halved")
+
+
 def test_every_rank_has_its_own_seed_and_rank_zero_keeps_the_runs():
     seeds = [rank_seed(5, World(rank, 4)) for rank in range(4)]
     assert seeds[0] == 5 and len(set(seeds)) == 4

@@ -1,0 +1,35 @@
+from service.bench import torchrun
+from service.bench.torchrun import RunSpec, plan, verdict
+
+
+def test_every_run_sees_the_same_cells_and_the_parallel_runs_launch_under_torchrun(tmp_path):
+    baselines, parallel = plan(processes=2, steps=600, all_cores_baseline=False)
+    assert [(s.processes, s.threads, s.steps) for s in baselines] == [(1, 1, 600)]
+    split, per_rank = parallel
+    assert (split.batch, split.steps) == ("split", 600)  # the same steps, each batch halved
+    assert (per_rank.batch, per_rank.steps) == ("per-rank", 300)  # half the steps of two whole batches
+    command = split.command(tmp_path / "c.json", tmp_path / "out")
+    assert command[1:4] == ["-m", "torch.distributed.run", "--standalone"] and "--nproc-per-node=2" in command
+    assert command[command.index("--data-parallel-batch") + 1] == "split"
+    assert "torch.distributed.run" not in baselines[0].command(tmp_path / "c.json", tmp_path / "out")
+
+
+def run_figures(name: str, wall: float, delay: float) -> dict:
+    spec = RunSpec(name, 2, 1, 100)
+    return {**spec.__dict__, "wall_s": wall, "fit_s": wall - 10, "best_step": 100, "test_mean_delay": delay}
+
+
+def test_the_target_needs_both_the_delay_within_one_percent_and_less_wall_time():
+    baseline = run_figures("1-process", 100.0, 10.0)
+    assert verdict(run_figures("fast-same", 80.0, 10.09), baseline)["target_met"]
+    assert not verdict(run_figures("fast-worse", 80.0, 10.2), baseline)["target_met"]
+    assert not verdict(run_figures("slow-same", 120.0, 10.0), baseline)["target_met"]
+    result = {
+        "steps": 100,
+        "cores": 2,
+        "test_cells": 4,
+        "runs": [{**baseline, "load_1min": [1.0, 2.0]}],
+        "baseline": "1-process",
+        "verdicts": [verdict(run_figures("slow-same", 120.0, 10.0), baseline)],
+    }
+    assert "**missed**" in torchrun.markdown(result)
