@@ -11,7 +11,9 @@ all (docs/OPERATIONS.md, "Training under torchrun"):
   verdicts take the faster baseline);
 - K processes, batch "split": the same steps, each step's batch divided between the ranks
   (the same learning-rate schedule, step for step);
-- K processes, batch "per-rank": ``--steps / K`` steps, each rank a whole batch.
+- K processes, batch "per-rank": ``--steps / K`` steps, each rank a whole batch;
+- with ``--spread-seed S``, the baseline again with seed S: how far one process lands from
+  itself, which says what a held-out ratio between two runs can show at all.
 
 The K-process runs use ``cores / K`` threads each. For each run: the wall time of the whole
 command (start-up and validation included) and of ``fit`` alone, and the exact mean delay of
@@ -43,7 +45,7 @@ BENCH_CONFIG = {
     "learning_rate": 1e-3,
     "batch_size": 16,
     "target_links": 2000,
-    "held_out": 2,
+    "held_out": 4,
     "families": {"paper": 1.0},
     "seed": 0,
 }
@@ -71,6 +73,7 @@ class RunSpec:
     threads: int
     steps: int
     batch: str = "split"  # TrainConfig.data_parallel_batch
+    seed: int | None = None  # None: the config's
 
     def command(self, config_path: Path, out: Path) -> list[str]:
         """The ``lognn train`` command line of this run."""
@@ -84,6 +87,8 @@ class RunSpec:
             str(eval_every(self.steps)),
         ]
         train += ["--data-parallel-batch", self.batch]
+        if self.seed is not None:
+            train += ["--seed", str(self.seed)]
         if self.processes == 1:
             return [sys.executable, *train]
         launcher = ["-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={self.processes}"]
@@ -124,19 +129,24 @@ def run_once(spec: RunSpec, config_path: Path, work: Path, test_cells: list) -> 
     }
 
 
-def plan(processes: int, steps: int, all_cores_baseline: bool) -> tuple[list[RunSpec], list[RunSpec]]:
-    """(single-process baselines, K-process runs). Every run sees the same cells in all:
+def plan(
+    processes: int, steps: int, all_cores_baseline: bool, spread_seed: int | None = None
+) -> tuple[list[RunSpec], list[RunSpec]]:
+    """(single-process baselines, compared runs). Every run sees the same cells in all:
     "split" takes the baseline's steps, each a K-way split batch; "per-rank" takes K times
-    fewer steps of K whole batches."""
+    fewer steps of K whole batches. ``spread_seed`` adds the baseline again with another seed:
+    how far one process lands from itself, the noise floor of the held-out ratio."""
     baselines = [RunSpec("1-process", 1, 1, steps)]
     if all_cores_baseline and cores() > 1:
         baselines.append(RunSpec("1-process-all-cores", 1, cores(), steps))
     threads = threads_per_process(cores(), World(0, processes))
-    parallel = [
+    compared = [
         RunSpec(f"{processes}-process-split", processes, threads, steps, "split"),
         RunSpec(f"{processes}-process-per-rank", processes, threads, max(1, steps // processes), "per-rank"),
     ]
-    return baselines, parallel
+    if spread_seed is not None:
+        compared.append(RunSpec(f"1-process-seed-{spread_seed}", 1, 1, steps, seed=spread_seed))
+    return baselines, compared
 
 
 def verdict(run: dict, baseline: dict) -> dict:
@@ -144,6 +154,7 @@ def verdict(run: dict, baseline: dict) -> dict:
     speedup = baseline["wall_s"] / run["wall_s"]
     return {
         "run": run["name"],
+        "processes": run["processes"],
         "held_out_ratio": ratio,
         "speedup_wall": speedup,
         "speedup_fit": baseline["fit_s"] / run["fit_s"],
@@ -151,11 +162,13 @@ def verdict(run: dict, baseline: dict) -> dict:
     }
 
 
-def run(processes: int, steps: int, test_count: int, all_cores_baseline: bool, work: Path) -> dict:
+def run(
+    processes: int, steps: int, test_count: int, all_cores_baseline: bool, work: Path, spread_seed: int | None = None
+) -> dict:
     config_path = work / "config.json"
     config_path.write_text(json.dumps(BENCH_CONFIG))
     test_cells = reference_set("paper", test_count, seed=TEST_SEED)
-    baseline_specs, parallel_specs = plan(processes, steps, all_cores_baseline)
+    baseline_specs, parallel_specs = plan(processes, steps, all_cores_baseline, spread_seed)
     baselines = [run_once(spec, config_path, work, test_cells) for spec in baseline_specs]
     parallel = [run_once(spec, config_path, work, test_cells) for spec in parallel_specs]
     # The verdict is against the fastest single-process run: no speed-up from a slow baseline.
@@ -189,10 +202,14 @@ def markdown(result: dict) -> str:
         )
     lines += ["", f"Against {result['baseline']} (target: within {TARGET_RATIO:.0%}, less wall time):", ""]
     for entry in result["verdicts"]:
-        lines.append(
+        figures = (
             f"- {entry['run']}: speed-up x{entry['speedup_wall']:.2f} wall, x{entry['speedup_fit']:.2f} fit alone; "
-            f"held-out delay ratio {entry['held_out_ratio']:.4f}: **{'met' if entry['target_met'] else 'missed'}**"
+            f"held-out delay ratio {entry['held_out_ratio']:.4f}"
         )
+        if entry["processes"] == 1:  # the spread run: no target, it is the noise floor
+            lines.append(f"{figures} (one process against itself: the noise floor)")
+        else:
+            lines.append(f"{figures}: **{'met' if entry['target_met'] else 'missed'}**")
     return "\n".join(lines) + "\n"
 
 
@@ -210,6 +227,11 @@ def register(kinds: argparse._SubParsersAction) -> None:
         action="store_true",
         help="also train one process with a thread per core (slow on a loaded VM: docs/BENCHMARKS.md)",
     )
+    parser.add_argument(
+        "--spread-seed",
+        type=int,
+        help="also train the single-process run with this seed: the ratio one process gets against itself",
+    )
     parser.add_argument("--keep", type=Path, help="keep the run directories here (default: a temporary one)")
     parser.add_argument("--json-out", type=Path, help="also write the results as JSON")
     parser.set_defaults(handler=run_bench)
@@ -219,7 +241,7 @@ def run_bench(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="lognn-bench-torchrun-") as scratch:
         work = args.keep or Path(scratch)
         work.mkdir(parents=True, exist_ok=True)
-        result = run(args.processes, args.steps, args.test_cells, args.all_cores_baseline, work)
+        result = run(args.processes, args.steps, args.test_cells, args.all_cores_baseline, work, args.spread_seed)
     result["date_utc"] = time.strftime("%Y-%m-%d %H:%M", time.gmtime())
     print("## lognn bench torchrun\n\n" + markdown(result))
     if args.json_out is not None:

@@ -139,9 +139,9 @@ def fit(
 
     With a ``group`` of several processes (:mod:`.distributed`) the run is data-parallel and
     every rank calls ``fit`` alike: the model is wrapped in DistributedDataParallel, a list
-    ``train`` is dealt out by rank and each rank draws ``batch_size / K`` of it per step, a
-    sampler must already draw this rank's part (build it from
-    :func:`.distributed.rank_config`), each rank's stream has its own seed, the logged loss
+    ``train`` is dealt out by rank and each rank draws its share of a step from it (the
+    ``batch_size`` of :func:`.distributed.rank_config`), a sampler must already draw this
+    rank's share (build it from that config), each rank's stream has its own seed, the logged loss
     is the ranks' mean, the validation set is split between the ranks and its figures
     combined, and the ranks agree on stopping. Every rank returns the same result.
     """

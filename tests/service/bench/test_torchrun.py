@@ -12,10 +12,13 @@ def test_every_run_sees_the_same_cells_and_the_parallel_runs_launch_under_torchr
     assert command[1:4] == ["-m", "torch.distributed.run", "--standalone"] and "--nproc-per-node=2" in command
     assert command[command.index("--data-parallel-batch") + 1] == "split"
     assert "torch.distributed.run" not in baselines[0].command(tmp_path / "c.json", tmp_path / "out")
+    *_, spread = plan(processes=2, steps=600, all_cores_baseline=False, spread_seed=5)[1]
+    assert (spread.processes, spread.steps, spread.seed) == (1, 600, 5)
+    assert spread.command(tmp_path / "c.json", tmp_path / "out")[-2:] == ["--seed", "5"]
 
 
-def run_figures(name: str, wall: float, delay: float) -> dict:
-    spec = RunSpec(name, 2, 1, 100)
+def run_figures(name: str, wall: float, delay: float, processes: int = 2) -> dict:
+    spec = RunSpec(name, processes, 1, 100)
     return {**spec.__dict__, "wall_s": wall, "fit_s": wall - 10, "best_step": 100, "test_mean_delay": delay}
 
 
@@ -33,3 +36,5 @@ def test_the_target_needs_both_the_delay_within_one_percent_and_less_wall_time()
         "verdicts": [verdict(run_figures("slow-same", 120.0, 10.0), baseline)],
     }
     assert "**missed**" in torchrun.markdown(result)
+    result["verdicts"] = [verdict(run_figures("1-process-seed-1", 90.0, 10.0, processes=1), baseline)]
+    assert "noise floor" in torchrun.markdown(result) and "**met**" not in torchrun.markdown(result)
