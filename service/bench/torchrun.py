@@ -33,9 +33,12 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import torch
+
 import service
 from service.core.data import reference_set
 from service.core.evaluation import model_mean_delay
+from service.core.model import LOGNN, LOGNNConfig
 from service.core.training.distributed import World, threads_per_process
 from service.storage import model_from_checkpoint
 
@@ -129,6 +132,44 @@ def run_once(spec: RunSpec, config_path: Path, work: Path, test_cells: list) -> 
     }
 
 
+def _time_all_reduce(rank: int, size: int, init_file: str, numel: int, rounds: int, out: str) -> None:
+    """One rank of :func:`all_reduce_ms`; rank 0 writes the per-round seconds to ``out``."""
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=size)
+    try:
+        gradient = torch.ones(numel)
+        for _ in range(10):  # connections up, buffers allocated
+            dist.all_reduce(gradient)
+        seconds = []
+        for _ in range(rounds):
+            started = time.perf_counter()
+            dist.all_reduce(gradient)
+            seconds.append(time.perf_counter() - started)
+        if rank == 0:
+            Path(out).write_text(json.dumps(seconds))
+    finally:
+        dist.destroy_process_group()
+
+
+def all_reduce_ms(processes: int, numel: int, rounds: int = 300) -> dict:
+    """Median and 90th percentile milliseconds of one gloo all-reduce of ``numel`` float32
+    (the model's gradient) between ``processes`` processes on this machine."""
+    import torch.multiprocessing as mp
+
+    with tempfile.TemporaryDirectory(prefix="lognn-allreduce-") as scratch:
+        out = Path(scratch) / "seconds.json"
+        args = (processes, str(Path(scratch) / "init"), numel, rounds, str(out))
+        mp.spawn(_time_all_reduce, args=args, nprocs=processes, join=True)
+        seconds = sorted(json.loads(out.read_text()))
+    return {
+        "floats": numel,
+        "median_ms": round(1e3 * seconds[len(seconds) // 2], 3),
+        "p90_ms": round(1e3 * seconds[int(0.9 * len(seconds))], 3),
+    }
+
+
 def plan(
     processes: int, steps: int, all_cores_baseline: bool, spread_seed: int | None = None
 ) -> tuple[list[RunSpec], list[RunSpec]]:
@@ -173,7 +214,9 @@ def run(
     parallel = [run_once(spec, config_path, work, test_cells) for spec in parallel_specs]
     # The verdict is against the fastest single-process run: no speed-up from a slow baseline.
     baseline = min(baselines, key=lambda entry: entry["wall_s"])
+    parameters = sum(p.numel() for p in LOGNN(LOGNNConfig.from_dict(BENCH_CONFIG.get("model", {}))).parameters())
     return {
+        "all_reduce": all_reduce_ms(processes, parameters),
         "config": BENCH_CONFIG,
         "steps": steps,
         "cores": cores(),
@@ -200,7 +243,16 @@ def markdown(result: dict) -> str:
             f"| {entry['name']} | {entry['processes']} x {entry['threads']} | {batch} | {entry['steps']} "
             f"| {entry['wall_s']} | {entry['fit_s']} | {entry['best_step']} | {entry['test_mean_delay']:.5g} | {load} |"
         )
-    lines += ["", f"Against {result['baseline']} (target: within {TARGET_RATIO:.0%}, less wall time):", ""]
+    reduce = result["all_reduce"]
+    lines += [
+        "",
+        f"One gloo all-reduce of the gradient ({reduce['floats']} floats) between the processes: median "
+        f"{reduce['median_ms']} ms, 90th percentile {reduce['p90_ms']} ms; a step of the single-process run: "
+        f"{1e3 * result['runs'][0]['fit_s'] / result['runs'][0]['steps']:.1f} ms (fit s / steps, evaluations included).",
+        "",
+        f"Against {result['baseline']} (target: within {TARGET_RATIO:.0%}, less wall time):",
+        "",
+    ]
     for entry in result["verdicts"]:
         figures = (
             f"- {entry['run']}: speed-up x{entry['speedup_wall']:.2f} wall, x{entry['speedup_fit']:.2f} fit alone; "

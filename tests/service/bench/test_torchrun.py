@@ -1,5 +1,7 @@
+import pytest
+
 from service.bench import torchrun
-from service.bench.torchrun import RunSpec, plan, verdict
+from service.bench.torchrun import RunSpec, all_reduce_ms, plan, verdict
 
 
 def test_every_run_sees_the_same_cells_and_the_parallel_runs_launch_under_torchrun(tmp_path):
@@ -32,9 +34,16 @@ def test_the_target_needs_both_the_delay_within_one_percent_and_less_wall_time()
         "cores": 2,
         "test_cells": 4,
         "runs": [{**baseline, "load_1min": [1.0, 2.0]}],
+        "all_reduce": {"floats": 10, "median_ms": 0.5, "p90_ms": 1.0},
         "baseline": "1-process",
         "verdicts": [verdict(run_figures("slow-same", 120.0, 10.0), baseline)],
     }
     assert "**missed**" in torchrun.markdown(result)
     result["verdicts"] = [verdict(run_figures("1-process-seed-1", 90.0, 10.0, processes=1), baseline)]
     assert "noise floor" in torchrun.markdown(result) and "**met**" not in torchrun.markdown(result)
+
+
+@pytest.mark.slow  # two spawned processes that import the service: about 15 s on the shared VM
+def test_the_all_reduce_timing_runs_two_gloo_ranks():
+    figures = all_reduce_ms(2, numel=1000, rounds=20)
+    assert figures["floats"] == 1000 and 0 < figures["median_ms"] <= figures["p90_ms"]
