@@ -52,7 +52,7 @@ def torchrun_train(out: Path, *flags: str) -> list[str]:
 
 
 @pytest.mark.slow
-def test_two_torchrun_processes_train_checkpoint_once_and_resume_where_an_uninterrupted_run_ends(tmp_path):
+def test_two_torchrun_processes_checkpoint_and_publish_once_and_resume_where_an_uninterrupted_run_ends(tmp_path):
     flags = ("--steps", "8", "--eval-every", "4")
     # Interrupted after its first step (a zero time limit), then resumed to the end.
     lines = torchrun_train(tmp_path / "resumed", *flags, "--time-limit", "0")
@@ -64,7 +64,11 @@ def test_two_torchrun_processes_train_checkpoint_once_and_resume_where_an_uninte
     assert len(streams) == 2 and not torch.equal(streams[0], streams[1])
     assert sorted(p.name for p in (tmp_path / "resumed").iterdir()) == ["best.pt", "checkpoint.pt", "history.json"]
     torchrun_train(tmp_path / "resumed", *flags, "--resume")
-    torchrun_train(tmp_path / "straight", *flags)
+    lines = torchrun_train(tmp_path / "straight", *flags, "--publish", str(tmp_path / "store"))
+    assert [line for line in lines if line.startswith("published")] == [
+        f"published version 1 into {tmp_path / 'store'}"
+    ]
+    assert sorted(p.name for p in (tmp_path / "store" / "versions").iterdir()) == ["1"]  # rank 0 alone published
     resumed = load_checkpoint(tmp_path / "resumed" / "checkpoint.pt")
     straight = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")
     assert resumed["step"] == straight["step"] == 8
