@@ -22,6 +22,7 @@ from service.core.postprocess import DEFAULT_PIPELINE
 from service.core.problem import Scenario
 
 from .config import TrainConfig
+from .distributed import ProcessGroup, World, rank_config, shard
 from .loop import Callback, fit
 
 
@@ -89,12 +90,17 @@ class ReplaySampler:
         return [self.traffic[int(i)] for i in picks] + self.replay(generator)
 
 
-def training_batches(train: Sequence[Scenario], config: TrainConfig) -> Sequence[Scenario] | ReplaySampler:
-    """What ``fit`` draws a fine-tune's batches from: the traffic alone, or with replay."""
+def training_batches(
+    train: Sequence[Scenario], config: TrainConfig, world: World = World()
+) -> Sequence[Scenario] | ReplaySampler:
+    """What ``fit`` draws a fine-tune's batches from: the traffic alone (``fit`` deals a list
+    out by rank itself), or with replay: this rank's share of the traffic and of each step's
+    cells and replayed links (:func:`.distributed.rank_config`)."""
     if config.replay_links <= 0:
         return train
-    replay = Mixture(weights=config.families, target_links=config.replay_links, min_cells=1, max_cells=8)
-    return ReplaySampler(train, config.batch_size, replay)
+    share = rank_config(config, world)
+    replay = Mixture(weights=config.families, target_links=share.replay_links, min_cells=1, max_cells=8)
+    return ReplaySampler(shard(train, world), share.batch_size, replay)
 
 
 @dataclass(frozen=True)
@@ -230,15 +236,22 @@ def fine_tune(
     callbacks: Sequence[Callback] = (),
     reference: Mapping[str, Sequence[Scenario]] | None = None,
     gate: PublishGate = PublishGate(),
+    group: ProcessGroup | None = None,
 ) -> FineTuneOutcome:
     """Train a copy of ``base`` on ``train`` and judge it with ``gate`` on ``held_out`` and the
-    ``reference`` cells. Too few held-out scenarios are refused before any training."""
+    ``reference`` cells. Too few held-out scenarios are refused before any training.
+
+    With a ``group`` of K processes every rank calls this alike: the training is
+    data-parallel (:func:`fit`), and every rank then judges the same candidate, so all return
+    the same outcome; the caller publishes from rank 0 alone."""
     candidate = copy.deepcopy(base)
     if len(held_out) < gate.min_held_out:
         reason = f"{len(held_out)} held-out scenarios, the gate needs at least {gate.min_held_out}"
         report = GateReport(len(held_out), math.nan, math.nan, math.nan, {}, False, reason)
         return FineTuneOutcome(candidate, report, None)
-    result = fit(candidate, training_batches(train, config), config, validation=held_out, callbacks=callbacks)
+    world = group.world if group is not None else World()
+    batches = training_batches(train, config, world)
+    result = fit(candidate, batches, config, validation=held_out, callbacks=callbacks, group=group)
     candidate.load_state_dict(result.best_state)
     report = judge(base, candidate, held_out, reference or {}, gate)
     return FineTuneOutcome(candidate, report, result.best_metrics.get("step"))

@@ -7,7 +7,7 @@ import torch.multiprocessing as mp
 
 from service.core.data import paper_scenario
 from service.core.model import LOGNN, LOGNNConfig
-from service.core.training import TrainConfig, fit
+from service.core.training import PublishGate, TrainConfig, fine_tune, fine_tune_config, fit, split_held_out
 from service.core.training.distributed import (
     ProcessGroup,
     World,
@@ -18,6 +18,7 @@ from service.core.training.distributed import (
     shard,
     threads_per_process,
 )
+from service.core.training.finetune import training_batches
 
 
 def test_the_world_comes_from_torchruns_environment():
@@ -147,3 +148,45 @@ def test_two_ranks_train_one_model_on_different_data(tmp_path):
     assert figures[0] == figures[1]
     assert [entry["step"] for entry in first["history"]] == [2, 4]
     assert first["drawn"] != second["drawn"]  # each rank drew its own cells
+
+
+def _fine_tune_one_rank(rank: int, size: int, init_file: str, out: str) -> None:
+    """One rank of a data-parallel fine-tune of a tiny model on paper traffic with replay."""
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=size)
+    try:
+        generator = torch.Generator().manual_seed(3)
+        traffic = [paper_scenario(6, 2, generator) for _ in range(12)]
+        train, held_out = split_held_out(traffic, 0.5, seed=0)
+        config = fine_tune_config(
+            steps=4, learning_rate=1e-3, seed=0, threads=1, train_count=len(train), replay_links=60
+        )
+        config.families = {"paper": 1.0}
+        torch.manual_seed(0)
+        base = LOGNN(LOGNNConfig(hidden=8))
+        outcome = fine_tune(
+            base, train, held_out, config, gate=PublishGate(min_held_out=2), group=ProcessGroup(World(rank, size))
+        )
+        torch.save(
+            {"candidate": outcome.candidate.state_dict(), "report": outcome.report.as_record()}, f"{out}/{rank}.pt"
+        )
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow  # two spawned ranks through a whole fine-tune and its gate: about 20 s here
+def test_a_data_parallel_fine_tune_gives_every_rank_the_same_candidate_and_decision(tmp_path):
+    mp.spawn(_fine_tune_one_rank, args=(2, str(tmp_path / "init"), str(tmp_path)), nprocs=2, join=True)
+    first, second = (torch.load(tmp_path / f"{rank}.pt", weights_only=True) for rank in (0, 1))
+    for name, tensor in first["candidate"].items():
+        assert torch.equal(tensor, second["candidate"][name]), name
+    assert first["report"] == second["report"]
+
+
+def test_a_ranks_fine_tune_batches_are_its_share_of_the_traffic_and_the_replay():
+    traffic = [paper_scenario(4, 2, torch.Generator().manual_seed(seed)) for seed in range(6)]
+    config = TrainConfig(batch_size=4, replay_links=8000)
+    sampler = training_batches(traffic, config, World(1, 2))
+    assert list(sampler.traffic) == traffic[1::2] and sampler.batch_size == 2
+    assert sampler.replay.target_links == 4000
+    assert training_batches(traffic, TrainConfig(replay_links=0), World(1, 2)) is traffic  # fit shards lists
