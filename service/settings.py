@@ -29,6 +29,9 @@ class Settings(BaseSettings):
     torch_threads: int = Field(1, ge=1, description="torch intra-op threads per /allocate solver thread")
     solver_workers: int = Field(2, ge=1, description="threads that run solvers off the event loop")
     finetune_threads: int = Field(1, ge=1, description="torch threads of the fine-tune process")
+    finetune_processes: int = Field(
+        1, ge=1, description="data-parallel processes of a fine-tune job (gloo over loopback), each with its threads"
+    )
     finetune_niceness: int = Field(
         19, ge=0, le=19, description="scheduling niceness of the fine-tune process; 19 yields the CPU to /allocate"
     )

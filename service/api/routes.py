@@ -467,6 +467,7 @@ def _job_spec(service: Service, raw: bytes) -> JobSpec:
         data,
         settings.finetune_niceness,
         PublishGate(settings.finetune_min_held_out, settings.finetune_margin, settings.finetune_reference_tolerance),
+        processes=settings.finetune_processes,
     )
 
 

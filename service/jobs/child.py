@@ -7,15 +7,24 @@ publishing when the job is cancelled or when its parent, the service, is gone.
 from __future__ import annotations
 
 import os
+import pickle
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
 import torch
+import torch.distributed as dist
 
 from service.core.model import LOGNN
 from service.core.problem import Scenario
 from service.core.training import Callback, FineTuneOutcome, PublishGate, fine_tune, fine_tune_config
+from service.core.training.distributed import ProcessGroup, World
 from service.storage import open_store, publish_model, reference_set
 
 
@@ -34,6 +43,9 @@ class JobSpec:
     data: dict
     niceness: int = 19
     gate: PublishGate = PublishGate()
+    # Data-parallel processes of the training (LOGNN_FINETUNE_PROCESSES): this child is rank 0,
+    # the others are helper subprocesses (:func:`_data_parallel`).
+    processes: int = 1
 
 
 def run_training_process(spec: JobSpec, messages: Any, cancelled: Any, parent_pid: int) -> None:
@@ -64,6 +76,20 @@ def _fine_tune(spec: JobSpec, messages: Any, cancelled: Any, parent_pid: int) ->
     torch.set_num_threads(spec.threads)
     os.nice(spec.niceness)
     report = _Report(messages, cancelled, parent_pid)
+    with _data_parallel(spec) as group:
+        outcome = _train(spec, [report], group)
+    if report.should_stop():
+        return {"kind": "done", "status": "cancelled"}
+    messages.put({"kind": "validation", "validation": outcome.report.as_record()})
+    if report.should_stop():
+        return {"kind": "done", "status": "cancelled"}
+    if not outcome.accepted:
+        return {"kind": "done", "status": "rejected", "error": outcome.report.reason}
+    return {"kind": "done", "status": "succeeded", "version": _publish(spec, outcome)}
+
+
+def _train(spec: JobSpec, callbacks: list[Callback], group: ProcessGroup | None) -> FineTuneOutcome:
+    """The recipe on one rank (every rank of ``group`` runs this alike and gets the same outcome)."""
     store = open_store(Path(spec.store_root))
     base = store.load(spec.base_version)
     if not isinstance(base.model, LOGNN):
@@ -75,23 +101,88 @@ def _fine_tune(spec: JobSpec, messages: Any, cancelled: Any, parent_pid: int) ->
         threads=spec.threads,
         train_count=len(spec.train),
     )
-    outcome = fine_tune(
+    return fine_tune(
         base.model,
         spec.train,
         spec.held_out,
         config,
-        callbacks=[report],
+        callbacks=callbacks,
         reference=reference_set(Path(spec.store_root)),
         gate=spec.gate,
+        group=group,
     )
-    if report.should_stop():
-        return {"kind": "done", "status": "cancelled"}
-    messages.put({"kind": "validation", "validation": outcome.report.as_record()})
-    if report.should_stop():
-        return {"kind": "done", "status": "cancelled"}
-    if not outcome.accepted:
-        return {"kind": "done", "status": "rejected", "error": outcome.report.reason}
-    return {"kind": "done", "status": "succeeded", "version": _publish(spec, outcome)}
+
+
+# The helper ranks import this source tree, installed or not.
+SOURCE_ROOT = str(Path(__file__).resolve().parent.parent.parent)
+# Seconds the helpers get to finish after rank 0 is done, before they are killed.
+HELPER_GRACE_S = 30.0
+# How long a rank waits for the others at the rendezvous or in a collective: a helper that
+# never starts (or dies) fails the job after this instead of hanging it.
+COLLECTIVE_TIMEOUT = timedelta(seconds=300)
+
+
+@contextmanager
+def _data_parallel(spec: JobSpec) -> Iterator[ProcessGroup | None]:
+    """None for one process. For K > 1: start K - 1 helper ranks (``python -m
+    service.jobs.child``: subprocesses, since this daemonic child may not start multiprocessing
+    children), join them in a gloo group over loopback (a file rendezvous in a private
+    directory, so no port is raced for) and yield rank 0's :class:`ProcessGroup`."""
+    if spec.processes <= 1:
+        yield None
+        return
+    with tempfile.TemporaryDirectory(prefix="lognn-finetune-") as scratch:
+        spec_file = Path(scratch) / "spec.pickle"
+        spec_file.write_bytes(pickle.dumps(spec))  # our own data, in a directory only we write
+        init = f"file://{scratch}/rendezvous"
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [SOURCE_ROOT, os.environ.get("PYTHONPATH")])))
+        if sys.platform.startswith("linux"):  # the ranks talk over loopback only
+            env.setdefault("GLOO_SOCKET_IFNAME", "lo")
+            os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
+        helpers = [
+            subprocess.Popen(
+                [sys.executable, "-m", "service.jobs.child", str(spec_file), str(rank), init, str(os.getpid())], env=env
+            )
+            for rank in range(1, spec.processes)
+        ]
+        try:
+            dist.init_process_group(
+                "gloo", init_method=init, rank=0, world_size=spec.processes, timeout=COLLECTIVE_TIMEOUT
+            )
+            try:
+                yield ProcessGroup(World(0, spec.processes))
+            finally:
+                dist.destroy_process_group()
+        finally:
+            for helper in helpers:
+                try:
+                    helper.wait(HELPER_GRACE_S)
+                except subprocess.TimeoutExpired:
+                    helper.kill()
+                    helper.wait()
+
+
+class _FollowRankZero(Callback):
+    """A helper rank stops when rank 0, its parent, is gone (rank 0's own stop reaches it
+    through :func:`fit`'s agreement on stopping)."""
+
+    def __init__(self, parent_pid: int) -> None:
+        self.parent_pid = parent_pid
+
+    def should_stop(self) -> bool:
+        return os.getppid() != self.parent_pid
+
+
+def run_helper_rank(spec_file: Path, rank: int, init: str, parent_pid: int) -> None:
+    """A helper rank: the same recipe as rank 0, without reports or publishing."""
+    spec: JobSpec = pickle.loads(spec_file.read_bytes())
+    torch.set_num_threads(spec.threads)
+    os.nice(spec.niceness)
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=spec.processes, timeout=COLLECTIVE_TIMEOUT)
+    try:
+        _train(spec, [_FollowRankZero(parent_pid)], ProcessGroup(World(rank, spec.processes)))
+    finally:
+        dist.destroy_process_group()
 
 
 def _publish(spec: JobSpec, outcome: FineTuneOutcome) -> str:
@@ -117,3 +208,7 @@ def _publish(spec: JobSpec, outcome: FineTuneOutcome) -> str:
         held_out_mean_delay=outcome.report.candidate,
         activate=False,
     )
+
+
+if __name__ == "__main__":
+    run_helper_rank(Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3], int(sys.argv[4]))

@@ -30,6 +30,7 @@ def test_environment_variables(monkeypatch, tmp_path):
     monkeypatch.setenv("LOGNN_MODEL_STORE", str(tmp_path))
     monkeypatch.setenv("LOGNN_TORCH_THREADS", "2")
     monkeypatch.setenv("LOGNN_FINETUNE_THREADS", "3")
+    monkeypatch.setenv("LOGNN_FINETUNE_PROCESSES", "2")
     monkeypatch.setenv("LOGNN_DEVICE", "auto")
     monkeypatch.setenv("LOGNN_API_TOKEN", "s3cret")
     monkeypatch.setenv("LOGNN_ADMIN_TOKEN", "")
@@ -40,6 +41,7 @@ def test_environment_variables(monkeypatch, tmp_path):
     settings = Settings()
     assert (settings.host, settings.port, settings.model_store) == ("0.0.0.0", 9001, tmp_path)
     assert (settings.torch_threads, settings.finetune_threads, settings.device) == (2, 3, "auto")
+    assert settings.finetune_processes == 2
     assert settings.api_token.get_secret_value() == "s3cret"
     assert "s3cret" not in repr(settings)
     assert settings.admin_token is None
