@@ -6,7 +6,7 @@ service.cli train`` for one process, ``python -m torch.distributed.run --standal
 all (docs/OPERATIONS.md, "Training under torchrun"):
 
 - the single-process baseline: ``--steps`` steps of the config's batch, one torch thread (on
-  this shared 2-core VM a second intra-op thread made a step about 13 times slower,
+  this shared 2-core VM a second intra-op thread made training about 7 times slower,
   docs/BENCHMARKS.md; ``--all-cores-baseline`` adds a run with a thread per core, and the
   verdicts take the faster baseline);
 - K processes, batch "split": the same steps, each step's batch divided between the ranks
