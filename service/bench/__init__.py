@@ -1,12 +1,12 @@
-"""``lognn bench ...``: quality, adapt, http, batch, scale, profile, paper, solver and start-up benchmarks (docs/BENCHMARKS.md)."""
+"""``lognn bench ...``: quality, adapt, http, batch, scale, profile, paper, solver, start-up and torchrun benchmarks (docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
 import argparse
 
-from . import adapt, batch, http, paper, profile, quality, scale, solvers, startup
+from . import adapt, batch, http, paper, profile, quality, scale, solvers, startup, torchrun
 
-BENCH_MODULES = (quality, adapt, http, batch, scale, profile, paper, solvers, startup)
+BENCH_MODULES = (quality, adapt, http, batch, scale, profile, paper, solvers, startup, torchrun)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, fields
@@ -15,6 +16,15 @@ import torch
 from service.core.model import LOGNN, LOGNNConfig
 from service.core.problem import Scenario
 from service.core.training import SAMPLES_PER_EPOCH, Callback, FitResult, TimeLimit, TrainConfig, TrainingState, fit
+from service.core.training.config import DATA_PARALLEL_BATCHES
+from service.core.training.distributed import (
+    ProcessGroup,
+    World,
+    close_process_group,
+    init_process_group,
+    rank_config,
+    threads_per_process,
+)
 from service.storage import Checkpointing, load_checkpoint, model_from_checkpoint, open_store, publish_model
 
 # A run of seconds for smoke tests: small groups of three small families, one held-out cell each.
@@ -63,7 +73,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch-size", type=int, help="cells per optimiser step (default: the config's)")
     parser.add_argument("--seed", type=int, help="seed of the data and the initial weights (default: the config's)")
     parser.add_argument("--eval-every", type=int, help="steps between held-out evaluations (default: the config's)")
-    parser.add_argument("--threads", type=int, help="torch threads (default: the config's)")
+    parser.add_argument(
+        "--threads", type=int, help="torch threads (default: the config's; under torchrun, cores / processes)"
+    )
+    parser.add_argument(
+        "--data-parallel-batch",
+        choices=DATA_PARALLEL_BATCHES,
+        help="under torchrun: split each step's batch between the processes, or draw a whole batch per "
+        "process (default: the config's, split)",
+    )
     parser.add_argument("--quick", action="store_true", help="a tiny run that finishes in seconds (smoke tests)")
     parser.add_argument("--time-limit", type=float, help="stop after this many seconds of wall time")
     parser.add_argument("--out", type=Path, default=Path("runs/train"), help="run directory (checkpoints, history)")
@@ -82,11 +100,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run_train)
 
 
-def config_from_args(args: argparse.Namespace, base: dict | None = None) -> TrainConfig:
+def config_from_args(args: argparse.Namespace, base: dict | None = None, world: World = World()) -> TrainConfig:
     """The run's config: ``base`` (a resumed run's own), then --config, --quick, then flags.
 
     Fields of ``base`` that this version no longer knows are dropped, so a checkpoint of an
-    older trainer still resumes; a --config file must name known fields only.
+    older trainer still resumes; a --config file must name known fields only. --epochs counts
+    the samples of all ``world``'s ranks per step.
     """
     known = {f.name for f in fields(TrainConfig)}
     values: dict = {name: value for name, value in (base or {}).items() if name in known}
@@ -94,12 +113,13 @@ def config_from_args(args: argparse.Namespace, base: dict | None = None) -> Trai
         values.update(json.loads(args.config.read_text()))
     if args.quick:
         values.update(QUICK)
-    for name in ("steps", "learning_rate", "batch_size", "seed", "eval_every", "threads"):
+    for name in ("steps", "learning_rate", "batch_size", "seed", "eval_every", "threads", "data_parallel_batch"):
         if getattr(args, name) is not None:
             values[name] = getattr(args, name)
     config = TrainConfig.from_dict(values)
     if args.epochs is not None:
-        config.steps = max(1, round(args.epochs * SAMPLES_PER_EPOCH / config.batch_size))
+        ranks_drawing = world.size if config.data_parallel_batch == "per-rank" else 1
+        config.steps = max(1, round(args.epochs * SAMPLES_PER_EPOCH / (config.batch_size * ranks_drawing)))
     return config
 
 
@@ -111,23 +131,62 @@ def initial_model(args: argparse.Namespace, config: TrainConfig) -> LOGNN:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    """Train in this process, or as one rank of a ``torchrun`` world (docs/OPERATIONS.md,
+    "Training under torchrun"): the world comes from torchrun's environment."""
+    world = World.from_env(os.environ)
+    # The trainer runs on the CPU, so the ranks talk over gloo (nccl is for CUDA models).
+    group = init_process_group(world, torch.device("cpu"))
+    try:
+        return train_in(group, args)
+    finally:
+        group.barrier()
+        close_process_group()
+
+
+def train_in(group: ProcessGroup, args: argparse.Namespace) -> int:
+    """One rank's run: all ranks train alike; rank 0 alone shows progress, writes the run
+    directory, prints the result and publishes."""
+    world = group.world
     resume = load_checkpoint(args.out / "checkpoint.pt") if args.resume else None
-    config = config_from_args(args, resume["train_config"] if resume else None)
-    torch.set_num_threads(config.threads)
+    # Every rank has read the checkpoint before rank 0 can overwrite it at its first evaluation.
+    group.barrier()
+    config = config_from_args(args, resume["train_config"] if resume else None, world)
+    torch.set_num_threads(torch_threads(args, config, world))
+    # --seed is the seed of the initial weights too: the same on every rank and every run.
+    torch.manual_seed(config.seed)
     model = initial_model(args, config)
     validation = config.validation_set()
-    callbacks: list[Callback] = [ProgressBar(), Checkpointing(args.out, config)]
-    if args.time_limit is not None:
-        callbacks.append(TimeLimit(args.time_limit))
+    callbacks = rank_callbacks(args, config, world)
     started = time.monotonic()
-    result = fit(model, config.mixture(), config, validation, callbacks, resume=resume)
+    sampler = rank_config(config, world).mixture()
+    result = fit(model, sampler, config, validation, callbacks, resume=resume, group=group)
     wall = time.monotonic() - started
-    print(json.dumps({"best": result.best_metrics, "wall_s": round(wall, 1), "out": str(args.out)}))
+    if not world.is_main:
+        return 0
+    summary = {"best": result.best_metrics, "wall_s": round(wall, 1), "out": str(args.out), "processes": world.size}
+    print(json.dumps(summary))
     if args.publish is not None:
         model.load_state_dict(result.best_state)
         version = publish(model, args.publish, config, result, validation, args.bench_quick)
         print(f"published version {version} into {args.publish}")
     return 0
+
+
+def rank_callbacks(args: argparse.Namespace, config: TrainConfig, world: World) -> list[Callback]:
+    """The progress bar and the run directory's checkpoints on rank 0 alone (one writer of
+    OUT); the time limit on every rank (:func:`fit` makes the ranks agree on stopping)."""
+    callbacks: list[Callback] = [ProgressBar(), Checkpointing(args.out, config)] if world.is_main else []
+    if args.time_limit is not None:
+        callbacks.append(TimeLimit(args.time_limit))
+    return callbacks
+
+
+def torch_threads(args: argparse.Namespace, config: TrainConfig, world: World) -> int:
+    """--threads when given; else the config's alone, or this machine's cores / K for each of
+    K > 1 torchrun processes."""
+    if args.threads is not None or not world.distributed:
+        return config.threads
+    return threads_per_process(len(os.sched_getaffinity(0)), world)
 
 
 def publish(
