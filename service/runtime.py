@@ -5,6 +5,13 @@ so it knows nothing of HTTP; the API layer (:mod:`service.api`) turns requests i
 scenarios and solutions into answers. The model loads in the app's lifespan, in the
 background, so the server answers from its first second: until the model is loaded and
 warmed up, ``/readyz`` says 503 and model solvers fall back to the classical one.
+
+Every process then follows the store's active pointer (:meth:`Service.follow_pointer`, every
+``watch_interval_s``): a version activated elsewhere is loaded and warmed up on the watcher
+thread while the old one keeps answering, then swapped in as a whole. In the ``replica``
+role (:mod:`service.cluster`) the process never writes the store: activations and fine-tunes
+become requests in the store's queue for the one writer, ``lognn trainer``, and sampled
+traffic goes to the store's traffic files.
 """
 
 from __future__ import annotations
@@ -25,6 +32,9 @@ import torch
 from model_store import ModelStore, StoreError
 from service.admission import Admission
 from service.batching import MicroBatcher, Work
+from service.cluster.lease import writer_alive
+from service.cluster.queue import StoreJobs, enqueue_activation
+from service.cluster.traffic import TrafficRecorder, read_traffic
 from service.core.data import paper_scenario
 from service.core.model import LOGNN
 from service.core.postprocess import decide
@@ -79,6 +89,10 @@ class UnknownModelVersion(LookupError):
     """A pinned model version that the store has no good version of."""
 
 
+class WriterUnavailable(RuntimeError):
+    """A replica's activation that the writer did not carry out in time (or no writer runs)."""
+
+
 class UnanswerableCell(ValueError):
     """No solver, the fallback included, produced a feasible answer with a finite delay."""
 
@@ -107,7 +121,8 @@ class Service:
     def __init__(self, settings: Settings, metrics: Metrics) -> None:
         self.settings = settings
         self.store: ModelStore = open_store(settings.model_store)
-        self.store.clean_temporaries()
+        if not settings.is_replica:  # only a writer may: a replica cannot tell a live writer's files
+            self.store.clean_temporaries()
         self.metrics = metrics
         self.device = resolve_device(settings.device)
         enabled = settings.solvers_enabled
@@ -118,6 +133,22 @@ class Service:
         self.ready = False
         self.not_ready_reason = "the model is loading"
         self.recent_traffic: deque[Scenario] = deque(maxlen=settings.recent_traffic)
+        self.traffic = (
+            TrafficRecorder(
+                settings.model_store,
+                settings.replica_id,
+                settings.traffic_sample,
+                settings.traffic_file_cells,
+                settings.traffic_max_files,
+            )
+            if settings.is_replica
+            else None
+        )
+        # The pointer this process last followed (or chose not to: a version that fails to load).
+        self._followed_pointer: str | None = None
+        self._watch_stop = threading.Event()
+        self._watch_now = threading.Event()
+        self._watcher: threading.Thread | None = None
         self.admission = Admission(
             "/allocate", settings.max_concurrent_requests, settings.queue_length, settings.queue_wait_ms / 1000
         )
@@ -147,10 +178,14 @@ class Service:
             queue_length=settings.solver_queue_length,
             queue_wait_s=settings.solver_queue_wait_ms / 1000,
         )
-        self.jobs = JobRunner(
-            settings.jobs_dir,
-            on_candidate=self._activate_candidate,
-            on_finished=lambda status: self.metrics.finetune_jobs.labels(status).inc(),
+        self.jobs: JobRunner | StoreJobs = (
+            StoreJobs(settings.model_store)
+            if settings.is_replica
+            else JobRunner(
+                settings.jobs_dir,
+                on_candidate=self._activate_candidate,
+                on_finished=lambda status: self.metrics.finetune_jobs.labels(status).inc(),
+            )
         )
         metrics.watch_jobs(self.jobs.busy)
         self.quality = QualitySampler(settings.quality_sample, metrics)
@@ -168,12 +203,15 @@ class Service:
     # -- model lifecycle ----------------------------------------------------------------------
 
     def load_and_warm_up(self) -> None:
-        """Load the active version (or the newest good one) and run it on several sizes."""
+        """Load the active version (or the newest good one) and run it on several sizes, then
+        start following the active pointer."""
+        self._followed_pointer = self.store.active_version()
         try:
             loaded = self.store.active()
         except StoreError as error:
             self.not_ready_reason = f"no usable model: {error}"
             log.error("no model to serve (%s); /allocate answers with %s", error, self.fallback_solver().name)
+            self.start_watching()
             return
         self._serve(loaded.version, loaded.model, loaded.manifest)
         self.not_ready_reason = "the model is warming up"
@@ -189,6 +227,63 @@ class Service:
             time.perf_counter() - started,
             extra={"model_version": loaded.version},
         )
+        self.start_watching()
+
+    def start_watching(self) -> None:
+        if self._watcher is None and not self._watch_stop.is_set():
+            self._watcher = threading.Thread(target=self._watch, name="pointer-watcher", daemon=True)
+            self._watcher.start()
+
+    def _watch(self) -> None:
+        torch.set_num_threads(self.settings.torch_threads)
+        while not self._watch_stop.is_set():
+            self._watch_now.wait(self.settings.watch_interval_s)
+            self._watch_now.clear()
+            if self._watch_stop.is_set():
+                return
+            try:
+                self.follow_pointer()
+            except Exception:  # a bad version must not stop the watching
+                log.exception("following the active pointer failed")
+
+    def follow_pointer(self) -> bool:
+        """Serve the version the active pointer names, if it changed since last followed: load
+        and warm it up here while the old one answers, then swap. Returns whether it swapped."""
+        pointer = self.store.active_version()
+        if pointer is None or pointer == self._followed_pointer:
+            return False
+        self._followed_pointer = pointer  # a version that fails to load is not retried every poll
+        if pointer == self.model_version:
+            return False
+        try:
+            loaded = self.store.load(pointer)
+        except StoreError as error:
+            log.error(
+                "the active pointer names model version %s, which is refused (%s); still serving %s",
+                pointer,
+                error,
+                self.model_version,
+            )
+            return False
+        started = time.perf_counter()
+        self._warm_up(loaded.model)
+        with self._activation:
+            if self.store.active_version() != pointer:
+                return False  # moved on while this one loaded: the next poll follows
+            self._serve(loaded.version, loaded.model, loaded.manifest)
+            self._become_ready()
+        log.info(
+            "followed the active pointer to model version %s (loaded and warmed up in %.2f s)",
+            pointer,
+            time.perf_counter() - started,
+            extra={"model_version": pointer},
+        )
+        return True
+
+    def _become_ready(self) -> None:
+        if not self.ready:
+            self.ready = True
+            self.metrics.ready.set(1)
 
     def _warm_up(self, model: LOGNN) -> None:
         generator = torch.Generator().manual_seed(0)
@@ -210,6 +305,7 @@ class Service:
         with self._activation:
             loaded = self.store.load(version)
             self.store.activate(version)
+            self._followed_pointer = version
             self._serve(loaded.version, loaded.model, loaded.manifest)
             if not self.ready:
                 self._warm_up(loaded.model)
@@ -219,6 +315,47 @@ class Service:
         log.info("serving model version %s", version, extra={"model_version": version})
         assert serving is not None
         return serving
+
+    async def activate_through_writer(self, version: str) -> None:
+        """A replica's activation: check that ``version`` loads (raises StoreError), ask the
+        writer through the store's queue, and wait until this replica serves it. Raises
+        :class:`WriterUnavailable` after ``writer_wait_s``; the request is withdrawn then when
+        no writer's heartbeat is fresh (nobody would carry it out), else it stays queued."""
+        await self.run(self.store.load, version)
+        root = self.settings.model_store
+        if self.model_version == version and self.store.active_version() == version:
+            return
+        request = await self.run(enqueue_activation, root, version)
+        deadline = time.monotonic() + self.settings.writer_wait_s
+        while time.monotonic() < deadline:
+            if self.model_version == version:
+                return
+            if self.store.active_version() == version:
+                self._watch_now.set()
+            await asyncio.sleep(0.02)
+        if self.store.active_version() == version:
+            raise WriterUnavailable(
+                f"the store points at version {version}, but this replica is still loading it; retry shortly"
+            )
+        if not writer_alive(root):
+            request.remove()
+            raise WriterUnavailable(
+                f"no trainer holds the writer lease; start `lognn trainer` (the activation of version {version} "
+                "was withdrawn)"
+            )
+        raise WriterUnavailable(
+            f"the writer did not activate version {version} within {self.settings.writer_wait_s:g} s; "
+            "the request stays queued"
+        )
+
+    def traffic_for_finetune(self, limit: int) -> tuple[list[Scenario], dict]:
+        """Recent traffic for a fine-tune and what the job's record says of its sources: this
+        process's buffer when standalone; every replica's traffic files in the replica role."""
+        if self.traffic is None:
+            return list(self.recent_traffic), {}
+        self.traffic.flush()
+        cells, sources = read_traffic(self.settings.model_store, limit)
+        return cells, {"traffic_replicas": sources}
 
     def _activate_candidate(self, version: str, base_version: str) -> str | None:
         if self.model_version != base_version:
@@ -441,10 +578,18 @@ class Service:
             return error
 
     def remember(self, scenario: Scenario) -> None:
-        if self.recent_traffic.maxlen:
+        if self.traffic is not None:
+            self.traffic.offer(scenario)
+        elif self.recent_traffic.maxlen:
             self.recent_traffic.append(scenario)
 
     def shutdown(self) -> None:
+        self._watch_stop.set()
+        self._watch_now.set()
+        if self._watcher is not None:
+            self._watcher.join(30)
+        if self.traffic is not None:
+            self.traffic.close()
         self.quality.shutdown()
         self.jobs.shutdown()
         self.batcher.close()

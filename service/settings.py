@@ -7,6 +7,9 @@ import time.
 
 from __future__ import annotations
 
+import os
+import re
+import socket
 from pathlib import Path
 from typing import Literal
 
@@ -14,6 +17,12 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model_store import DEFAULT_ROOT
+
+
+def default_replica_id() -> str:
+    """hostname-pid, reduced to the characters a file name may safely carry."""
+    name = re.sub(r"[^A-Za-z0-9.-]", "-", socket.gethostname())[:40] or "host"
+    return f"{name}-{os.getpid()}"
 
 
 class Settings(BaseSettings):
@@ -110,6 +119,29 @@ class Settings(BaseSettings):
         "default (local-search 0.3 s, lognn-refine 0.02 s; the GA would otherwise run all 500 generations)",
     )
 
+    # Replicas and the writer (docs/OPERATIONS.md, "Replicas and the writer").
+    role: Literal["standalone", "replica"] = Field(
+        "standalone",
+        description="standalone: this process runs fine-tunes and activates itself; replica: it only reads "
+        "the store and sends fine-tunes and activations to the writer (lognn trainer) through the store",
+    )
+    watch_interval_s: float = Field(
+        1.0, gt=0, description="how often the active pointer is polled; a change is loaded, warmed up, then swapped in"
+    )
+    replica_id: str = Field(
+        default_factory=default_replica_id,
+        pattern=r"^[A-Za-z0-9._-]{1,64}$",
+        description="names this replica's traffic files (default: hostname-pid)",
+    )
+    traffic_sample: float = Field(
+        0.1, ge=0, le=1, description="fraction of answered cells a replica writes into the store's traffic files"
+    )
+    traffic_file_cells: int = Field(64, ge=1, description="cells per traffic file")
+    traffic_max_files: int = Field(16, ge=1, description="traffic files kept per replica (the oldest removed)")
+    writer_wait_s: float = Field(
+        10.0, ge=0, description="how long an activation through a replica waits for the writer to carry it out"
+    )
+
     warmup_sizes: list[tuple[int, int]] = [(6, 2), (30, 10), (90, 30)]
     log_level: str = "info"
 
@@ -133,3 +165,7 @@ class Settings(BaseSettings):
     @property
     def jobs_dir(self) -> Path:
         return self.model_store / "jobs"
+
+    @property
+    def is_replica(self) -> bool:
+        return self.role == "replica"

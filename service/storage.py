@@ -79,14 +79,16 @@ def reference_set(root: Path) -> dict[str, list[Scenario]]:
     path = Path(root) / REFERENCE_FILE
     if path.is_file():
         stored = torch.load(path, map_location="cpu", weights_only=True)
-        return {family: [_scenario(cell) for cell in cells] for family, cells in stored.items()}
+        return {family: [scenario_from_tensors(cell) for cell in cells] for family, cells in stored.items()}
     cells = {family: data_reference_set(family, REFERENCE_CELLS, seed=REFERENCE_SET_SEED) for family in FAMILIES}
     Path(root).mkdir(parents=True, exist_ok=True)
-    save_checkpoint({family: [_tensors(cell) for cell in group] for family, group in cells.items()}, path)
+    save_checkpoint({family: [scenario_tensors(cell) for cell in group] for family, group in cells.items()}, path)
     return cells
 
 
-def _tensors(scenario: Scenario) -> dict:
+def scenario_tensors(scenario: Scenario) -> dict:
+    """A scenario as plain tensors (its link list, and its four parameters as one float64 [4]),
+    which ``torch.load(weights_only=True)`` reads back without unpickling any object."""
     params = scenario.params
     return {
         "task_size": scenario.task_size,
@@ -101,7 +103,8 @@ def _tensors(scenario: Scenario) -> dict:
     }
 
 
-def _scenario(stored: dict) -> Scenario:
+def scenario_from_tensors(stored: dict) -> Scenario:
+    """The scenario of :func:`scenario_tensors`."""
     bandwidth, noise, cycles, p_max = stored["params"].tolist()
     return Scenario.from_links(
         stored["task_size"],

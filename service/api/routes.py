@@ -20,11 +20,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from model_store.store import CorruptVersion, UnknownVersion
 from service.admission import Admission, Overloaded
+from service.cluster.lease import writer_alive
 from service.core.problem import NumericalRangeError
 from service.core.training import PublishGate, split_held_out
 from service.isolation import SolverCrashed
 from service.jobs import JobConflict, JobFinished, JobRecord, JobSpec, UnknownJob
-from service.runtime import Service, Solution, SolveOptions, UnanswerableCell, UnknownModelVersion
+from service.runtime import Service, Solution, SolveOptions, UnanswerableCell, UnknownModelVersion, WriterUnavailable
 from service.settings import Settings
 
 from .answers import response_body
@@ -56,7 +57,7 @@ ERROR_MEANINGS = {
     415: "the body is not application/json",
     422: "invalid input; details name every field",
     429: "too many requests in flight; see Retry-After",
-    503: "no model is ready; see Retry-After",
+    503: "no model is ready, or (on a replica) no writer carried the request out; see Retry-After",
 }
 
 
@@ -401,6 +402,8 @@ def check_batch_limits(raw_cells: list[Any], settings: Settings) -> None:
 async def start_finetune(request: Request, service: ServiceDep) -> Response:
     """Fine-tune a copy of the serving model in the background; publish it only if no worse."""
     raw = await read_raw_body(request, service.settings)
+    if service.settings.is_replica and not writer_alive(service.settings.model_store):
+        raise _no_writer(service.settings)
     if service.jobs.busy():
         raise _conflict()
     spec = await service.run(_job_spec, service, raw)
@@ -436,7 +439,9 @@ def _job_spec(service: Service, raw: bytes) -> JobSpec:
             headers={"Retry-After": str(settings.retry_after_s)},
         )
     from_body = [read_scenario(s, settings, prefix=f"scenarios[{k}].").scenario for k, s in enumerate(body.scenarios)]
-    from_traffic = list(service.recent_traffic) if body.use_recent_traffic else []
+    from_traffic, sources = (
+        service.traffic_for_finetune(settings.finetune_max_scenarios) if body.use_recent_traffic else ([], {})
+    )
     scenarios = (from_body + from_traffic)[: settings.finetune_max_scenarios]
     if len(scenarios) < 2:
         raise invalid(
@@ -454,6 +459,7 @@ def _job_spec(service: Service, raw: bytes) -> JobSpec:
         "from_recent_traffic": len(from_traffic),
         "train": len(train),
         "held_out": len(held_out),
+        **sources,
     }
     return JobSpec(
         str(settings.model_store),
@@ -467,6 +473,16 @@ def _job_spec(service: Service, raw: bytes) -> JobSpec:
         data,
         settings.finetune_niceness,
         PublishGate(settings.finetune_min_held_out, settings.finetune_margin, settings.finetune_reference_tolerance),
+    )
+
+
+def _no_writer(settings: Settings) -> ApiError:
+    return ApiError(
+        503,
+        "no trainer holds the writer lease; start `lognn trainer` (fine-tunes and activations of replicas "
+        "are carried out by it)",
+        code="no_writer",
+        headers={"Retry-After": str(settings.retry_after_s)},
     )
 
 
@@ -562,17 +578,29 @@ async def active_model(service: ServiceDep) -> dict:
     "/models/{version}/activate",
     response_model=ModelOut,
     tags=["models"],
-    responses={**errors(401, 403, 404, 409), 409: {"model": ErrorResponse, "description": "the version is corrupt"}},
+    responses={
+        **errors(401, 403, 404, 409, 503),
+        409: {"model": ErrorResponse, "description": "the version is corrupt"},
+        503: {"model": ErrorResponse, "description": "on a replica: the writer did not carry it out in time"},
+    },
     dependencies=[Depends(require_admin_token)],
 )
 async def activate_model(version: str, service: ServiceDep) -> dict:
-    """Roll back or forward to a stored version (no upload: only versions already in the store)."""
+    """Roll back or forward to a stored version (no upload: only versions already in the store).
+    On a replica the writer carries it out; the answer comes once this replica serves it."""
     try:
-        await service.run(service.activate, version)
+        if service.settings.is_replica:
+            await service.activate_through_writer(version)
+        else:
+            await service.run(service.activate, version)
     except UnknownVersion as error:
         raise ApiError(404, str(error)) from None
     except CorruptVersion as error:
         raise ApiError(409, f"version {version} cannot be activated: {error}", code="version_corrupt") from None
+    except WriterUnavailable as error:
+        raise ApiError(
+            503, str(error), code="no_writer", headers={"Retry-After": str(service.settings.retry_after_s)}
+        ) from None
     entries = await service.run(service.store.versions)
     return next(_model_out(entry, version) for entry in entries if entry["version"] == version)
 

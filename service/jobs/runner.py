@@ -63,7 +63,9 @@ class JobRunner:
 
     ``on_candidate(version, base_version)`` is called from the runner's thread when a job
     published a candidate; it activates it and returns a note when it did not (or raises).
-    ``on_finished(status)`` is called once per finished job (metrics).
+    ``on_finished(status)`` is called once per finished job (metrics). ``waiting(job_id)``
+    says whether a ``queued`` record is still waiting in the store's queue for this runner
+    (the writer of :mod:`service.cluster`), so recovery leaves it queued rather than lost.
     """
 
     def __init__(
@@ -71,10 +73,12 @@ class JobRunner:
         jobs_dir: Path,
         on_candidate: Callable[[str, str], str | None],
         on_finished: Callable[[str], None] = lambda status: None,
+        waiting: Callable[[str], bool] = lambda job_id: False,
     ) -> None:
         self.jobs_dir = Path(jobs_dir)
         self.on_candidate = on_candidate
         self.on_finished = on_finished
+        self.waiting = waiting
         self._lock = threading.Lock()
         self._records: dict[str, JobRecord] = {}
         self._current: _RunningJob | None = None
@@ -82,13 +86,15 @@ class JobRunner:
 
     # -- API used by the routes -----------------------------------------------------------
 
-    def submit(self, spec: JobSpec) -> JobRecord:
+    def submit(self, spec: JobSpec, record: JobRecord | None = None) -> JobRecord:
+        """Start a job; ``record`` is its queued record when someone else created it (a
+        replica, through the store's queue), else a new one is made."""
         with self._lock:
             if self._current is not None and not self._current.record.finished:
                 raise JobConflict(
                     f"job {self._current.record.job_id} is {self._current.record.status}; one job runs at a time"
                 )
-            record = JobRecord(
+            record = record or JobRecord(
                 job_id=uuid.uuid4().hex[:16],
                 status="queued",
                 progress=Progress(step=0, total=spec.steps),
@@ -183,7 +189,7 @@ class JobRunner:
             except (OSError, ValidationError) as error:
                 log.error("unreadable fine-tune job record %s skipped: %s", path, error)
                 continue
-            if not record.finished:
+            if not record.finished and not (record.status == "queued" and self.waiting(record.job_id)):
                 lost = record.status
                 record.status, record.finished_at = "failed", now()
                 record.error = f"lost: the service stopped while this job was {lost}"
