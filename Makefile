@@ -7,7 +7,9 @@ STAMP := $(VENV)/.installed
 # machines that have no local CPU wheel (see README, "Installing torch").
 TORCH_PIP_FLAGS ?=
 
-.PHONY: serve test test-all lint install bench-quality bench-http bench-paper clean
+REPLICAS ?= 3
+
+.PHONY: serve replicas test test-all lint install bench-quality bench-http bench-paper clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +23,10 @@ install: $(STAMP)
 
 serve: $(STAMP)
 	$(BIN)/lognn serve
+
+# N serving replicas, the trainer and a round-robin balancer on 127.0.0.1:8000 (docs/DEPLOY.md).
+replicas: $(STAMP)
+	$(BIN)/lognn replicas --count $(REPLICAS)
 
 # The tests marked slow (long reliability runs) are left out here; test-all includes them.
 test: $(STAMP)

@@ -28,6 +28,7 @@ import re
 import shutil
 import tempfile
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -47,6 +48,10 @@ MANIFEST_FORMAT = 1
 MAX_VERSION_DIGITS = 18
 _VERSION_ID = re.compile(rf"[0-9]{{1,{MAX_VERSION_DIGITS}}}")
 STAGING_PREFIX = ".tmp-"
+# Fault injection for the crash tests (tests/service/cluster/test_crash.py): with this variable
+# naming a file, a publish writes its staging path there once the staging directory is whole,
+# just before the rename, and waits, so a test can kill the writer between staging and rename.
+HOLD_BEFORE_RENAME_ENV = "LOGNN_TEST_HOLD_BEFORE_RENAME"
 # A temporary's name carries its writer's pid: .tmp-<pid>-* (staging), .<file>.<pid>.*.tmp (atomic writes).
 _STAGING_PID = re.compile(rf"{re.escape(STAGING_PREFIX)}(\d+)-")
 _ATOMIC_PID = re.compile(r"\..+?\.(?:(\d+)\.)?[^.]+\.tmp")  # the pid is absent in older ones
@@ -337,6 +342,7 @@ class ModelStore:
             version = str(int(ids[-1]) + 1 if ids else 1)
             manifest["version"] = version
             write_durably(staging / MANIFEST_FILE, json.dumps(manifest, indent=2, sort_keys=True).encode())
+            _hold_before_rename(staging)
             try:
                 os.rename(staging, self.versions_dir / version)
             except OSError:
@@ -358,6 +364,13 @@ class ModelStore:
             chain.append(str(parent))
             parent = manifests.get(str(parent), {}).get("parent")
         return chain
+
+
+def _hold_before_rename(staging: Path) -> None:
+    marker = os.environ.get(HOLD_BEFORE_RENAME_ENV)
+    if marker:
+        Path(marker).write_text(str(staging))
+        time.sleep(3600)
 
 
 def _alive(pid: int) -> bool:

@@ -13,11 +13,11 @@ from importlib import metadata
 
 from clients import cli as client_commands
 from service import bench
-from service.commands import serve, train
+from service.commands import replicas, serve, train, trainer
 
 # Each module exposes ``register(subparsers)``, adding its commands with
 # ``set_defaults(handler=...)``; a handler takes the parsed args and returns an exit code.
-COMMAND_MODULES = (serve, train, bench, client_commands)
+COMMAND_MODULES = (serve, train, trainer, replicas, bench, client_commands)
 DISTRIBUTION = "lognn-service"
 
 
