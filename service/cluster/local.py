@@ -45,14 +45,20 @@ class LocalCluster:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             output = (self.log_dir / f"{name}.log").open("ab")
             self._logs.append(output)
+        # Each child leads its own process group, so a kill reaches its own children too (a
+        # trainer's fine-tune process); Ctrl-C reaches only this process, which stops them in order.
         process = subprocess.Popen(
-            command, env={**self.env, **(env or {})}, stdout=output, stderr=subprocess.STDOUT if output else None
+            command,
+            env={**self.env, **(env or {})},
+            stdout=output,
+            stderr=subprocess.STDOUT if output else None,
+            start_new_session=True,
         )
         self.processes[name] = process
         return process
 
-    def start_trainer(self, name: str = "trainer") -> subprocess.Popen:
-        return self._spawn(name, [sys.executable, "-m", "service.cli", "trainer"])
+    def start_trainer(self, name: str = "trainer", env: dict[str, str] | None = None) -> subprocess.Popen:
+        return self._spawn(name, [sys.executable, "-m", "service.cli", "trainer"], env)
 
     def add_replicas(self, count: int) -> list[str]:
         """Start ``count`` more replicas (role replica) and wait until each answers /readyz."""
@@ -113,9 +119,9 @@ class LocalCluster:
     # -- stopping ---------------------------------------------------------------------------
 
     def kill(self, name: str) -> None:
-        """SIGKILL one child (crash tests)."""
+        """SIGKILL one child and its process group (crash tests: a trainer and its fine-tune)."""
         process = self.processes.pop(name)
-        process.send_signal(signal.SIGKILL)
+        os.killpg(process.pid, signal.SIGKILL)
         process.wait()
 
     def stop(self) -> None:

@@ -27,12 +27,6 @@ def wait_for(condition, timeout: float = 20) -> bool:
 
 
 @pytest.fixture
-def second(model_store_copy) -> str:
-    torch.manual_seed(1)
-    return publish_fresh(model_store_copy, parent=None, training_data={"source": "random"}, metrics={}, activate=False)
-
-
-@pytest.fixture
 def writer(model_store_copy):
     """``lognn trainer``'s loop on a thread over the test store, stopped at teardown."""
     stop = threading.Event()
@@ -50,9 +44,9 @@ def version_of(client) -> str:
     return client.post("/allocate", json=dense_body(6, 2)).headers["X-Model-Version"]
 
 
-def test_without_a_writer_a_replica_refuses_clearly_and_withdraws_its_request(make_client, second):
+def test_without_a_writer_a_replica_refuses_clearly_and_withdraws_its_request(make_client, random_second):
     replica = make_client(**{**REPLICA, "writer_wait_s": 0.3})
-    answer = replica.post(f"/models/{second}/activate")
+    answer = replica.post(f"/models/{random_second}/activate")
     assert answer.status_code == 503 and answer.json()["error"]["code"] == "no_writer"
     assert "start `lognn trainer`" in answer.json()["error"]["message"]
     assert pending(replica.app.state.settings.model_store) == []
@@ -63,26 +57,28 @@ def test_without_a_writer_a_replica_refuses_clearly_and_withdraws_its_request(ma
     assert version_of(replica) == "1"
 
 
-def test_an_activation_through_one_replica_reaches_every_replica(model_store_copy, make_client, second, writer):
+def test_an_activation_through_one_replica_reaches_every_replica(model_store_copy, make_client, random_second, writer):
     one, two = make_client(**REPLICA, replica_id="one"), make_client(**REPLICA, replica_id="two")
     assert version_of(one) == version_of(two) == "1"
-    answer = one.post(f"/models/{second}/activate")
+    answer = one.post(f"/models/{random_second}/activate")
     assert answer.status_code == 200, answer.text
-    assert answer.json()["serving"] and version_of(one) == second
-    assert model_store_copy.active_version() == second
-    assert wait_for(lambda: version_of(two) == second, 10)
-    assert two.get("/readyz").json()["model_version"] == second
+    assert answer.json()["serving"] and version_of(one) == random_second
+    assert model_store_copy.active_version() == random_second
+    assert wait_for(lambda: version_of(two) == random_second, 10)
+    assert two.get("/readyz").json()["model_version"] == random_second
     assert pending(model_store_copy.root) == []
     # And back, through the other one.
     assert two.post("/models/1/activate").status_code == 200
     assert wait_for(lambda: version_of(one) == "1", 10)
 
 
-def test_the_watcher_keeps_serving_when_the_pointer_names_a_corrupt_version(model_store_copy, make_client, second):
+def test_the_watcher_keeps_serving_when_the_pointer_names_a_corrupt_version(
+    model_store_copy, make_client, random_second
+):
     standalone = make_client(watch_interval_s=0.05)
-    weights = model_store_copy.versions_dir / second / WEIGHTS_FILE
+    weights = model_store_copy.versions_dir / random_second / WEIGHTS_FILE
     weights.write_bytes(weights.read_bytes()[:-64])
-    (model_store_copy.root / "ACTIVE").write_text(f"{second}\n")  # as another process would
+    (model_store_copy.root / "ACTIVE").write_text(f"{random_second}\n")  # as another process would
     time.sleep(0.5)
     assert version_of(standalone) == "1"
     # A good version activated elsewhere is followed, in the standalone role too.
@@ -93,13 +89,13 @@ def test_the_watcher_keeps_serving_when_the_pointer_names_a_corrupt_version(mode
 
 @pytest.mark.slow
 def test_a_fine_tune_through_a_replica_runs_once_on_every_replicas_traffic(
-    model_store_copy, make_client, second, writer
+    model_store_copy, make_client, random_second, writer
 ):
     gate = {"finetune_min_held_out": 2, "finetune_margin": 0.0, "finetune_reference_tolerance": 10.0}
     traffic = {"traffic_sample": 1.0, "traffic_file_cells": 2}
     one = make_client(**REPLICA, **gate, **traffic, replica_id="one")
     two = make_client(**REPLICA, **gate, **traffic, replica_id="two")
-    assert one.post(f"/models/{second}/activate").status_code == 200  # an untrained base improves
+    assert one.post(f"/models/{random_second}/activate").status_code == 200  # an untrained base improves
     for k in range(3):
         for client in (one, two):
             assert client.post("/allocate", json=dense_body(12, 4, seed=200 + k)).status_code == 200
@@ -117,6 +113,6 @@ def test_a_fine_tune_through_a_replica_runs_once_on_every_replicas_traffic(
     assert record["data"]["traffic_replicas"] == {"one": 3, "two": 2}
     assert record["data"]["from_recent_traffic"] == 5
     published = record["model_version"]
-    assert model_store_copy.version_ids() == ["1", second, published]
+    assert model_store_copy.version_ids() == ["1", random_second, published]
     assert wait_for(lambda: version_of(one) == version_of(two) == published, 10)
     assert pending(model_store_copy.root) == []
