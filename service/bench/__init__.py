@@ -1,12 +1,13 @@
-"""``lognn bench ...``: quality, adapt, http, batch, scale, profile, paper and solver benchmarks (docs/BENCHMARKS.md)."""
+"""``lognn bench ...``: quality, adapt, http, batch, scale, profile, paper, solver and replica benchmarks
+(docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
 import argparse
 
-from . import adapt, batch, http, paper, profile, quality, scale, solvers
+from . import adapt, batch, http, paper, profile, quality, replicas, scale, solvers
 
-BENCH_MODULES = (quality, adapt, http, batch, scale, profile, paper, solvers)
+BENCH_MODULES = (quality, adapt, http, batch, scale, profile, paper, solvers, replicas)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
