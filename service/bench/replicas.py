@@ -53,7 +53,7 @@ def register(kinds) -> None:
     parser = kinds.add_parser("replicas", help="3 replicas + trainer + balancer: propagation, fine-tune, throughput")
     parser.add_argument("--clients", type=int, default=8, help="concurrent client connections of the load")
     parser.add_argument("--requests", type=int, default=600, help="measured requests per throughput run (bounded)")
-    parser.add_argument("--rounds", type=int, default=2, help="throughput runs per replica count (median reported)")
+    parser.add_argument("--rounds", type=int, default=3, help="throughput runs per replica count (median reported)")
     parser.add_argument("--finetune-steps", type=int, default=30, help="steps of the part-2 fine-tune")
     parser.add_argument("--model-store", type=Path, default=None, help="store to copy (default: the shipped one)")
     parser.add_argument("--json-out", type=Path, help="also write the results as JSON here")
@@ -251,8 +251,9 @@ def scaling(cluster: LocalCluster, body: bytes, args) -> list[dict]:
             runs[count].append(throughput(url, body, args.clients, args.requests))
     rows = []
     for count, measured in runs.items():
-        best = sorted(measured, key=lambda run: run["requests_per_s"])[len(measured) // 2]
-        rows.append({"replicas": count, **best, "rounds": [run["requests_per_s"] for run in measured]})
+        # The run with the median rate (the lower middle one for an even count), with every rate.
+        middle = sorted(measured, key=lambda run: run["requests_per_s"])[(len(measured) - 1) // 2]
+        rows.append({"replicas": count, **middle, "rounds": [run["requests_per_s"] for run in measured]})
     return rows
 
 
@@ -282,10 +283,14 @@ def markdown(results: dict) -> str:
             f"{job['jobs_started_by_trainer']} | {job['wall_s']:.1f} |",
         ]
     lines += ["", "### Throughput (90 x 30 dense, lognn)", ""]
-    lines += ["| replicas | requests | failed | requests/s | p50 (ms) | p99 (ms) |", "|---|---|---|---|---|---|"]
+    lines += [
+        "| replicas | requests | failed | requests/s (median run) | every run | p50 (ms) | p99 (ms) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for row in results["throughput"]:
+        every = ", ".join(f"{rate:.0f}" for rate in row["rounds"])
         lines.append(
-            f"| {row['replicas']} | {row['requests']} | {row['failed']} | {row['requests_per_s']:.0f} | "
+            f"| {row['replicas']} | {row['requests']} | {row['failed']} | {row['requests_per_s']:.0f} | {every} | "
             f"{row['p50_ms']:.1f} | {row['p99_ms']:.1f} |"
         )
     return "\n".join(lines)
