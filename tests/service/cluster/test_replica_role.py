@@ -116,3 +116,29 @@ def test_a_fine_tune_through_a_replica_runs_once_on_every_replicas_traffic(
     assert model_store_copy.version_ids() == ["1", random_second, published]
     assert wait_for(lambda: version_of(one) == version_of(two) == published, 10)
     assert pending(model_store_copy.root) == []
+
+
+def test_a_new_writer_settles_what_a_dead_one_left(model_store_copy):
+    from service.cluster.queue import StoreJobs, read_record, write_record
+    from tests.service.cluster.test_queue import spec
+
+    root = model_store_copy.root
+    jobs = StoreJobs(root)
+    lost = jobs.submit(spec())
+    running = read_record(root, lost.job_id).model_copy(update={"status": "running"})
+    write_record(root, running)  # a writer died while it ran
+    (model_store_copy.versions_dir / ".tmp-999999999-abc").mkdir()  # and while it published
+    loop = Writer(Settings(model_store=root))
+    loop.take_over()
+    settled = read_record(root, lost.job_id)
+    assert settled.status == "failed" and settled.error == "lost: the writer stopped while this job was running"
+    assert pending(root) == [] and not (model_store_copy.versions_dir / ".tmp-999999999-abc").exists()
+    # A queued job whose request is still there is kept, and runs under the new writer.
+    waiting = jobs.submit(spec())
+    again = Writer(Settings(model_store=root))
+    again.take_over()
+    assert read_record(root, waiting.job_id).status == "queued" and len(pending(root)) == 1
+    jobs.cancel(waiting.job_id)
+    again.step()  # a cancelled job that never started ends without running
+    assert read_record(root, waiting.job_id).status == "cancelled" and pending(root) == []
+    assert model_store_copy.version_ids() == ["1"]
