@@ -62,7 +62,7 @@ class LocalCluster:
 
     def add_replicas(self, count: int) -> list[str]:
         """Start ``count`` more replicas (role replica) and wait until each answers /readyz."""
-        started = []
+        started: list[str] = []
         for _ in range(count):
             index = len(self.replicas) + len(started)
             port = free_port()

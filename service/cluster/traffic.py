@@ -126,7 +126,7 @@ def read_traffic(root: Path, limit: int) -> tuple[list[Scenario], dict[str, int]
 def prune_stale_replicas(root: Path, max_age_s: float = STALE_REPLICA_S) -> list[Path]:
     """Remove the traffic directories of replicas whose newest file is older than ``max_age_s``."""
     base = traffic_dir(root)
-    removed = []
+    removed: list[Path] = []
     if not base.is_dir():
         return removed
     cutoff = time.time() - max_age_s
