@@ -2,7 +2,10 @@
 
 With ``LOGNN_WORKERS`` > 1, uvicorn runs that many server processes on the port, each with
 its own model copy, solver processes and recent-traffic buffer, all over the same store
-(the store's writes are atomic, so any worker may publish). Each worker reads the settings
+(the store's writes are atomic, so any worker may publish; every worker follows the active
+pointer, so an activation through one reaches the others). With ``LOGNN_ROLE=replica`` the
+process only reads the store and the one writer is ``lognn trainer``
+(docs/OPERATIONS.md, "Replicas and the writer"). Each worker reads the settings
 from the environment, so the command-line overrides are passed on through it; torch threads
 are capped so that workers x threads does not exceed the cores.
 """
