@@ -1,12 +1,13 @@
-"""``lognn bench ...``: quality, adapt, http, batch, scale, profile, paper, solver, start-up and torchrun benchmarks (docs/BENCHMARKS.md)."""
+"""``lognn bench ...``: quality, adapt, http, batch, scale, profile, paper, solver, start-up, torchrun and replica
+benchmarks (docs/BENCHMARKS.md)."""
 
 from __future__ import annotations
 
 import argparse
 
-from . import adapt, batch, http, paper, profile, quality, scale, solvers, startup, torchrun
+from . import adapt, batch, http, paper, profile, quality, replicas, scale, solvers, startup, torchrun
 
-BENCH_MODULES = (quality, adapt, http, batch, scale, profile, paper, solvers, startup, torchrun)
+BENCH_MODULES = (quality, adapt, http, batch, scale, profile, paper, solvers, startup, torchrun, replicas)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
