@@ -106,7 +106,7 @@ def test_start_up_logs_the_settings_without_secrets_and_warns_off_loopback():
     assert "s3cret" not in text
     settings = [r["settings"] for r in records if r["message"] == "starting with these settings"]
     assert settings[0]["api_token"] == "set" and settings[1]["admin_token"] == "unset"
-    assert settings[0]["max_users"] == 1000 and settings[0]["host"] == "127.0.0.1"
+    assert settings[0]["max_users"] == 20_000 and settings[0]["host"] == "127.0.0.1"
     warnings_seen = [r for r in records if r["level"] == "warning"]
     assert len(warnings_seen) == 2
     assert "0.0.0.0 WITHOUT LOGNN_API_TOKEN AND LOGNN_ADMIN_TOKEN" in warnings_seen[0]["message"]
