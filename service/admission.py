@@ -3,9 +3,11 @@
 A request over the limit waits in the queue (first come, first served) for up to the queue's
 wait; a request that finds the queue full, or waits out that time, is refused with an
 honest ``Retry-After``: the time the work ahead of it should take to drain, from the recent
-service times (never below 1 s, the header's resolution). A client that backs off for that
-long finds room, so clients that honour ``Retry-After`` are never starved by those that do not
-(the queue is FIFO, and a refused request holds nothing).
+service times (never below 1 s, the header's resolution). A refusal is also a promise: room
+in the queue is kept for it until its ``Retry-After`` plus a grace, so a client that backs off
+for that long finds room even while others send without pause. Without it, a polite client
+could be refused at every try by clients whose next request arrives the moment a slot frees.
+The promised room is bounded by the queue's own length, so the queue at most doubles.
 
 Every method runs on the event loop (no locks needed); :attr:`saturated` is what /readyz reports.
 """
@@ -21,6 +23,8 @@ from contextlib import asynccontextmanager, suppress
 
 # Weight of the newest service time in the moving average that sizes Retry-After.
 _SMOOTHING = 0.1
+# Seconds beyond its Retry-After that room stays promised to a refused request.
+PROMISE_GRACE_S = 1.0
 
 
 class Overloaded(Exception):
@@ -42,6 +46,7 @@ class Admission:
         self.in_flight = 0
         self._waiting: deque[asyncio.Future[None]] = deque()
         self._mean_service_s = 0.01
+        self._promises: list[float] = []  # monotonic expiry of each room promised to a refusal
 
     @property
     def waiting(self) -> int:
@@ -73,8 +78,10 @@ class Admission:
         if self.in_flight < self.limit and not self._waiting:
             self.in_flight += 1
             return
-        if self.waiting >= self.queue_length:
+        if self.waiting >= self._room():
             raise self._refusal(f"{self.in_flight} {self.name} requests are at work and {self.waiting} are queued")
+        if self.waiting >= self.queue_length:
+            self._promises.remove(min(self._promises))  # this arrival takes the oldest promised room
         turn: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self._waiting.append(turn)
         try:
@@ -107,6 +114,14 @@ class Admission:
                 return
         self.in_flight -= 1
 
+    def _room(self) -> int:
+        """The queue's length now: its own plus the rooms still promised to refused requests."""
+        now = time.monotonic()
+        self._promises = [expiry for expiry in self._promises if expiry > now]
+        return self.queue_length + len(self._promises)
+
     def _refusal(self, reason: str) -> Overloaded:
         retry = self.retry_after_s()
+        if len(self._promises) < self.queue_length:
+            self._promises.append(time.monotonic() + retry + PROMISE_GRACE_S)
         return Overloaded(f"{reason} (limit {self.limit}, queue {self.queue_length}); retry after {retry} s", retry)

@@ -92,7 +92,8 @@ def test_no_accepted_cancel_ever_publishes(model_store_copy, tmp_path):
         new_versions = set(model_store_copy.version_ids()) - before
         if accepted:
             outcomes["accepted"] += 1
-            assert ended.status == "cancelled", ended
+            # A job the gate had already rejected ends rejected: either way nothing is published.
+            assert ended.status in ("cancelled", "rejected"), ended
             assert new_versions == set(), (race, ended)
         else:
             outcomes["refused"] += 1

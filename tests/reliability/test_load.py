@@ -31,6 +31,7 @@ def test_clients_that_back_off_never_fail_at_concurrency_16(model_store_copy, st
     )
     bodies = [dense_body(6, 2, seed=seed) for seed in range(8)]
     counts = {"answered": 0, "refused": 0, "failed": 0}
+    failures: list[str] = []
     lock = threading.Lock()
     deadline = time.monotonic() + 600
 
@@ -47,6 +48,8 @@ def test_clients_that_back_off_never_fail_at_concurrency_16(model_store_copy, st
                     time.sleep(float(response.headers["Retry-After"]))
                 with lock:
                     counts["answered" if response.status_code == 200 else "failed"] += 1
+                    if response.status_code != 200:
+                        failures.append(f"{response.status_code} {response.text[:300]}")
 
     threads = [threading.Thread(target=client, args=(index,)) for index in range(CLIENTS)]
     for thread in threads:
@@ -54,7 +57,7 @@ def test_clients_that_back_off_never_fail_at_concurrency_16(model_store_copy, st
     for thread in threads:
         thread.join(620)
     print(f"load test: {counts}")
-    assert counts["failed"] == 0, counts
+    assert counts["failed"] == 0, (counts, failures[:5], service.log()[-3000:])
     assert counts["answered"] == CLIENTS * REQUESTS_PER_CLIENT, counts
     with httpx.Client(base_url=service.url, timeout=10) as http:
         assert http.get("/readyz").status_code == 200
