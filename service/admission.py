@@ -27,6 +27,10 @@ _SMOOTHING = 0.1
 PROMISE_GRACE_S = 1.0
 
 
+def _now() -> float:
+    return time.monotonic()
+
+
 class Overloaded(Exception):
     """The request was not admitted; ``retry_after_s`` is the honest wait before retrying."""
 
@@ -116,12 +120,12 @@ class Admission:
 
     def _room(self) -> int:
         """The queue's length now: its own plus the rooms still promised to refused requests."""
-        now = time.monotonic()
+        now = _now()
         self._promises = [expiry for expiry in self._promises if expiry > now]
         return self.queue_length + len(self._promises)
 
     def _refusal(self, reason: str) -> Overloaded:
         retry = self.retry_after_s()
         if len(self._promises) < self.queue_length:
-            self._promises.append(time.monotonic() + retry + PROMISE_GRACE_S)
+            self._promises.append(_now() + retry + PROMISE_GRACE_S)
         return Overloaded(f"{reason} (limit {self.limit}, queue {self.queue_length}); retry after {retry} s", retry)

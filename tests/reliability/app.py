@@ -25,7 +25,9 @@ def start_app(tmp_path_factory, **overrides) -> TestClient:
     if "model_store" not in overrides:
         overrides["model_store"] = tmp_path_factory.mktemp("reliability") / "model_store"
         fill_store(overrides["model_store"])
-    client = TestClient(create_app(Settings(warmup_sizes=[(6, 2)], **overrides)))
+    # Solver processes start at first use: most of these tests never call an iterative solver.
+    values = {"warmup_sizes": [(6, 2)], "solver_prestart": False, **overrides}
+    client = TestClient(create_app(Settings(**values)))
     client.__enter__()
     wait_ready(client)
     return client

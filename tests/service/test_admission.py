@@ -100,3 +100,36 @@ def test_retry_after_grows_with_the_work_ahead():
     admission._waiting.extend(object() for _ in range(10))  # type: ignore[misc]
     assert quiet == 1  # (2 at work + 0 queued + itself) x 0.5 s / 2 slots = 0.75 s -> 1 (whole seconds)
     assert admission.retry_after_s() == 4  # (2 + 10 + 1) x 0.5 s / 2 = 3.25 s -> 4
+
+
+def test_a_refusal_keeps_room_in_the_queue_until_its_retry_time(monkeypatch):
+    clock = [100.0]
+    monkeypatch.setattr("service.admission._now", lambda: clock[0])
+
+    async def scenario():
+        admission = Admission("test", limit=1, queue_length=1, wait_s=5)
+        release, order = asyncio.Event(), []
+        tasks = [asyncio.create_task(hold(admission, release, order, tag)) for tag in range(2)]
+        await asyncio.sleep(0.01)
+        assert (admission.in_flight, admission.waiting) == (1, 1)
+        with pytest.raises(Overloaded) as refused:
+            async with admission.slot():
+                pass
+        # The refused client comes back after its Retry-After: the promised room takes it.
+        clock[0] += refused.value.retry_after_s
+        tasks.append(asyncio.create_task(hold(admission, release, order, 2)))
+        await asyncio.sleep(0.01)
+        assert admission.waiting == 2
+        # The room is used: the next arrival is refused, and its own promise expires unused.
+        with pytest.raises(Overloaded) as again:
+            async with admission.slot():
+                pass
+        clock[0] += again.value.retry_after_s + 1.5
+        with pytest.raises(Overloaded):
+            async with admission.slot():
+                pass
+        release.set()
+        await asyncio.gather(*tasks)
+        return order
+
+    assert run(scenario()) == [0, 1, 2]
