@@ -33,7 +33,7 @@ from pydantic import ValidationError
 from model_store.files import atomic_write
 from service.core.training import PublishGate
 from service.jobs import JobConflict, JobFinished, JobRecord, JobSpec, UnknownJob
-from service.jobs.records import Progress, now
+from service.jobs.records import Progress, now, wait_until_finished
 from service.storage import load_checkpoint, save_checkpoint, scenario_from_tensors, scenario_tensors
 
 from . import QUEUE_LOCK, jobs_dir, queue_dir
@@ -223,13 +223,7 @@ class StoreJobs:
         return record
 
     def wait(self, job_id: str, timeout: float) -> JobRecord:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            record = self.get(job_id)
-            if record.finished:
-                return record
-            time.sleep(0.05)
-        raise TimeoutError(f"job {job_id} did not finish in {timeout} s")
+        return wait_until_finished(self.get, job_id, timeout)
 
     def shutdown(self) -> None:
         """Nothing runs here: the writer owns the jobs."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Literal
 
@@ -66,3 +68,14 @@ class JobRecord(BaseModel):
     @property
     def finished(self) -> bool:
         return self.status in FINAL_STATUSES
+
+
+def wait_until_finished(get: Callable[[str], JobRecord], job_id: str, timeout: float) -> JobRecord:
+    """Poll ``get(job_id)`` until the job ends (benchmarks and tests); TimeoutError after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        record = get(job_id)
+        if record.finished:
+            return record
+        time.sleep(0.05)
+    raise TimeoutError(f"job {job_id} did not finish in {timeout} s")

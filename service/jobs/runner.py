@@ -32,7 +32,7 @@ from pydantic import ValidationError
 from model_store.files import atomic_write
 
 from .child import JobSpec, PublishGuard, run_training_process
-from .records import JobRecord, JobStatus, Progress, Validation, now
+from .records import JobRecord, JobStatus, Progress, Validation, now, wait_until_finished
 
 log = logging.getLogger(__name__)
 
@@ -151,13 +151,7 @@ class JobRunner:
 
     def wait(self, job_id: str, timeout: float) -> JobRecord:
         """Block until the job ends (benchmarks and tests)."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            record = self.get(job_id)
-            if record.finished:
-                return record
-            time.sleep(0.05)
-        raise TimeoutError(f"job {job_id} did not finish in {timeout} s")
+        return wait_until_finished(self.get, job_id, timeout)
 
     # -- used by _RunningJob ----------------------------------------------------------------
 
