@@ -197,27 +197,37 @@ def _delay_problems(answer, served, rows, gains, tasks, constants) -> list[str]:
     return problems
 
 
-_PART = re.compile(r"([A-Za-z_]+)|\[(\d+)\]")
+_INDEX = re.compile(r"\[(\d+)\]")
 
 
 def field_exists(body: dict, field: str) -> bool:
     """Whether ``field`` (``users[0].task_size``, ``cells[1].params.p_max``) names a place of
     ``body``: every step but the last must exist (the last may be a missing field, or a
-    param left to its default)."""
-    node = body
-    parts = [(name, index) for name, index in _PART.findall(field.replace(".", " "))]
-    for position, (name, index) in enumerate(parts):
-        if name:
-            if isinstance(node, dict) and name in node:
-                node = node[name]
-            elif position == len(parts) - 1 and isinstance(node, dict):
-                return True
-            elif name == "params" and isinstance(node, dict):
-                node = {}
-            else:
-                return False
-        else:
-            if not (isinstance(node, list) and int(index) < len(node)):
-                return False
-            node = node[int(index)]
-    return True
+    param left to its default). Keys are matched against the body's own keys, so a key with
+    digits, dots or brackets in it (``A0A``, ``a.b``) is read as the server wrote it."""
+    return _names_a_place(body, field, first=True)
+
+
+def _names_a_place(node, rest: str, first: bool) -> bool:
+    if rest == "":
+        return True
+    index = _INDEX.match(rest)
+    if index:
+        position = int(index.group(1))
+        return (
+            isinstance(node, list)
+            and position < len(node)
+            and _names_a_place(node[position], rest[index.end() :], False)
+        )
+    if not first:
+        if not rest.startswith("."):
+            return False
+        rest = rest[1:]
+    if not isinstance(node, dict):
+        return False
+    for key, child in node.items():
+        if isinstance(key, str) and rest.startswith(key) and _names_a_place(child, rest[len(key) :], False):
+            return True
+    if rest.startswith("params") and "params" not in node:
+        return _names_a_place({}, rest.removeprefix("params"), False)
+    return not any(mark in rest for mark in ".[")

@@ -10,7 +10,7 @@ import pytest
 
 from tests.conftest import fill_store
 
-from .app import start_app
+from .app import check_allocate_answer, start_app
 from .soundness import base_cell
 
 
@@ -105,3 +105,19 @@ def test_a_job_record_that_does_not_validate_is_skipped_and_the_service_starts(
 def test_a_300_character_job_id_is_a_404(client):
     assert client.get(f"/finetune/{'f' * 300}").status_code == 404
     assert client.delete(f"/finetune/{'f' * 300}").status_code == 404
+
+
+def test_an_unknown_user_field_with_digits_in_its_name_is_named_as_sent(client):
+    """The body schemathesis found (CI, 2026-12-21): the 422 names ``cells[0].users[0].A0A``."""
+    cell = {
+        "channel_gains": [],
+        "params": {"bandwidth": 0.0},
+        "servers": [{"cpu": 1.0, "id": "0"}],
+        "users": [{"A0A": None}],
+    }
+    response = client.post("/allocate/batch", json={"cells": [cell]})
+    assert response.status_code == 200
+    result = response.json()["results"][0]
+    fields = {detail["field"] for detail in result["error"]["details"]}
+    assert "cells[0].users[0].A0A" in fields
+    assert check_allocate_answer(cell, 422, result, prefix="cells[0].") is None
