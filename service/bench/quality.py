@@ -2,7 +2,8 @@
 
 Part 1, by family. For every scenario family (docs/MODEL.md, "Scenario families") it solves
 the family's fixed reference cells with ``lognn`` (the default pipeline and the safety
-floor), ``lognn-refine``, the floor alone and ``local-search``, and reports per family:
+floor), ``lognn-refine`` (at its 20 ms default budget, or ``--refine-budget``), the floor
+alone and ``local-search``, and reports per family:
 the mean and the worst-cell ratio of each solver's mean delay to local-search's, the mean
 delay itself, each solver's median time, and the time ratio to local-search.
 
@@ -36,6 +37,7 @@ from service.core.model import LOGNN
 from service.core.postprocess import DEFAULT_PIPELINE, PIPELINES, allocate, floor_allocation
 from service.core.problem import Allocation, Scenario, collate, denormalise, evaluate, normalise
 from service.solvers.local_search import local_search
+from service.solvers.refine import DEFAULT_TIME_BUDGET_S as REFINE_BUDGET_S
 from service.solvers.refine import refine
 from service.storage import model_from_checkpoint, open_store
 
@@ -56,23 +58,27 @@ def floor_only(scenario: Scenario) -> Allocation:
     return denormalise(floor_allocation(canonical), scale).scenario(scenario.as_batch(), 0)
 
 
-def family_solvers(model: LOGNN, search_budget_s: float) -> dict[str, Callable[[Scenario, int], Allocation]]:
+def family_solvers(
+    model: LOGNN, search_budget_s: float, refine_budget_s: float | None
+) -> dict[str, Callable[[Scenario, int], Allocation]]:
     network = model_allocator(model)
     return {
         "lognn": lambda cell, _: network(cell),
-        "lognn-refine": lambda cell, _: refine(model, cell),
+        "lognn-refine": lambda cell, _: refine(model, cell, time_budget_s=refine_budget_s),
         "floor": lambda cell, _: floor_only(cell),
         "local-search": lambda cell, _: local_search(cell, time_budget_s=search_budget_s, seed=0),
     }
 
 
-def family_row(model: LOGNN, family: str, count: int, seed: int, search_budget_s: float) -> dict:
+def family_row(
+    model: LOGNN, family: str, count: int, seed: int, search_budget_s: float, refine_budget_s: float | None
+) -> dict:
     """One family's figures on its reference cells (see the module docstring)."""
     cells = reference_set(family, count, seed=seed)
     with torch.no_grad():
         entries = {
             name: run_entry(solve, cells, warm_up=True)
-            for name, solve in family_solvers(model, search_budget_s).items()
+            for name, solve in family_solvers(model, search_budget_s, refine_budget_s).items()
         }
     reference = entries["local-search"]
     row: dict = {"family": family, "cells": len(cells), "links": statistics.median(c.num_links for c in cells)}
@@ -153,13 +159,14 @@ def run(
     seed: int = BENCH_SEED,
     families: Sequence[str] = tuple(FAMILIES),
     progress: Callable[[str], None] = _progress,
+    refine_budget_s: float | None = REFINE_BUDGET_S,
 ) -> dict:
     """Every table of the bench as data (see the module docstring)."""
     model.eval()
     count = 4 if quick else 12
     family_rows = []
     for family in families:
-        family_rows.append(family_row(model, family, count, FAMILY_SEED + seed, search_budget_s))
+        family_rows.append(family_row(model, family, count, FAMILY_SEED + seed, search_budget_s, refine_budget_s))
         progress(f"  family {family} done")
     tables = {}
     for ratio in (3, 2):
@@ -174,6 +181,7 @@ def run(
         "timing": timing_rows(model, 10 if quick else 50),
         "quick": quick,
         "local_search_budget_s": search_budget_s,
+        "refine_budget_s": refine_budget_s,
         "load_average": " ".join(f"{value:.2f}" for value in os.getloadavg()),
     }
 
@@ -287,9 +295,25 @@ def register(kinds: argparse._SubParsersAction) -> None:
         default=0.3,
         help="time budget per instance of the local-search reference, in seconds",
     )
+    parser.add_argument(
+        "--refine-budget",
+        type=budget_seconds,
+        default=REFINE_BUDGET_S,
+        help="time budget per cell of lognn-refine, in seconds ('none': search until a local optimum)",
+    )
     parser.add_argument("--seed", type=int, default=BENCH_SEED, help="instance seed")
     parser.add_argument("--out", type=Path, help="also write the markdown tables to this file")
     parser.set_defaults(handler=run_quality)
+
+
+def budget_seconds(text: str) -> float | None:
+    """A budget argument: positive seconds, or ``none`` for no budget."""
+    if text.lower() == "none":
+        return None
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"a budget must be positive seconds or 'none', got {text!r}")
+    return value
 
 
 def load_model(args: argparse.Namespace) -> tuple[LOGNN, str]:
@@ -307,10 +331,13 @@ def run_quality(args: argparse.Namespace) -> int:
     model, source = load_model(args)
     started = time.perf_counter()
     load_before = " ".join(f"{value:.2f}" for value in os.getloadavg())
-    result = run(model, args.quick, args.local_search_budget, args.seed, args.families)
+    result = run(
+        model, args.quick, args.local_search_budget, args.seed, args.families, refine_budget_s=args.refine_budget
+    )
     text = (
         f"## lognn bench quality{' --quick' if args.quick else ''} ({source}, default pipeline "
-        f"{DEFAULT_PIPELINE}, local-search budget {args.local_search_budget} s)\n\n"
+        f"{DEFAULT_PIPELINE}, local-search budget {args.local_search_budget} s, lognn-refine budget "
+        f"{'none' if args.refine_budget is None else f'{args.refine_budget} s'})\n\n"
         + markdown(result)
         + f"\nwall time {time.perf_counter() - started:.0f} s; load average at the start {load_before}\n"
     )
