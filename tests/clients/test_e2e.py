@@ -11,12 +11,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from clients import AsyncLognnClient
 from clients.mec_cell import uniform_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow  # a live end-to-end run of 12-33 s: make test-all and CI run it
 def test_simulate_runs_slots_and_one_finetune_against_a_live_server(start_service, model_store_copy, tmp_path):
     service = start_service(model_store_copy.root)
     live_server = service.url
@@ -73,6 +76,7 @@ def test_simulate_runs_slots_and_one_finetune_against_a_live_server(start_servic
     assert lines and all(isinstance(json.loads(line), dict) for line in lines)
 
 
+@pytest.mark.slow  # a live end-to-end run of 12-33 s: make test-all and CI run it
 def test_the_integration_example_and_the_async_client_work(start_service, model_store_copy):
     live_server = start_service(model_store_copy.root).url
     text = (ROOT / "docs" / "INTEGRATION.md").read_text()

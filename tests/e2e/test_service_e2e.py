@@ -10,6 +10,7 @@ on fixed data with a fixed seed, so each outcome is the same on every run.
 import json
 import time
 
+import pytest
 import torch
 
 from model_store.store import WEIGHTS_FILE
@@ -52,6 +53,7 @@ def start_job(client, **body) -> str:
     return response.json()["status_url"]
 
 
+@pytest.mark.slow  # a live end-to-end run of 12-33 s: make test-all and CI run it
 def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_service):
     store = model_store_copy
     torch.manual_seed(1)
