@@ -21,7 +21,6 @@ import logging
 import os
 import re
 import time
-import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -33,7 +32,7 @@ from pydantic import ValidationError
 from model_store.files import atomic_write
 from service.core.training import PublishGate
 from service.jobs import JobConflict, JobFinished, JobRecord, JobSpec, UnknownJob
-from service.jobs.records import Progress, now, wait_until_finished
+from service.jobs.records import now, wait_until_finished
 from service.storage import load_checkpoint, save_checkpoint, scenario_from_tensors, scenario_tensors
 
 from . import QUEUE_LOCK, jobs_dir, queue_dir
@@ -195,14 +194,7 @@ class StoreJobs:
             waiting = pending_finetunes(self.root)
             if waiting:
                 raise JobConflict(f"job {waiting[0].key} is queued or running; one job runs at a time")
-            record = JobRecord(
-                job_id=uuid.uuid4().hex[:16],
-                status="queued",
-                progress=Progress(step=0, total=spec.steps),
-                loss=[],
-                base_version=spec.base_version,
-                data=spec.data,
-            )
+            record = JobRecord.queued(spec.steps, spec.base_version, spec.data)
             path = _request_path(self.root, "finetune", record.job_id)
             path.parent.mkdir(parents=True, exist_ok=True)
             payload = {"kind": "finetune", "job_id": record.job_id, "spec": save_spec(path, spec), "created_at": now()}

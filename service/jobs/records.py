@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import uuid
 from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Literal
@@ -68,6 +69,18 @@ class JobRecord(BaseModel):
     @property
     def finished(self) -> bool:
         return self.status in FINAL_STATUSES
+
+    @classmethod
+    def queued(cls, steps: int, base_version: str, data: dict) -> JobRecord:
+        """A new job's first record, under a fresh id."""
+        return cls(
+            job_id=uuid.uuid4().hex[:16],
+            status="queued",
+            progress=Progress(step=0, total=steps),
+            loss=[],
+            base_version=base_version,
+            data=data,
+        )
 
 
 def wait_until_finished(get: Callable[[str], JobRecord], job_id: str, timeout: float) -> JobRecord:

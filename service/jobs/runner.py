@@ -22,7 +22,6 @@ import os
 import queue
 import threading
 import time
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -99,14 +98,7 @@ class JobRunner:
                 raise JobConflict(
                     f"job {self._current.record.job_id} is {self._current.record.status}; one job runs at a time"
                 )
-            record = record or JobRecord(
-                job_id=uuid.uuid4().hex[:16],
-                status="queued",
-                progress=Progress(step=0, total=spec.steps),
-                loss=[],
-                base_version=spec.base_version,
-                data=spec.data,
-            )
+            record = record or JobRecord.queued(spec.steps, spec.base_version, spec.data)
             try:
                 self._persist(record)
             except OSError as error:  # nothing registered: no phantom "queued" job

@@ -12,19 +12,11 @@ import time
 from service.cluster.lease import HEARTBEAT_STALE_S, WriterLease, read_heartbeat, writer_alive
 from service.commands.trainer import trainer
 from tests.conftest import REPO_ROOT
+from tests.service.cluster.live import wait_for
 
 
 def held_by(root) -> list[str]:
     return sorted(path.name.removeprefix("held-") for path in root.glob("held-*"))
-
-
-def wait_for(condition, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.05)
-    return condition()
 
 
 def test_two_processes_racing_for_the_lease_one_holds_it_and_the_standby_takes_over(tmp_path):

@@ -66,7 +66,7 @@ def test_an_activation_through_one_replica_reaches_every_replica(model_store_cop
     assert model_store_copy.active_version() == random_second
     assert wait_for(lambda: version_of(two) == random_second, 10)
     assert two.get("/readyz").json()["model_version"] == random_second
-    assert pending(model_store_copy.root) == []
+    assert wait_for(lambda: pending(model_store_copy.root) == [], 10)  # removed just after the switch
     # And back, through the other one.
     assert two.post("/models/1/activate").status_code == 200
     assert wait_for(lambda: version_of(one) == "1", 10)
@@ -115,7 +115,9 @@ def test_a_fine_tune_through_a_replica_runs_once_on_every_replicas_traffic(
     published = record["model_version"]
     assert model_store_copy.version_ids() == ["1", random_second, published]
     assert wait_for(lambda: version_of(one) == version_of(two) == published, 10)
-    assert pending(model_store_copy.root) == []
+    # The writer removes a finished job's request at its next poll, which may come after
+    # the replicas have switched.
+    assert wait_for(lambda: pending(model_store_copy.root) == [], 10)
 
 
 def test_a_new_writer_settles_what_a_dead_one_left(model_store_copy):
