@@ -13,17 +13,9 @@ from service.cluster.writer import Writer
 from service.settings import Settings
 from tests.conftest import publish_fresh
 from tests.service.api.payloads import dense_body
+from tests.service.cluster.live import wait_for
 
 REPLICA = {"role": "replica", "watch_interval_s": 0.1, "writer_wait_s": 20.0}
-
-
-def wait_for(condition, timeout: float = 20) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.02)
-    return condition()
 
 
 @pytest.fixture
@@ -34,7 +26,7 @@ def writer(model_store_copy):
     loop = Writer(settings)
     thread = threading.Thread(target=loop.run, args=(stop,), daemon=True)
     thread.start()
-    assert wait_for(lambda: loop.jobs is not None)
+    assert wait_for(lambda: loop.jobs is not None, 20)
     yield loop
     stop.set()
     thread.join(30)
