@@ -12,6 +12,7 @@ resources:
   - serve-hpa.yaml
   - serve-pdb.yaml
   - trainer-deployment.yaml
+  - network-policy.yaml
 # The image built from the repository's Dockerfile; point newName at your registry.
 images:
   - name: lognn

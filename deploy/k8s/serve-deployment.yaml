@@ -26,10 +26,40 @@ spec:
       labels:
         app.kubernetes.io/name: lognn
         app.kubernetes.io/component: serve
+      # For annotation-driven Prometheus scrapes. /metrics needs the API token unless
+      # LOGNN_PUBLIC_ROUTES names metrics, and such a scrape sends none: set one of the two, or
+      # use deploy/monitoring/servicemonitor.yaml, which sends the token.
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8000"
+        prometheus.io/path: /metrics
     spec:
       # Kubernetes would otherwise set LOGNN_PORT=tcp://<ip>:80 and other LOGNN_* variables
       # for the Service named lognn, which the settings would read as theirs.
       enableServiceLinks: false
+      # The service calls no Kubernetes API, so the pod gets no token to leak.
+      automountServiceAccountToken: false
+      # One serving pod per node while nodes allow it, so that the PodDisruptionBudget keeps a
+      # pod serving through a node drain (two pods on one node would leave together); across
+      # zones where the nodes name one. pod-template-hash: a rolling update's new pods are
+      # spread among themselves, not counted against the old ones'.
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: DoNotSchedule
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: lognn
+              app.kubernetes.io/component: serve
+          matchLabelKeys: ["pod-template-hash"]
+        - maxSkew: 1
+          topologyKey: topology.kubernetes.io/zone
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: lognn
+              app.kubernetes.io/component: serve
+          matchLabelKeys: ["pod-template-hash"]
       # uvicorn drains in-flight requests for up to 15 s after SIGTERM; preStop adds 5 s first.
       terminationGracePeriodSeconds: 30
       securityContext:
@@ -118,13 +148,18 @@ spec:
             failureThreshold: 90
           # Ready once the active version is loaded and warmed up (33-76 s on that VM); until
           # then /allocate would answer with local-search only, so no traffic comes here.
+          # Overload is shed by admission (429), not by leaving the Service: a pod whose CPU is
+          # saturated may answer a probe late, and removing it would move its load onto the
+          # others, which then fail in turn. So a probe waits 5 s, and a pod leaves only after
+          # 6 misses in a row (a minute); becoming ready still takes one success.
           readinessProbe:
             httpGet:
               path: /readyz
               port: http
-            periodSeconds: 5
-            timeoutSeconds: 2
-            failureThreshold: 2
+            periodSeconds: 10
+            timeoutSeconds: 5
+            failureThreshold: 6
+            successThreshold: 1
           livenessProbe:
             httpGet:
               path: /healthz

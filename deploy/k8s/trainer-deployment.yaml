@@ -26,6 +26,8 @@ spec:
     spec:
       # As in serve-deployment.yaml: no LOGNN_* variables injected for the Service named lognn.
       enableServiceLinks: false
+      # As in serve-deployment.yaml: no Kubernetes API calls, so no token.
+      automountServiceAccountToken: false
       # A fine-tune stopped by SIGTERM leaves only staging files, which the next writer removes.
       terminationGracePeriodSeconds: 30
       securityContext:

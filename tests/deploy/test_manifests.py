@@ -165,6 +165,8 @@ def test_the_kustomization_lists_files_that_exist_and_parse():
             "Deployment",
             "Deployment",
             "HorizontalPodAutoscaler",
+            "NetworkPolicy",
+            "NetworkPolicy",
             "PersistentVolumeClaim",
             "PodDisruptionBudget",
             "Service",
@@ -197,7 +199,7 @@ def test_every_object_validates_against_the_kubernetes_schemas(version):
     for item in objects:
         # strict: an unknown or misspelt field is an error, not silently dropped by the API server
         kubernetes_validate.validate(item, version, strict=True)
-    assert len(objects) == 8
+    assert len(objects) == 10
 
 
 def test_the_schema_check_catches_a_misspelt_field():
@@ -279,6 +281,25 @@ def test_the_probes_ask_the_apps_routes_on_its_port(monkeypatch):
     assert probes["readiness"]["path"] == "/readyz" and probes["liveness"]["path"] == "/healthz"
     assert {probe["path"] for probe in probes.values()} <= get_routes()
     assert {resolve_port(container, probe["port"]) for probe in probes.values()} == {port}
+
+
+def test_readiness_outlasts_a_burst_of_slow_answers():
+    """Under load a pod answers probes late; it should shed load by admission (429), not leave
+    the Service after a couple of slow probes and move its load onto the others."""
+    readiness = main_container(workload("serve"), "serve")["readinessProbe"]
+    assert readiness["timeoutSeconds"] >= 5
+    assert readiness["failureThreshold"] >= 3
+    assert readiness["periodSeconds"] * readiness["failureThreshold"] >= 30
+    assert readiness.get("successThreshold", 1) == 1  # a warm pod still gets traffic at once
+
+
+def test_the_scrape_annotations_name_the_metrics_route_on_the_apps_port(monkeypatch):
+    serve = workload("serve")
+    annotations = serve["spec"]["template"]["metadata"]["annotations"]
+    port = settings_of(main_container(serve, "serve"), monkeypatch).port
+    assert annotations["prometheus.io/scrape"] == "true"
+    assert int(annotations["prometheus.io/port"]) == port
+    assert annotations["prometheus.io/path"] == "/metrics" in get_routes()
 
 
 def test_the_startup_allowance_covers_a_slow_model_load():
@@ -364,6 +385,17 @@ def test_the_autoscaler_scales_the_serving_deployment_on_cpu():
     assert main_container(workload("serve"), "serve")["resources"]["requests"]["cpu"]
 
 
+def test_serving_pods_spread_over_nodes_so_the_budget_protects_something():
+    """Two pods on one node leave together when it is drained, whatever the budget says."""
+    serve, trainer = workload("serve"), workload("trainer")
+    constraints = {c["topologyKey"]: c for c in pod_spec(serve)["topologySpreadConstraints"]}
+    by_node = constraints["kubernetes.io/hostname"]
+    assert by_node["whenUnsatisfiable"] == "DoNotSchedule" and by_node["maxSkew"] == 1
+    for constraint in constraints.values():
+        selector = constraint["labelSelector"]["matchLabels"]
+        assert selects(selector, serve) and not selects(selector, trainer)
+
+
 def test_the_disruption_budget_leaves_pods_serving():
     budget = one("PodDisruptionBudget")["spec"]
     minimum = one("HorizontalPodAutoscaler")["spec"]["minReplicas"]
@@ -387,6 +419,36 @@ def test_pods_run_as_the_images_user_on_a_read_only_root(program):
         assert context["capabilities"]["drop"] == ["ALL"]
         assert {mount_path(container, volume) for volume in scratch} == {"/tmp"}
         assert container["resources"]["requests"] and container["resources"]["limits"]
+
+
+@pytest.mark.parametrize("program", ["serve", "trainer"])
+def test_pods_get_no_service_account_token(program):
+    assert pod_spec(workload(program))["automountServiceAccountToken"] is False
+
+
+def policies_of(item: dict) -> list[dict]:
+    return [
+        policy
+        for policy in rendered()
+        if policy["kind"] == "NetworkPolicy" and selects(policy["spec"]["podSelector"]["matchLabels"], item)
+    ]
+
+
+def test_the_serving_pods_take_http_on_their_port_only_and_open_no_connection(monkeypatch):
+    serve = workload("serve")
+    container = main_container(serve, "serve")
+    (policy,) = policies_of(serve)
+    assert sorted(policy["spec"]["policyTypes"]) == ["Egress", "Ingress"]
+    assert policy["spec"]["egress"] == []
+    (rule,) = policy["spec"]["ingress"]
+    ports = {resolve_port(container, entry["port"]) for entry in rule["ports"]}
+    assert ports == {settings_of(container, monkeypatch).port}
+
+
+def test_the_trainer_takes_and_opens_no_connection():
+    (policy,) = policies_of(workload("trainer"))
+    assert sorted(policy["spec"]["policyTypes"]) == ["Egress", "Ingress"]
+    assert policy["spec"]["ingress"] == [] and policy["spec"]["egress"] == []
 
 
 @pytest.mark.parametrize("program", ["serve", "trainer"])
