@@ -2,7 +2,20 @@
 #   docker build -t lognn .
 #   docker run -p 8000:8000 -e LOGNN_API_TOKEN=... -e LOGNN_ADMIN_TOKEN=... lognn
 # Set both tokens: the image listens on every interface (docs/OPERATIONS.md, "Docker").
+#
+# The base is named by tag, not yet pinned by digest: the digest could not be looked up where
+# this file was last edited (no registry access), and an invented one would fail the build.
+# To pin it, and again to take the base's security fixes:
+#   docker buildx imagetools inspect python:3.11-slim --format '{{json .Manifest.Digest}}'
+# then write FROM python:3.11-slim@sha256:<that digest> (and the same in base.digest below).
 FROM python:3.11-slim
+
+# OCI annotations; version follows pyproject.toml (tests/test_docker.py checks it).
+LABEL org.opencontainers.image.title="lognn" \
+      org.opencontainers.image.description="Edge-computing offloading decisions from a link-output graph neural network (LOGNN), over HTTP" \
+      org.opencontainers.image.version="0.1.0" \
+      org.opencontainers.image.licenses="MIT" \
+      org.opencontainers.image.base.name="docker.io/library/python:3.11-slim"
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
@@ -10,6 +23,9 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
 # tini runs as PID 1: it forwards signals to the service and reaps the fine-tune job processes.
+# Its version is the base's Debian release's (DL3008): a pinned Debian revision fails the build
+# once the archive moves on, and the base image's tag already fixes the release.
+# hadolint ignore=DL3008
 RUN apt-get update \
     && apt-get install -y --no-install-recommends tini \
     && rm -rf /var/lib/apt/lists/*
@@ -25,7 +41,8 @@ COPY service ./service
 COPY clients ./clients
 COPY model_store ./model_store
 RUN pip install -c constraints.txt . \
-    && useradd --create-home --uid 10001 lognn \
+    && groupadd --gid 10001 lognn \
+    && useradd --create-home --uid 10001 --gid 10001 lognn \
     && rm -rf /app/model_store/jobs \
     && chown -R lognn:lognn /app/model_store
 
@@ -36,12 +53,13 @@ ENV LOGNN_HOST=0.0.0.0 \
     LOGNN_PORT=8000 \
     LOGNN_MODEL_STORE=/app/model_store
 
-USER lognn
+# Numeric, so that Kubernetes' runAsNonRoot can verify it without a runAsUser (DL3066).
+USER 10001:10001
 EXPOSE 8000
 
 # Healthy once the model is loaded and warmed up (/readyz), not merely when the process answers.
 HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
-    CMD python -c "import os, urllib.request; urllib.request.urlopen(f'http://127.0.0.1:{os.environ.get(\"LOGNN_PORT\", \"8000\")}/readyz', timeout=2)"
+    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen(f'http://127.0.0.1:{os.environ.get(\"LOGNN_PORT\", \"8000\")}/readyz', timeout=2)"]
 
 ENTRYPOINT ["/usr/bin/tini", "--"]
 CMD ["lognn", "serve"]

@@ -1,4 +1,5 @@
-"""The Docker image's recipe: locked dependencies, an init process, a readiness health check.
+"""The Docker image's recipe: locked dependencies, an init process, a readiness health check,
+a numeric non-root user and OCI labels.
 
 No Docker engine runs on the development machines, so these check the recipe itself.
 """
@@ -40,4 +41,20 @@ def test_the_image_runs_under_an_init_and_checks_readiness():
     )
     healthcheck = DOCKERFILE[DOCKERFILE.index("HEALTHCHECK") :]
     assert "/readyz" in healthcheck.split("\n\n")[0] and "/healthz" not in healthcheck.split("\n\n")[0]
-    assert "USER lognn" in DOCKERFILE
+
+
+def test_the_image_runs_as_its_own_numeric_user():
+    """Numeric, so that Kubernetes' runAsNonRoot can tell it is not root without a runAsUser."""
+    uid = re.search(r"useradd\b.*--uid (\d+)", DOCKERFILE).group(1)
+    gid = re.search(r"groupadd\b.*--gid (\d+)", DOCKERFILE).group(1)
+    (user,) = re.findall(r"^USER (\S+)$", DOCKERFILE, re.M)
+    assert user == f"{uid}:{gid}" and int(uid) != 0
+
+
+def test_the_oci_labels_agree_with_the_package():
+    project = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["project"]
+    labels = dict(re.findall(r"org\.opencontainers\.image\.([\w.]+)=\"([^\"]*)\"", DOCKERFILE))
+    assert labels["version"] == project["version"]
+    assert labels["licenses"] == project["license"]["text"]
+    (base,) = re.findall(r"^FROM (\S+)$", DOCKERFILE, re.M)
+    assert labels["base.name"].endswith(base.split("@")[0])

@@ -5,6 +5,9 @@ apiVersion: v1
 kind: ConfigMap
 metadata:
   name: lognn-settings
+  # Checks of checkov (checkov -d deploy) that do not apply here, each with its reason.
+  annotations:
+    checkov.io/skip1: CKV_K8S_21=namespace-agnostic on purpose; set it in kustomization.yaml or with -n (docs/DEPLOY.md)
   labels:
     app.kubernetes.io/name: lognn
 data:

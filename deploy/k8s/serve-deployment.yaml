@@ -4,6 +4,13 @@ apiVersion: apps/v1
 kind: Deployment
 metadata:
   name: lognn
+  # Checks of checkov (checkov -d deploy) that do not apply here, each with its reason.
+  annotations:
+    checkov.io/skip1: CKV_K8S_21=namespace-agnostic on purpose; set it in kustomization.yaml or with -n (docs/DEPLOY.md)
+    checkov.io/skip2: CKV_K8S_14=the tag is set by kustomization.yaml's images (kustomize edit set image)
+    checkov.io/skip3: CKV_K8S_43=the digest of an image you build is known only after the push; set it with kustomize edit set image, naming REGISTRY/lognn@sha256:DIGEST (docs/DEPLOY.md)
+    checkov.io/skip4: CKV_K8S_15=IfNotPresent suits an immutable tag or digest; Always adds a registry round trip to every start and fails when the registry is down
+    checkov.io/skip5: CKV_K8S_35=the service reads its tokens from LOGNN_API_TOKEN and LOGNN_ADMIN_TOKEN only; the pod shows them to no other process
   labels:
     app.kubernetes.io/name: lognn
     app.kubernetes.io/component: serve

@@ -6,6 +6,13 @@ apiVersion: apps/v1
 kind: Deployment
 metadata:
   name: lognn-trainer
+  # Checks of checkov (checkov -d deploy) that do not apply here, each with its reason.
+  annotations:
+    checkov.io/skip1: CKV_K8S_21=namespace-agnostic on purpose; set it in kustomization.yaml or with -n (docs/DEPLOY.md)
+    checkov.io/skip2: CKV_K8S_14=the tag is set by kustomization.yaml's images (kustomize edit set image)
+    checkov.io/skip3: CKV_K8S_43=the digest of an image you build is known only after the push; set it with kustomize edit set image, naming REGISTRY/lognn@sha256:DIGEST (docs/DEPLOY.md)
+    checkov.io/skip4: CKV_K8S_15=IfNotPresent suits an immutable tag or digest; Always adds a registry round trip to every start and fails when the registry is down
+    checkov.io/skip5: CKV_K8S_9=the trainer takes no traffic (no Service selects it), so readiness means nothing; liveness restarts a hung one
   labels:
     app.kubernetes.io/name: lognn
     app.kubernetes.io/component: trainer
