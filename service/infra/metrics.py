@@ -1,6 +1,6 @@
 """Prometheus metrics of one app instance, in its own registry (so tests can build many apps).
 
-docs/OPERATIONS.md lists every series and has a Grafana dashboard that uses them.
+docs/OPERATIONS.md lists every series; deploy/monitoring's dashboard and alert rules query them.
 """
 
 from __future__ import annotations
