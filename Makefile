@@ -9,7 +9,7 @@ TORCH_PIP_FLAGS ?=
 
 REPLICAS ?= 3
 
-.PHONY: serve replicas test test-all lint install bench-quality bench-http bench-paper clean
+.PHONY: serve replicas test test-all test-pythons lint install bench-quality bench-http bench-paper clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,18 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -m "slow or not slow"
 
+# The fast tier on every supported interpreter installed here (pyproject.toml: 3.11-3.13),
+# each in a virtual environment of its own; an interpreter that is absent is named, not run.
+SUPPORTED_PYTHONS := python3.11 python3.12 python3.13
+test-pythons:
+	@for python in $(SUPPORTED_PYTHONS); do \
+		if command -v $$python >/dev/null; then \
+			$(MAKE) test PYTHON=$$python VENV=.venv-$$python || exit 1; \
+		else \
+			echo "$$python: not installed, skipped"; \
+		fi; \
+	done
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
@@ -54,4 +66,4 @@ bench-paper: $(STAMP)
 	$(BIN)/lognn bench paper
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .venv-python3.* .pytest_cache

@@ -81,6 +81,18 @@ def test_every_documented_command_parses(document, arguments):
     assert parses(arguments) is None, f"{document}: lognn {' '.join(arguments)}: {parses(arguments)}"
 
 
+def test_every_documented_activation_names_a_version_the_shipped_store_has():
+    """A reader trying the docs on a fresh store has only the shipped versions to activate."""
+    shipped = {path.name for path in (REPO_ROOT / "model_store" / "versions").iterdir() if path.is_dir()}
+    activated = [
+        (document, arguments[arguments.index("--activate") + 1])
+        for document, arguments in COMMANDS
+        if arguments[0] == "models" and "--activate" in arguments
+    ]
+    assert activated and shipped
+    assert [(document, version) for document, version in activated if version not in shipped] == []
+
+
 def test_a_misspelt_flag_is_caught():
     assert parses(["bench", "quality", "--local-search-budgett", "1"]) is not None
     assert parses(["serve", "--port", "8000"]) is None
