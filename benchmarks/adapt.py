@@ -129,7 +129,6 @@ def register(kinds: argparse._SubParsersAction) -> None:
     parser = kinds.add_parser(
         "adapt",
         help="fine-tune a paper-only model on one family's traffic, through the gate",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--base", type=Path, help="checkpoint of the base model (default: train a paper-only one)")
     parser.add_argument("--base-steps", type=int, default=3000, help="steps of the paper-only base trained here")

@@ -279,7 +279,6 @@ def register(kinds: argparse._SubParsersAction) -> None:
     parser = kinds.add_parser(
         "quality",
         help="delay of the learned allocator by scenario family, beside local search and the paper",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--quick", action="store_true", help="4 cells per family and 4 paper sizes, 5 instances each")
     parser.add_argument("--model-store", type=Path, help="model store directory (default: the shipped one)")

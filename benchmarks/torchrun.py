@@ -284,7 +284,6 @@ def register(kinds: argparse._SubParsersAction) -> None:
     parser = kinds.add_parser(
         "torchrun",
         help="train one small config with 1 process and with K under torchrun: wall time, held-out delay",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--processes", type=int, default=2, help="processes of the torchrun run")
     parser.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="optimiser steps of the single-process run")

@@ -27,9 +27,13 @@ log = logging.getLogger(__name__)
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("serve", help="run the allocation service (settings: LOGNN_* variables)")
-    parser.add_argument("--host", help="override LOGNN_HOST")
-    parser.add_argument("--port", type=int, help="override LOGNN_PORT")
-    parser.add_argument("--model-store", help="override LOGNN_MODEL_STORE")
+    # Unset flags leave the setting to LOGNN_*, so the help names the setting's own default.
+    fields = Settings.model_fields
+    parser.add_argument("--host", help=f"address to listen on (default: $LOGNN_HOST, else {fields['host'].default})")
+    parser.add_argument("--port", type=int, help=f"port to listen on (default: $LOGNN_PORT, else {fields['port'].default})")
+    parser.add_argument(
+        "--model-store", help="the live store (default: $LOGNN_MODEL_STORE, else $XDG_STATE_HOME/lognn/store)"
+    )
     parser.set_defaults(handler=serve)
 
 

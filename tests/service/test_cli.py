@@ -33,6 +33,29 @@ def test_every_flag_has_help_and_the_help_shows_defaults(name, parser):
     assert isinstance(parser.formatter_class(name), argparse.ArgumentDefaultsHelpFormatter)
 
 
+def stated_help(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """Each flag's help as the parser prints it, defaults expanded."""
+    formatter = parser._get_formatter()
+    return {
+        "/".join(action.option_strings) or action.dest: formatter._expand_help(action)
+        for action in parser._actions
+        if action.help and not isinstance(action, argparse._SubParsersAction)
+    }
+
+
+@pytest.mark.parametrize("name, parser", ALL, ids=[name for name, _ in ALL])
+def test_a_default_is_stated_once_and_none_is_never_one(name, parser):
+    stated = stated_help(parser)
+    assert [flag for flag, text in stated.items() if text.count("(default") > 1] == []
+    assert [flag for flag, text in stated.items() if "(default: None)" in text or "(default: False)" in text] == []
+
+
+def test_serve_help_names_the_settings_defaults():
+    stated = stated_help(dict(ALL)["lognn serve"])
+    assert stated["--host"].endswith("(default: $LOGNN_HOST, else 127.0.0.1)")
+    assert stated["--port"].endswith("(default: $LOGNN_PORT, else 8000)")
+
+
 def test_help_text_names_the_defaults():
     help_text = " ".join(dict(ALL)["lognn simulate"].format_help().split())
     assert "--steps STEPS" in help_text and "(default: 80)" in help_text
