@@ -377,15 +377,18 @@ class LognnClient(_Base):
         timeout: float = 600.0,
         progress: ProgressCallback | None = None,
     ) -> Job:
-        """Poll until the job finishes; ``progress(job)`` sees every polled state.
+        """Poll until the job finishes; ``progress(job)`` sees each state once, when a poll
+        finds the job changed (so a printing callback does not repeat ``running 0/20``).
 
         Raises :class:`WaitTimeout` (carrying the last state) after ``timeout`` seconds.
         """
         deadline = time.monotonic() + timeout
+        reported: Job | None = None
         while True:
             job = self.get_job(job_id)
-            if progress is not None:
+            if progress is not None and job != reported:
                 progress(job)
+                reported = job
             if job.finished:
                 return job
             remaining = deadline - time.monotonic()
@@ -516,12 +519,14 @@ class AsyncLognnClient(_Base):
         progress: Callable[[Job], Any | Awaitable[Any]] | None = None,
     ) -> Job:
         deadline = time.monotonic() + timeout
+        reported: Job | None = None
         while True:
             job = await self.get_job(job_id)
-            if progress is not None:
+            if progress is not None and job != reported:
                 outcome = progress(job)
                 if inspect.isawaitable(outcome):
                     await outcome
+                reported = job
             if job.finished:
                 return job
             remaining = deadline - time.monotonic()

@@ -374,6 +374,40 @@ def test_wait_for_job_reports_progress_until_finished():
     assert client.sleeps == [0.25, 0.25]
 
 
+def test_wait_for_job_reports_a_state_once_however_often_it_is_polled():
+    states = iter([job_body("running", 0)] * 3 + [job_body("running", 2)] * 2 + [job_body("succeeded", 4)])
+    client = client_for(lambda request: httpx.Response(200, json=next(states)))
+    seen = []
+    client.wait_for_job("j1", poll_interval=0.25, timeout=60, progress=seen.append)
+    assert [(j.status, j.progress.step) for j in seen] == [("running", 0), ("running", 2), ("succeeded", 4)]
+    assert len(client.sleeps) == 5  # every poll happened; only the changes were reported
+
+
+def test_async_wait_for_job_reports_a_state_once_too():
+    states = iter([job_body("running", 1)] * 3 + [job_body("rejected", 4)])
+
+    async def scenario() -> list[str]:
+        http = httpx.AsyncClient(
+            transport=httpx.MockTransport(lambda request: httpx.Response(200, json=next(states))), base_url="http://s"
+        )
+        client = AsyncLognnClient(http_client=http)
+
+        async def no_sleep(seconds):
+            pass
+
+        client._sleep = no_sleep
+        seen = []
+
+        async def on_progress(job):
+            seen.append(job.status)
+
+        await client.wait_for_job("j1", poll_interval=0.1, progress=on_progress)
+        await http.aclose()
+        return seen
+
+    assert asyncio.run(scenario()) == ["running", "rejected"]
+
+
 def test_wait_for_job_times_out_with_the_last_state():
     client = client_for(lambda request: httpx.Response(200, json=job_body("running", 1)))
     with pytest.raises(WaitTimeout) as caught:
