@@ -22,6 +22,7 @@ from pydantic_core import ErrorDetails
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model_store import CorruptVersion, UnknownVersion
+from service.core.wording import counted
 from service.jobs import JobConflict, JobFinished, StoreUnwritable, TooFewScenarios, UnknownJob
 from service.serving.runtime import WriterUnavailable
 
@@ -44,7 +45,13 @@ STATUS_CODES = {
 
 
 class ApiError(Exception):
-    """An error answer: HTTP status, machine code, human message, per-field details."""
+    """An error answer: HTTP status, machine code, human message, per-field details.
+
+    The one rule of ``details``: an entry per request field at fault, each naming it; an error
+    no field is at fault for (a token, a route, a job's state, malformed JSON, an unanswerable
+    cell) has ``[]``. Entries without a field are dropped here, so no path can send
+    ``{"field": null}``; the message still counts every problem.
+    """
 
     def __init__(
         self,
@@ -59,7 +66,7 @@ class ApiError(Exception):
         self.status = status
         self.code = code or STATUS_CODES.get(status, "error")
         self.message = message
-        self.details = list(details)
+        self.details = [detail for detail in details if detail.get("field") is not None]
         self.headers = headers or {}
 
 
@@ -67,7 +74,7 @@ def invalid(problems: list[tuple[str | None, str]], status: int = 422, code: str
     """One error for a list of ``(field, message)`` problems; the first one leads the message."""
     details = [{"field": field, "message": message} for field, message in problems]
     lead = problems[0][1]
-    message = lead if len(problems) == 1 else f"{lead} (and {len(problems) - 1} more problems)"
+    message = lead if len(problems) == 1 else f"{lead} (and {counted(len(problems) - 1, 'more problem')})"
     return ApiError(status, message, code=code, details=details)
 
 

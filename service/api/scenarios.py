@@ -18,6 +18,7 @@ from service.api.errors import ApiError, invalid
 from service.api.schemas import AllocateRequest, UserIn
 from service.core.problem import NumericalRangeError, Params, Scenario
 from service.core.problem.types import stable_order
+from service.core.wording import counted
 from service.infra.settings import Settings
 from service.solvers import SolveRequest
 
@@ -209,9 +210,9 @@ def _dense_shape_problems(
 ) -> list[tuple[str | None, str]]:
     field = f"{prefix}channel_gains"
     if len(gains) != users:
-        return [(field, f"{field} has {len(gains)} rows, expected {users} (one per user)")]
+        return [(field, f"{field} has {counted(len(gains), 'row')}, expected {users} (one per user)")]
     return [
-        (f"{field}[{i}]", f"{field} row {i} has {len(row)} values, expected {servers} (one per server)")
+        (f"{field}[{i}]", f"{field} row {i} has {counted(len(row), 'value')}, expected {servers} (one per server)")
         for i, row in enumerate(gains)
         if len(row) != servers
     ]
@@ -274,4 +275,5 @@ def check_solver(name: str, known: list[str], field: str = "solver") -> None:
 
 
 def bad_request(message: str, status: int = 422, code: str | None = None) -> ApiError:
-    return ApiError(status, message, code=code, details=[{"field": None, "message": message}])
+    """An error of the whole body, which no field is at fault for: no details."""
+    return ApiError(status, message, code=code)

@@ -279,9 +279,9 @@ class ReadinessOut(BaseModel):
 
 
 class ErrorDetail(BaseModel):
-    """One problem with the request."""
+    """One problem with a field of the request."""
 
-    field: str | None = Field(None, description="the request field, e.g. users[2].task_size; null for the whole body")
+    field: str = Field(description="the request field at fault, e.g. users[2].task_size")
     message: str = Field(description="what is wrong with it")
 
 

@@ -30,7 +30,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     # Unset flags leave the setting to LOGNN_*, so the help names the setting's own default.
     fields = Settings.model_fields
     parser.add_argument("--host", help=f"address to listen on (default: $LOGNN_HOST, else {fields['host'].default})")
-    parser.add_argument("--port", type=int, help=f"port to listen on (default: $LOGNN_PORT, else {fields['port'].default})")
+    parser.add_argument(
+        "--port", type=int, help=f"port to listen on (default: $LOGNN_PORT, else {fields['port'].default})"
+    )
     parser.add_argument(
         "--model-store", help="the live store (default: $LOGNN_MODEL_STORE, else $XDG_STATE_HOME/lognn/store)"
     )

@@ -28,4 +28,3 @@ def test_the_metrics_table_names_the_exposed_series(client):
     assert documented
     assert documented - exposed == set()
     assert {family(name) for name in exposed if name.startswith("lognn_")} <= documented
-

@@ -74,8 +74,8 @@ def field_pattern(expected: str) -> re.Pattern:
 
 
 def check_allocate_answer(body: dict, status: int, answer: dict, prefix: str = "") -> str | None:
-    """The verdict on one /allocate answer: None when it is a sound 200 or a 422 that names a
-    real field of the body; else what is wrong. Any 5xx or other status is wrong. ``prefix``
+    """The verdict on one /allocate answer: None when it is a sound 200 or a 422 whose details name
+    only real fields of the body; else what is wrong. Any 5xx or other status is wrong. ``prefix``
     is the cell's place in a batch (``cells[2].``), which every named field must start with."""
     if status == 200:
         problems = judge(body, answer)
@@ -83,12 +83,11 @@ def check_allocate_answer(body: dict, status: int, answer: dict, prefix: str = "
     if status != 422:
         return f"status {status}: {answer}"
     error = answer.get("error", {})
+    # details may be [] (the whole body at fault), but an entry always names a field
     fields = [detail.get("field") for detail in error.get("details", [])]
-    if not error.get("message") or not fields:
-        return f"a 422 without a message or details: {answer}"
+    if not error.get("message") or None in fields:
+        return f"a 422 without a message, or with a detail naming no field: {answer}"
     unknown = [
-        field
-        for field in fields
-        if field is not None and not (field.startswith(prefix) and field_exists(body, field.removeprefix(prefix)))
+        field for field in fields if not (field.startswith(prefix) and field_exists(body, field.removeprefix(prefix)))
     ]
     return f"a 422 naming fields not in the body: {unknown}" if unknown else None

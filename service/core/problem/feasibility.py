@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import torch
 
+from ..wording import counted
 from .objective import DelayReport, evaluate, kkt_cpu_split, others_at_server, transmission_rates, user_delays
 from .physics import rate
 from .segment import segment_argmax, segment_max, segment_sum
@@ -30,10 +31,10 @@ _NAMED = 5
 
 
 def _named(kind: str, indices: list[int], describe: Callable[[int], str]) -> list[str]:
-    """Messages for the first offenders of one kind, and a count of the rest."""
+    """Messages for the first offenders of one kind (a singular noun), and a count of the rest."""
     messages = [describe(i) for i in indices[:_NAMED]]
     if len(indices) > _NAMED:
-        messages.append(f"... and {len(indices) - _NAMED} more {kind}")
+        messages.append(f"... and {counted(len(indices) - _NAMED, 'more ' + kind)}")
     return messages
 
 
@@ -80,23 +81,23 @@ def checked_report(
     users, servers, n = scenario.link_user, scenario.link_server, scenario.num_users
     offload_sum = segment_sum(allocation.offload, users, n) + allocation.local_offload
     bad = torch.nonzero(~((offload_sum - 1).abs() <= tol)).flatten().tolist()
-    problems += _named("users", bad, lambda i: f"user {i} offload sums to {float(offload_sum[i])!r}, expected 1")
+    problems += _named("user", bad, lambda i: f"user {i} offload sums to {float(offload_sum[i])!r}, expected 1")
     no_cpu = torch.nonzero((allocation.local_offload > 0) & (scenario.local_cpu <= 0)).flatten().tolist()
-    problems += _named("users", no_cpu, lambda i: f"user {i} has a local share but no local CPU")
+    problems += _named("user", no_cpu, lambda i: f"user {i} has a local share but no local CPU")
     p_max = scenario.params.p_max
     power_sum = segment_sum(allocation.power, users, n)
     bad = torch.nonzero(power_sum > p_max * (1 + tol)).flatten().tolist()
-    problems += _named("users", bad, lambda i: f"user {i} power sums to {float(power_sum[i])!r} > p_max {p_max!r}")
+    problems += _named("user", bad, lambda i: f"user {i} power sums to {float(power_sum[i])!r} > p_max {p_max!r}")
     cpu_sum = segment_sum(allocation.cpu_share, servers, scenario.num_servers)
     bad = torch.nonzero(cpu_sum > scenario.cpu * (1 + tol)).flatten().tolist()
     problems += _named(
-        "servers", bad, lambda j: f"server {j} cpu sums to {float(cpu_sum[j])!r} > capacity {float(scenario.cpu[j])!r}"
+        "server", bad, lambda j: f"server {j} cpu sums to {float(cpu_sum[j])!r} > capacity {float(scenario.cpu[j])!r}"
     )
     report = evaluate(scenario, allocation)
     delay = report.per_user
     bad = torch.nonzero(~torch.isfinite(delay)).flatten().tolist()
     problems += _named(
-        "users",
+        "user",
         bad,
         lambda i: (
             f"user {i} has delay {float(delay[i])!r} (a share on a link "

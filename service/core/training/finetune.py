@@ -20,6 +20,7 @@ from service.core.evaluation import measure_all, model_allocator
 from service.core.model import LOGNN
 from service.core.postprocess import DEFAULT_PIPELINE
 from service.core.problem import Scenario
+from service.core.wording import counted
 
 from .config import TrainConfig
 from .distributed import ProcessGroup, World, rank_config, shard
@@ -246,7 +247,7 @@ def fine_tune(
     the same outcome; the caller publishes from rank 0 alone."""
     candidate = copy.deepcopy(base)
     if len(held_out) < gate.min_held_out:
-        reason = f"{len(held_out)} held-out scenarios, the gate needs at least {gate.min_held_out}"
+        reason = f"{counted(len(held_out), 'held-out scenario')}, the gate needs at least {gate.min_held_out}"
         report = GateReport(len(held_out), math.nan, math.nan, math.nan, {}, False, reason)
         return FineTuneOutcome(candidate, report, None)
     world = group.world if group is not None else World()

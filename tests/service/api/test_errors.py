@@ -5,7 +5,7 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from model_store import CorruptVersion
-from service.api.errors import ERROR_ANSWERS, install_handlers
+from service.api.errors import ERROR_ANSWERS, ApiError, install_handlers, invalid
 from service.infra.settings import Settings
 from service.jobs import JobConflict, StoreUnwritable, TooFewScenarios, UnknownJob
 from service.serving.runtime import WriterUnavailable
@@ -48,3 +48,39 @@ def test_an_entry_with_a_field_names_it_in_the_details(raising):
     answer = raising.get("/raise/3", params={"kind": TooFewScenarios.__name__})
     assert answer.status_code == 422
     assert answer.json()["error"]["details"] == [{"field": "scenarios", "message": "why"}]
+
+
+@pytest.mark.parametrize(
+    "problems, message",
+    [
+        ([("a", "a is wrong")], "a is wrong"),
+        ([("a", "a is wrong"), ("b", "b is wrong")], "a is wrong (and 1 more problem)"),
+        ([("a", "a is wrong"), ("b", "b is wrong"), ("c", "c is wrong")], "a is wrong (and 2 more problems)"),
+    ],
+)
+def test_the_message_counts_the_other_problems_in_the_right_number(problems, message):
+    assert invalid(problems).message == message
+
+
+def test_details_name_a_field_or_are_empty_never_a_null_field():
+    """One rule: an entry per field at fault; no field at fault, no entry."""
+    mixed = invalid([(None, "the body is not valid JSON"), ("users[0].task_size", "users[0].task_size is required")])
+    assert mixed.details == [{"field": "users[0].task_size", "message": "users[0].task_size is required"}]
+    assert mixed.message == "the body is not valid JSON (and 1 more problem)"
+    assert invalid([(None, "no solver found a feasible answer")], code="unanswerable").details == []
+    assert ApiError(404, "no route", details=[{"field": None, "message": "no route"}]).details == []
+
+
+def test_the_body_wide_errors_answer_with_empty_details(raising):
+    """A route, a body that is not JSON and an unanswerable state all answer ``details: []``."""
+    app = raising.app
+
+    @app.post("/echo")
+    async def echo(body: dict) -> dict:
+        return body
+
+    not_json = raising.post("/echo", content=b"{", headers={"content-type": "application/json"})
+    no_route = raising.get("/nowhere")
+    for answer in (not_json, no_route):
+        assert answer.json()["error"]["details"] == [], answer.json()
+    assert not_json.status_code == 422 and no_route.status_code == 404

@@ -71,7 +71,7 @@ def test_finetune_validation_names_the_scenario_and_field(client):
     assert response.status_code == 422
     assert response.json()["error"]["details"][0] == {
         "field": "scenarios[1].channel_gains[1]",
-        "message": "scenarios[1].channel_gains row 1 has 1 values, expected 2 (one per server)",
+        "message": "scenarios[1].channel_gains row 1 has 1 value, expected 2 (one per server)",
     }
     too_many = client.post("/finetune", json={"scenarios": [good, good], "steps": 10**6})
     assert too_many.status_code == 422 and too_many.json()["error"]["details"][0]["field"] == "steps"

@@ -32,13 +32,13 @@ INVALID = [
         "short row",
         edited(lambda b: b["channel_gains"][1].pop()),
         "channel_gains[1]",
-        "channel_gains row 1 has 1 values, expected 2",
+        "channel_gains row 1 has 1 value, expected 2",
     ),
     (
         "missing row",
         edited(lambda b: b["channel_gains"].pop()),
         "channel_gains",
-        "channel_gains has 1 rows, expected 2",
+        "channel_gains has 1 row, expected 2",
     ),
     ("both link forms", edited(lambda b: b.update(links=[])), "links", "exactly one of channel_gains and links"),
     ("no link form", edited(lambda b: b.pop("channel_gains")), "channel_gains", "is required"),
@@ -166,7 +166,10 @@ def test_invalid_input_is_422_naming_field_and_problem(client, body, field, mess
     error = response.json()["error"]
     assert error["code"] == "invalid_input"
     assert message in error["message"]
-    assert any(detail["field"] == field and message in detail["message"] for detail in error["details"])
+    if field is None:  # the whole body is at fault, no field: no details (docs/API.md, "Errors")
+        assert error["details"] == []
+    else:
+        assert any(detail["field"] == field and message in detail["message"] for detail in error["details"])
     assert response.headers["X-Model-Version"] == "1"
 
 
@@ -208,7 +211,9 @@ def test_malformed_json_is_a_4xx_never_a_500(client, raw, field, message):
     assert response.status_code == 422, response.text
     error = response.json()["error"]
     assert message in error["message"] or any(message in d["message"] for d in error["details"])
-    if field is not None:
+    if field is None:
+        assert error["details"] == []
+    else:
         assert any(detail["field"] == field for detail in error["details"])
 
 

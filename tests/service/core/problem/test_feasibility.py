@@ -60,11 +60,13 @@ def test_offload_sums_within_the_tolerance_pass():
     assert feasibility_violations(hand_cell(), changed(offload=(0, 1 - 1e-6))) != []
 
 
-def test_many_offenders_are_counted_not_listed():
-    cell = Scenario.from_links([1.0] * 8, [1.0], list(range(8)), [0] * 8, [1.0] * 8)
-    half = torch.full((8,), 0.5, dtype=torch.float64)
-    problems = feasibility_violations(cell, Allocation(half, half / 8, half / 4, torch.zeros(8, dtype=torch.float64)))
-    assert problems == [f"user {i} offload sums to 0.5, expected 1" for i in range(5)] + ["... and 3 more users"]
+@pytest.mark.parametrize("users, rest", [(8, "... and 3 more users"), (6, "... and 1 more user")])
+def test_many_offenders_are_counted_not_listed(users, rest):
+    cell = Scenario.from_links([1.0] * users, [1.0], list(range(users)), [0] * users, [1.0] * users)
+    half = torch.full((users,), 0.5, dtype=torch.float64)
+    zeros = torch.zeros(users, dtype=torch.float64)
+    problems = feasibility_violations(cell, Allocation(half, half / users, half / 4, zeros))
+    assert problems == [f"user {i} offload sums to 0.5, expected 1" for i in range(5)] + [rest]
 
 
 def garbage(rng: random.Random, size: int, extreme: bool = True) -> torch.Tensor:

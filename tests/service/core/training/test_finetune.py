@@ -36,7 +36,7 @@ def test_too_few_held_out_scenarios_are_refused_before_training():
     config = fine_tune_config(steps=5, learning_rate=1e-3, seed=0, threads=1, train_count=4)
     outcome = fine_tune(base, cells("paper", 4, 3), cells("paper", 1, 4), config, gate=GATE)
     assert not outcome.accepted and outcome.best_step is None
-    assert outcome.report.reason == "1 held-out scenarios, the gate needs at least 2"
+    assert outcome.report.reason == "1 held-out scenario, the gate needs at least 2"
     record = outcome.report.as_record()
     assert record["decision"] == "rejected" and record["active"] is None  # JSON has no NaN
 
