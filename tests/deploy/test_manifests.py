@@ -465,3 +465,15 @@ def test_no_service_links_leak_into_the_settings(program):
     in every pod of the namespace for the Service named lognn: the trainer, which sets no
     LOGNN_PORT itself, would fail to read its settings."""
     assert pod_spec(workload(program))["enableServiceLinks"] is False
+
+
+def test_every_skipped_scanner_check_carries_its_reason():
+    """checkov reads ``checkov.io/skipN: CHECK=reason``; a skip without a reason hides a finding."""
+    skips = [
+        (item["metadata"]["name"], value)
+        for item in [*rendered(), *documents(EXAMPLE_SECRET)]
+        for key, value in item["metadata"].get("annotations", {}).items()
+        if key.startswith("checkov.io/skip")
+    ]
+    assert skips
+    assert [(name, value) for name, value in skips if not re.fullmatch(r"CKV_K8S_\d+=[^=]{20,}", value)] == []
