@@ -1,6 +1,8 @@
 """Python client for the LOGNN allocation service, free of the service's heavy dependencies.
 
-Only httpx and pydantic are needed: this package never imports torch.
+Only httpx and pydantic are needed (numpy and matplotlib for the simulated cell: the
+``simulate`` extra of the ``lognn-client`` distribution, clients/pyproject.toml): this package
+never imports torch.
 
 >>> from clients import LognnClient, AllocateRequest
 >>> with LognnClient(base_url="http://127.0.0.1:8000") as client:   # doctest: +SKIP
@@ -14,15 +16,19 @@ from clients.errors import (
     ApiError,
     Conflict,
     Forbidden,
+    InvalidRequest,
     LognnError,
     NotFound,
+    NoWriter,
     Overloaded,
     PayloadTooLarge,
     ResponseFormatError,
     ServerError,
+    StoreUnwritable,
+    Timeout,
     TransportError,
     Unauthorized,
-    ValidationError,
+    Unavailable,
     WaitTimeout,
 )
 from clients.models import (
@@ -63,6 +69,7 @@ __all__ = [
     "FinetuneRequest",
     "Forbidden",
     "Health",
+    "InvalidRequest",
     "Job",
     "JobProgress",
     "JobValidation",
@@ -72,6 +79,7 @@ __all__ = [
     "LognnError",
     "ModelList",
     "ModelVersion",
+    "NoWriter",
     "NotFound",
     "Overloaded",
     "Params",
@@ -79,11 +87,13 @@ __all__ = [
     "ResponseFormatError",
     "Server",
     "ServerError",
+    "StoreUnwritable",
+    "Timeout",
     "TransportError",
     "Unauthorized",
+    "Unavailable",
     "User",
     "UserDelay",
-    "ValidationError",
     "WaitTimeout",
     "WarmStart",
 ]

@@ -1,5 +1,7 @@
 """Client commands of the ``lognn`` console script: allocate, finetune, models, health, simulate.
 
+The service's ``lognn`` (service/cli.py) registers them beside its own; :func:`main` is the
+``lognn`` of the ``lognn-client`` distribution (clients/pyproject.toml), which has these alone.
 Every command talks to a running service (``--url``, default ``$LOGNN_URL`` or
 http://127.0.0.1:8000) with the bearer tokens from ``--token``/``--admin-token`` or
 ``$LOGNN_API_TOKEN``/``$LOGNN_ADMIN_TOKEN``. Exit codes: 0 done, 1 the service refused or the
@@ -13,7 +15,8 @@ import json
 import math
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +34,7 @@ from clients.models import (
 )
 
 Handler = Callable[[argparse.Namespace], int]
+DISTRIBUTION = "lognn-client"
 
 
 def make_client(args: argparse.Namespace) -> LognnClient:
@@ -51,7 +55,7 @@ def _connection_options() -> argparse.ArgumentParser:
         help="bearer token for /finetune and activation (default: --token)",
     )
     group.add_argument("--timeout", type=float, default=30.0, help="seconds per HTTP request")
-    group.add_argument("--retries", type=int, default=3, help="retries on 429/503")
+    group.add_argument("--retries", type=int, default=3, help="retries on a refused connection or a 429/503")
     return parent
 
 
@@ -70,6 +74,9 @@ def _guarded(handler: Callable[[argparse.Namespace, LognnClient], int]) -> Handl
         except LognnError as error:
             print(f"error: {error}", file=sys.stderr)
             return 1
+        except ImportError as error:  # numpy or matplotlib: lognn-client installed without its extra
+            print(f"error: {error}; pip install 'lognn-client[simulate]'", file=sys.stderr)
+            return 2
 
     return run
 
@@ -580,3 +587,39 @@ def _simulate(args: argparse.Namespace, client: LognnClient) -> int:
     print(f"# summary {json.dumps(summary)}")
     print(f"# wrote {csv_path} and {png_path}")
     return 0
+
+
+# --- the lognn-client console script ----------------------------------------------------
+
+
+class ClientParser(argparse.ArgumentParser):
+    """A parser whose help lists each flag's default; its subparsers are ClientParsers too
+    (``add_subparsers`` builds them with the parent's class)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def version_text() -> str:
+    try:
+        version = metadata.version(DISTRIBUTION)
+    except metadata.PackageNotFoundError:  # the service's install, which carries this package
+        version = "unknown (not installed as lognn-client)"
+    return f"lognn {version} ({DISTRIBUTION})"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = ClientParser(prog="lognn", description="client commands of the LOGNN allocation service")
+    parser.add_argument("--version", action="version", version=version_text(), help="print the version and exit")
+    register(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.handler(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

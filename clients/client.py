@@ -1,9 +1,12 @@
 """Sync and async HTTP clients for the LOGNN allocation service (docs/API.md).
 
 Both clients share one description of every endpoint (:class:`_Call`) and one error and
-retry policy (:class:`_Policy`); they differ only in how they wait and send. A 429 or 503
-answer is retried up to ``retries`` times, waiting what ``Retry-After`` says (else an
-exponential backoff), never longer than ``max_backoff`` per wait.
+retry policy (:class:`_Policy`); they differ only in how they wait and send. A request is
+resent up to ``retries`` times when nothing came of it: a connection that could not be made,
+or a 429 or 503 answer (the service did nothing). An idempotent request is also resent when
+the connection broke after it went out. Each wait is what ``Retry-After`` says plus jitter,
+else an exponential backoff with full jitter; a ``Retry-After`` longer than ``max_backoff`` is
+not waited out but raised, carrying it.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import asyncio
 import email.utils
 import inspect
 import math
+import random
 import time
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
@@ -22,7 +26,16 @@ from urllib.parse import quote
 import httpx
 import pydantic
 
-from clients.errors import ApiError, Overloaded, ResponseFormatError, TransportError, WaitTimeout, error_class
+from clients.errors import (
+    ApiError,
+    InvalidRequest,
+    ResponseFormatError,
+    Timeout,
+    TransportError,
+    Unavailable,
+    WaitTimeout,
+    error_class,
+)
 from clients.models import (
     AllocateRequest,
     AllocateResponse,
@@ -35,11 +48,18 @@ from clients.models import (
     ModelList,
     ModelVersion,
     WarmStart,
+    cell_form_problem,
 )
 
 DEFAULT_BASE_URL = "http://127.0.0.1:8000"
+DEFAULT_TIMEOUT_S = 30.0
 T = TypeVar("T")
 ProgressCallback = Callable[[Job], Any]
+TimeoutOption = float | httpx.Timeout
+# The request never reached the service, so resending it cannot repeat its effect.
+NOT_SENT = (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout)
+# The connection broke after the request went out: resent only when repeating it is harmless.
+BROKEN_AFTER_SENDING = (httpx.ReadError, httpx.WriteError, httpx.RemoteProtocolError)
 
 
 @dataclass(frozen=True)
@@ -54,6 +74,8 @@ class _Call(Generic[T]):
     # Statuses handed to ``parse`` instead of raised, e.g. /readyz's 503 "not ready yet".
     passthrough: frozenset[int] = field(default_factory=frozenset)
     retry: bool = True
+    # False where a second copy would act twice (a second fine-tune job).
+    idempotent: bool = True
 
 
 def _json(response: httpx.Response) -> Any:
@@ -126,13 +148,19 @@ def error_from_response(response: httpx.Response) -> ApiError:
         details = error.get("details") or []
     elif isinstance(body, dict) and "detail" in body:
         message = str(body["detail"])
-    return error_class(response.status_code)(
+    return error_class(response.status_code, code)(
         response.status_code,
         code,
         message,
         details if isinstance(details, list) else [details],
         retry_after=retry_after_seconds(response.headers.get("Retry-After")),
     )
+
+
+def transport_error(call: _Call[Any], failure: httpx.TransportError) -> TransportError:
+    """httpx's failure as the client's: a :class:`Timeout` for any timeout."""
+    kind = Timeout if isinstance(failure, httpx.TimeoutException) else TransportError
+    return kind(f"{call.method} {call.path}: {failure!r}", sent=not isinstance(failure, NOT_SENT))
 
 
 @dataclass(frozen=True)
@@ -145,6 +173,8 @@ class _Policy:
     retries: int
     backoff: float
     max_backoff: float
+    # Draws in [0, 1) for the jitter.
+    rng: Callable[[], float]
 
     def url(self, path: str) -> str:
         return f"{self.base_url.rstrip('/')}{path}" if self.base_url else path
@@ -161,12 +191,24 @@ class _Policy:
             return call.parse(response)
         raise error_from_response(response)
 
-    def retry_delay(self, call: _Call[Any], attempt: int, error: ApiError) -> float | None:
-        """Seconds to wait before retry number ``attempt + 1``, or None to give up."""
-        if not (call.retry and isinstance(error, Overloaded) and attempt < self.retries):
+    def retry_delay(self, call: _Call[Any], attempt: int, failure: Exception) -> float | None:
+        """Seconds to wait before resending after ``failure`` of try ``attempt`` (from 0), or
+        None to raise it."""
+        if not (call.retry and attempt < self.retries and self._resendable(call, failure)):
             return None
-        wait = error.retry_after if error.retry_after is not None else self.backoff * 2**attempt
-        return min(wait, self.max_backoff)
+        retry_after = failure.retry_after if isinstance(failure, Unavailable) else None
+        if retry_after is None:
+            return self.rng() * min(self.max_backoff, self.backoff * 2**attempt)
+        if retry_after > self.max_backoff:
+            return None
+        # Clients told the same Retry-After come back spread over ``backoff`` seconds.
+        return retry_after + self.rng() * self.backoff
+
+    @staticmethod
+    def _resendable(call: _Call[Any], failure: Exception) -> bool:
+        if isinstance(failure, (Unavailable, *NOT_SENT)):
+            return True
+        return call.idempotent and isinstance(failure, BROKEN_AFTER_SENDING)
 
 
 CellRequest = AllocateRequest | Mapping[str, Any]
@@ -183,8 +225,15 @@ class CellOptions:
     time_budget_ms: float | None = None
     warm_start: WarmStartHints | None = None
 
-    def apply(self, request: CellRequest) -> dict[str, Any]:
-        body = request.body() if isinstance(request, AllocateRequest) else dict(request)
+    def apply(self, request: CellRequest, path: str | None = None) -> dict[str, Any]:
+        """The body of ``request`` (at ``path`` in a batch) with these overrides."""
+        if isinstance(request, AllocateRequest):
+            body = request.body()
+        else:
+            body = dict(request)
+            problem = cell_form_problem(body.get("channel_gains") is not None, body.get("links") is not None)
+            if problem:
+                raise InvalidRequest.before_sending([(path, f"{path} {problem}" if path else problem)])
         for name in ("solver", "model_version", "time_budget_ms"):
             if getattr(self, name) is not None:
                 body[name] = getattr(self, name)
@@ -207,7 +256,12 @@ def _allocate(request: CellRequest, options: CellOptions) -> _Call[AllocateRespo
 
 def _allocate_batch(cells: BatchRequest | list[CellRequest], options: CellOptions) -> _Call[BatchResponse]:
     items: list[CellRequest] = list(cells.cells) if isinstance(cells, BatchRequest) else list(cells)
-    return _Call("POST", "/allocate/batch", _model(BatchResponse), json={"cells": [options.apply(c) for c in items]})
+    return _Call(
+        "POST",
+        "/allocate/batch",
+        _model(BatchResponse),
+        json={"cells": [options.apply(c, f"cells[{k}]") for k, c in enumerate(items)]},
+    )
 
 
 def _finetune(request: FinetuneRequest | Mapping[str, Any] | None) -> _Call[FinetuneAccepted]:
@@ -215,7 +269,7 @@ def _finetune(request: FinetuneRequest | Mapping[str, Any] | None) -> _Call[Fine
         body: dict[str, Any] = {}
     else:
         body = request.body() if isinstance(request, FinetuneRequest) else dict(request)
-    return _Call("POST", "/finetune", _model(FinetuneAccepted), json=body, admin=True)
+    return _Call("POST", "/finetune", _model(FinetuneAccepted), json=body, admin=True, idempotent=False)
 
 
 def _get_job(job_id: str) -> _Call[Job]:
@@ -253,16 +307,25 @@ class _Base:
         base_url: str | None,
         token: str | None,
         admin_token: str | None,
+        timeout: TimeoutOption | None,
         retries: int,
         backoff: float,
         max_backoff: float,
+        rng: Callable[[], float],
         injected: bool,
     ) -> None:
         if retries < 0:
             raise ValueError("retries must be >= 0")
         # An injected client keeps its own base_url unless the caller gives one.
         url = base_url if base_url is not None or injected else DEFAULT_BASE_URL
-        self._policy = _Policy(url, token, admin_token, retries, backoff, max_backoff)
+        self._policy = _Policy(url, token, admin_token, retries, backoff, max_backoff, rng)
+        # Given, ``timeout`` applies to every request, an injected client's too; else a client
+        # made here has DEFAULT_TIMEOUT_S and an injected one its own.
+        self._request_options: dict[str, Any] = {} if timeout is None else {"timeout": timeout}
+
+    def _request_arguments(self, call: _Call[Any]) -> dict[str, Any]:
+        headers = self._policy.headers(call)
+        return {"json": call.json, "headers": headers, **self._request_options}
 
 
 class LognnClient(_Base):
@@ -270,9 +333,10 @@ class LognnClient(_Base):
 
     ``token`` is sent as a bearer token on /allocate and the read-only routes;
     ``admin_token`` (falling back to ``token``) on /finetune, job status and cancellation,
-    and activation. ``timeout`` applies to a
-    client this object creates; an injected ``http_client`` keeps its own timeouts and, if
-    ``base_url`` is not given, its own base URL.
+    and activation. ``timeout`` (seconds, or an ``httpx.Timeout`` for connect, read, write and
+    pool apart) bounds each request; an injected ``http_client`` keeps its own timeouts unless
+    it is given and, if ``base_url`` is not given, its own base URL. ``sleep`` and ``rng`` (draws
+    in [0, 1) for the jitter) are the waits' clock and dice, for tests.
     """
 
     def __init__(
@@ -281,23 +345,28 @@ class LognnClient(_Base):
         base_url: str | None = None,
         token: str | None = None,
         admin_token: str | None = None,
-        timeout: float = 30.0,
+        timeout: TimeoutOption | None = None,
         retries: int = 3,
         backoff: float = 0.5,
         max_backoff: float = 10.0,
         http_client: httpx.Client | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+        rng: Callable[[], float] = random.random,
     ) -> None:
         super().__init__(
             base_url=base_url,
             token=token,
             admin_token=admin_token,
+            timeout=timeout,
             retries=retries,
             backoff=backoff,
             max_backoff=max_backoff,
+            rng=rng,
             injected=http_client is not None,
         )
         self._owns_http = http_client is None
-        self._http = http_client or httpx.Client(timeout=timeout)
+        self._http = http_client or httpx.Client(timeout=DEFAULT_TIMEOUT_S)
+        self._sleep = sleep
 
     def __enter__(self) -> LognnClient:
         return self
@@ -309,22 +378,18 @@ class LognnClient(_Base):
         if self._owns_http:
             self._http.close()
 
-    def _sleep(self, seconds: float) -> None:
-        time.sleep(seconds)
-
     def _send(self, call: _Call[T]) -> T:
         attempt = 0
         while True:
             try:
-                response = self._http.request(
-                    call.method, self._policy.url(call.path), json=call.json, headers=self._policy.headers(call)
-                )
-            except httpx.TransportError as exc:
-                raise TransportError(f"{call.method} {call.path}: {exc!r}") from exc
-            try:
+                response = self._http.request(call.method, self._policy.url(call.path), **self._request_arguments(call))
                 return self._policy.result(call, response)
-            except ApiError as error:
-                delay = self._policy.retry_delay(call, attempt, error)
+            except httpx.TransportError as failure:
+                delay = self._policy.retry_delay(call, attempt, failure)
+                if delay is None:
+                    raise transport_error(call, failure) from failure
+            except Unavailable as failure:
+                delay = self._policy.retry_delay(call, attempt, failure)
                 if delay is None:
                     raise
             self._sleep(delay)
@@ -416,7 +481,8 @@ class LognnClient(_Base):
 
 
 class AsyncLognnClient(_Base):
-    """The asyncio twin of :class:`LognnClient`, over an ``httpx.AsyncClient``.
+    """The asyncio twin of :class:`LognnClient`, over an ``httpx.AsyncClient``; ``sleep`` is a
+    coroutine function.
 
     ``wait_for_job``'s ``progress`` may be a plain function or a coroutine function.
     """
@@ -427,23 +493,28 @@ class AsyncLognnClient(_Base):
         base_url: str | None = None,
         token: str | None = None,
         admin_token: str | None = None,
-        timeout: float = 30.0,
+        timeout: TimeoutOption | None = None,
         retries: int = 3,
         backoff: float = 0.5,
         max_backoff: float = 10.0,
         http_client: httpx.AsyncClient | None = None,
+        sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+        rng: Callable[[], float] = random.random,
     ) -> None:
         super().__init__(
             base_url=base_url,
             token=token,
             admin_token=admin_token,
+            timeout=timeout,
             retries=retries,
             backoff=backoff,
             max_backoff=max_backoff,
+            rng=rng,
             injected=http_client is not None,
         )
         self._owns_http = http_client is None
-        self._http = http_client or httpx.AsyncClient(timeout=timeout)
+        self._http = http_client or httpx.AsyncClient(timeout=DEFAULT_TIMEOUT_S)
+        self._sleep = sleep
 
     async def __aenter__(self) -> AsyncLognnClient:
         return self
@@ -455,22 +526,19 @@ class AsyncLognnClient(_Base):
         if self._owns_http:
             await self._http.aclose()
 
-    async def _sleep(self, seconds: float) -> None:
-        await asyncio.sleep(seconds)
-
     async def _send(self, call: _Call[T]) -> T:
         attempt = 0
         while True:
             try:
-                response = await self._http.request(
-                    call.method, self._policy.url(call.path), json=call.json, headers=self._policy.headers(call)
-                )
-            except httpx.TransportError as exc:
-                raise TransportError(f"{call.method} {call.path}: {exc!r}") from exc
-            try:
+                arguments = self._request_arguments(call)
+                response = await self._http.request(call.method, self._policy.url(call.path), **arguments)
                 return self._policy.result(call, response)
-            except ApiError as error:
-                delay = self._policy.retry_delay(call, attempt, error)
+            except httpx.TransportError as failure:
+                delay = self._policy.retry_delay(call, attempt, failure)
+                if delay is None:
+                    raise transport_error(call, failure) from failure
+            except Unavailable as failure:
+                delay = self._policy.retry_delay(call, attempt, failure)
                 if delay is None:
                     raise
             await self._sleep(delay)

@@ -3,17 +3,21 @@
 ::
 
     LognnError
-    ├── TransportError          the request never got an HTTP answer (refused, reset, timed out)
+    ├── TransportError          the request never got an HTTP answer (refused, reset, DNS)
+    │   └── Timeout             it timed out (connect, read, write, or waiting for a connection)
     ├── ResponseFormatError     a 2xx answer whose body does not match the contract (docs/API.md)
     ├── WaitTimeout             wait_for_job gave up before the job finished
     └── ApiError                the service answered with the error body of docs/API.md (or a bare 4xx/5xx)
-        ├── ValidationError     422  invalid input
+        ├── InvalidRequest      422 invalid input, or the same refusal found before sending
         ├── PayloadTooLarge     413  over the size limits
         ├── Unauthorized        401  missing or wrong bearer token
         ├── Forbidden           403  token lacks the right (e.g. an API token on an admin route)
         ├── NotFound            404  unknown job or version
         ├── Conflict            409  a fine-tune job is already running
-        ├── Overloaded          429 / 503, carries ``retry_after`` seconds from ``Retry-After``
+        ├── Unavailable         429 / 503: not now; carries ``retry_after`` seconds from ``Retry-After``
+        │   ├── Overloaded      429, or 503 while not ready or overloaded
+        │   ├── StoreUnwritable 503 ``store_unwritable``: the model store is read-only or full
+        │   └── NoWriter        503 ``no_writer``: a replica with no live ``lognn trainer``
         └── ServerError         any other 5xx
 
 An :class:`ApiError` carries the error body: ``status`` (HTTP code), ``code`` (the
@@ -30,7 +34,19 @@ class LognnError(Exception):
 
 
 class TransportError(LognnError):
-    """No HTTP answer: connection refused or reset, DNS failure, or a timeout."""
+    """No HTTP answer: connection refused or reset, DNS failure, or a timeout.
+
+    ``sent`` is False when the request certainly never reached the service (the connection
+    was not made), so resending it cannot repeat its effect.
+    """
+
+    def __init__(self, message: str, *, sent: bool) -> None:
+        super().__init__(message)
+        self.sent = sent
+
+
+class Timeout(TransportError):
+    """The request ran past the client's ``timeout`` (a float or an ``httpx.Timeout``)."""
 
 
 class ResponseFormatError(LognnError):
@@ -59,8 +75,36 @@ class ApiError(LognnError):
         self.retry_after = retry_after
 
 
-class ValidationError(ApiError):
-    """422: the request is invalid; ``details`` names the fields."""
+class InvalidRequest(ApiError, ValueError):
+    """422: the request is invalid; ``details`` names the fields (``{"field", "message"}``).
+
+    Also raised before anything is sent, by a request model built with a misspelt or missing
+    field and by a cell with neither ``channel_gains`` nor ``links``: then ``sent`` is False,
+    and ``status``, ``code`` and ``details`` are the ones the service would have answered.
+    """
+
+    def __init__(
+        self,
+        status: int,
+        code: str,
+        message: str,
+        details: list[Any] | None = None,
+        retry_after: float | None = None,
+        *,
+        sent: bool = True,
+    ) -> None:
+        super().__init__(status, code, message, details, retry_after)
+        self.sent = sent
+        if not sent:
+            self.args = (f"invalid request, not sent: {message}",)
+
+    @classmethod
+    def before_sending(cls, problems: list[tuple[str | None, str]]) -> InvalidRequest:
+        """The refusal of ``(field, message)`` problems found on the caller's side."""
+        lead = problems[0][1]
+        message = lead if len(problems) == 1 else f"{lead} (and {len(problems) - 1} more)"
+        details = [{"field": field, "message": problem} for field, problem in problems]
+        return cls(422, "invalid_input", message, details, sent=False)
 
 
 class PayloadTooLarge(ApiError):
@@ -83,8 +127,21 @@ class Conflict(ApiError):
     """409: conflicts with the service state, e.g. a fine-tune job already running."""
 
 
-class Overloaded(ApiError):
-    """429 or 503: try again after ``retry_after`` seconds (None when the service gave none)."""
+class Unavailable(ApiError):
+    """429 or 503: the service did nothing; try again after ``retry_after`` seconds (None when
+    the service gave none). The client retries these itself before raising them."""
+
+
+class Overloaded(Unavailable):
+    """429, or 503 while the service is not ready or every slot is busy."""
+
+
+class StoreUnwritable(Unavailable):
+    """503 ``store_unwritable``: a fine-tune or activation on a read-only or full model store."""
+
+
+class NoWriter(Unavailable):
+    """503 ``no_writer``: on a replica, no live ``lognn trainer`` took the fine-tune or activation."""
 
 
 class ServerError(ApiError):
@@ -97,14 +154,17 @@ _BY_STATUS: dict[int, type[ApiError]] = {
     404: NotFound,
     409: Conflict,
     413: PayloadTooLarge,
-    422: ValidationError,
+    422: InvalidRequest,
     429: Overloaded,
     503: Overloaded,
 }
+_BY_CODE: dict[str, type[ApiError]] = {"store_unwritable": StoreUnwritable, "no_writer": NoWriter}
 
 
-def error_class(status: int) -> type[ApiError]:
-    """The exception type for an HTTP error status."""
+def error_class(status: int, code: str = "") -> type[ApiError]:
+    """The exception type for an HTTP error status and the body's ``error.code``."""
+    if status == 503 and code in _BY_CODE:
+        return _BY_CODE[code]
     if status in _BY_STATUS:
         return _BY_STATUS[status]
     return ServerError if status >= 500 else ApiError

@@ -1,22 +1,77 @@
 """Typed request and response bodies of the HTTP contract (docs/API.md).
 
 Request models forbid unknown fields, as the service does, so a typo fails on the caller's
-side. Response models ignore fields they do not know, so a newer service that adds a
-field does not break an older client.
+side, as :class:`~clients.errors.InvalidRequest` (not pydantic's own error). Response models
+ignore fields they do not know, so a newer service that adds a field does not break an older
+client.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Self
 
-from pydantic import BaseModel, ConfigDict, Field
+import pydantic
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from clients.errors import InvalidRequest
 
 JOB_ACTIVE_STATUSES = frozenset({"queued", "running"})
 JOB_STATUSES = JOB_ACTIVE_STATUSES | {"succeeded", "rejected", "failed", "cancelled"}
 
 
+# Wordings of pydantic's error types that read better after a field name.
+_PROBLEMS = {"extra_forbidden": "is not a known field", "missing": "is required"}
+
+
+def field_path(location: tuple[int | str, ...]) -> str | None:
+    """``("users", 2, "task_size")`` → ``users[2].task_size``; None for the whole body."""
+    path = ""
+    for part in location:
+        path += f"[{part}]" if isinstance(part, int) else (f".{part}" if path else part)
+    return path or None
+
+
+def refusal(error: pydantic.ValidationError) -> InvalidRequest:
+    """pydantic's error as the :class:`InvalidRequest` the service would have answered."""
+    problems: list[tuple[str | None, str]] = []
+    for item in error.errors():
+        field = field_path(item["loc"])
+        problem = _PROBLEMS.get(item["type"]) or item["msg"].removeprefix("Value error, ").replace(
+            "Input should be", "must be"
+        )
+        problems.append((field, f"{field} {problem}" if field else problem))
+    return InvalidRequest.before_sending(problems)
+
+
 class _Request(BaseModel):
+    """A request body, checked where it is built: every failure is an :class:`InvalidRequest`."""
+
     model_config = ConfigDict(extra="forbid")
+
+    def __init__(self, /, **data: Any) -> None:
+        try:
+            super().__init__(**data)
+        except pydantic.ValidationError as error:
+            raise refusal(error) from error
+
+    # Marks this __init__ as pydantic's own, so that pydantic validates nested requests (a
+    # batch's cells, a cell's users and links) in its core as before, without calling it once
+    # per item: the outermost request reports every problem with its full path.
+    __init__.__pydantic_base_init__ = True  # type: ignore[attr-defined]
+
+    @classmethod
+    def model_validate(cls, obj: Any, **options: Any) -> Self:
+        try:
+            return super().model_validate(obj, **options)
+        except pydantic.ValidationError as error:
+            raise refusal(error) from error
+
+    @classmethod
+    def model_validate_json(cls, json_data: str | bytes | bytearray, **options: Any) -> Self:
+        try:
+            return super().model_validate_json(json_data, **options)
+        except pydantic.ValidationError as error:
+            raise refusal(error) from error
 
     def body(self) -> dict[str, Any]:
         """The JSON body: unset optional fields are left out so the service applies its defaults."""
@@ -58,6 +113,15 @@ class WarmStart(_Request):
     server: str | None
 
 
+def cell_form_problem(has_gains: bool, has_links: bool) -> str | None:
+    """What is wrong with a cell's form, or None when it has exactly one of the two."""
+    if has_gains and has_links:
+        return "give exactly one of channel_gains and links, not both"
+    if not (has_gains or has_links):
+        return "one of channel_gains (dense) or links (sparse) is required"
+    return None
+
+
 class AllocateRequest(_Request):
     """``POST /allocate``: give exactly one of ``channel_gains`` (dense N×M) or ``links``."""
 
@@ -70,6 +134,13 @@ class AllocateRequest(_Request):
     model_version: str | None = None
     time_budget_ms: float | None = None
     warm_start: list[WarmStart] | None = None
+
+    @model_validator(mode="after")
+    def _one_cell_form(self) -> Self:
+        problem = cell_form_problem(self.channel_gains is not None, self.links is not None)
+        if problem:
+            raise ValueError(problem)
+        return self
 
     def body(self) -> dict[str, Any]:
         """The JSON body; a warm-start entry keeps its ``"server": null`` (computed locally)."""

@@ -19,14 +19,15 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from clients.client import LognnClient
-from clients.errors import Conflict, Overloaded, ValidationError, WaitTimeout
-from clients.mec_cell import MecCell
+from clients.errors import Conflict, InvalidRequest, Unavailable, WaitTimeout
 from clients.models import AllocateRequest, FinetuneRequest, Job
+
+# The cell needs numpy (the simulate extra), and the CLI imports this module without it.
+if TYPE_CHECKING:
+    from clients.mec_cell import MecCell
 
 MAX_STEPS = 100_000
 # The physics after a regime shift: harsher propagation than the default cell's.
@@ -114,7 +115,7 @@ class FinetuneEvent:
 
 def _nan_mean(values: list[float]) -> float:
     kept = [v for v in values if not math.isnan(v)]
-    return float(np.mean(kept)) if kept else math.nan
+    return statistics.fmean(kept) if kept else math.nan
 
 
 @dataclass
@@ -130,7 +131,7 @@ class SimulationResult:
         for record in self.records:
             if not math.isnan(record.gap):
                 versions.setdefault(record.model_version, []).append(record.gap)
-        return {version: float(np.mean(gaps)) for version, gaps in versions.items()}
+        return {version: statistics.fmean(gaps) for version, gaps in versions.items()}
 
     def warm_start_figures(self) -> dict[str, float]:
         """lognn-refine warm against cold on the compared slots: median time ratio, the share of
@@ -153,9 +154,9 @@ class SimulationResult:
         gaps = [r.gap for r in self.records if not math.isnan(r.gap)]
         return {
             "slots": len(self.records),
-            "median_delay": float(np.median(delays)) if delays else math.nan,
-            "median_inference_ms": float(np.median([r.inference_ms for r in self.records])) if delays else math.nan,
-            "mean_gap": float(np.mean(gaps)) if gaps else math.nan,
+            "median_delay": statistics.median(delays) if delays else math.nan,
+            "median_inference_ms": statistics.median(r.inference_ms for r in self.records) if delays else math.nan,
+            "mean_gap": statistics.fmean(gaps) if gaps else math.nan,
             "mean_gap_by_version": self.gap_by_version(),
             "unserved_user_slots": sum(r.unserved for r in self.records),
             "warm_start": self.warm_start_figures(),
@@ -244,7 +245,7 @@ class EdgeController:
     def _compare_with_reference(self, request: AllocateRequest, record: SlotRecord) -> None:
         try:
             reference = self.client.allocate(request, solver=self.config.reference_solver)
-        except ValidationError as error:
+        except InvalidRequest as error:
             self._compare = False
             self._note(f"comparison off: the service refused solver {self.config.reference_solver!r} ({error.message})")
             return
@@ -260,7 +261,7 @@ class EdgeController:
         try:
             cold = self.client.allocate(request, solver="lognn-refine", time_budget_ms=budget)
             warm = self.client.allocate(request, solver="lognn-refine", time_budget_ms=budget, warm_start=previous)
-        except ValidationError as error:
+        except InvalidRequest as error:
             self._compare_refine = False
             self._note(f"warm-start comparison off: the service refused lognn-refine ({error.message})")
             return
@@ -276,7 +277,7 @@ class EdgeController:
         if config.finetune_every and slot > 0 and slot % config.finetune_every == 0:
             return "schedule"
         if len(self._gaps) == config.gap_window:
-            recent = float(np.mean(self._gaps))
+            recent = statistics.fmean(self._gaps)
             if recent > config.gap_threshold:
                 return f"gap {recent:.1%} > {config.gap_threshold:.1%}"
         return None
@@ -293,11 +294,11 @@ class EdgeController:
         )
         try:
             accepted = self.client.finetune(request)
-        except (Conflict, Overloaded) as error:
+        except (Conflict, Unavailable) as error:
             self._last_job_end = slot
             self._note(f"slot {slot}: fine-tune not started, retrying after the cooldown ({error.message})")
             return
-        except ValidationError as error:
+        except InvalidRequest as error:
             self._finetune = False
             self._note(f"slot {slot}: fine-tuning off, the service refused the request ({error.message})")
             return

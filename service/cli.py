@@ -3,23 +3,34 @@
 Every parser shows each flag's default in its help (:class:`HelpfulParser`); results go to
 stdout, progress bars and notes to stderr. Command groups of other installed packages (the
 ``benchmarks`` package's ``lognn bench``) are found by their ``lognn.commands`` entry point and
-imported only when their command runs, so the service never imports them.
+imported only when their command runs, so the service never imports them. The command modules
+are imported the same way, only the one a command line names (all of them for ``--help``), so
+``lognn --version`` and the client commands load neither torch nor the benchmarks.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
 from importlib import metadata
 
-from clients import cli as client_commands
-from service.commands import replicas, serve, train, trainer
 from service.commands.help import HelpfulParser
 
-# Each module exposes ``register(subparsers)``, adding its commands with
+# The module of each command. Each exposes ``register(subparsers)``, adding its commands with
 # ``set_defaults(handler=...)``; a handler takes the parsed args and returns an exit code.
-COMMAND_MODULES = (serve, train, trainer, replicas, client_commands)
+COMMAND_MODULES = {
+    "serve": "service.commands.serve",
+    "train": "service.commands.train",
+    "trainer": "service.commands.trainer",
+    "replicas": "service.commands.replicas",
+    "allocate": "clients.cli",
+    "finetune": "clients.cli",
+    "models": "clients.cli",
+    "health": "clients.cli",
+    "simulate": "clients.cli",
+}
 DISTRIBUTION = "lognn-service"
 # An entry point NAME = "module:main" in this group adds ``lognn NAME ...``, handed to main(argv).
 PLUGIN_GROUP = "lognn.commands"
@@ -37,17 +48,31 @@ def version_text() -> str:
     return f"lognn {version}"
 
 
-def build_parser() -> argparse.ArgumentParser:
+def modules_needed(arguments: Sequence[str]) -> list[str]:
+    """The command modules a command line needs: its command's; none for a bare ``--version``;
+    every one otherwise, so that help and usage errors list every command."""
+    command = next((word for word in arguments if not word.startswith("-")), None)
+    if command in COMMAND_MODULES:
+        return [COMMAND_MODULES[command]]
+    if command is None and "--version" in arguments:
+        return []
+    return list(dict.fromkeys(COMMAND_MODULES.values()))
+
+
+def build_parser(modules: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser with the commands of ``modules`` (default: every command and plugin)."""
     parser = HelpfulParser(prog="lognn", description="LOGNN edge-computing allocation service")
     parser.add_argument("--version", action="version", version=version_text(), help="print the version and exit")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in COMMAND_MODULES:
-        module.register(subparsers)
-    # Listed for --help only: main() hands their arguments to the plugin's own parser.
-    for name, entry in plugin_commands().items():
-        subparsers.add_parser(
-            name, help=f"commands of the {entry.module} package (lognn {name} --help)", add_help=False
-        )
+    every_module = list(dict.fromkeys(COMMAND_MODULES.values()))
+    for module in every_module if modules is None else modules:
+        importlib.import_module(module).register(subparsers)
+    if modules is None or modules == every_module:
+        # Listed for --help only: main() hands their arguments to the plugin's own parser.
+        for name, entry in plugin_commands().items():
+            subparsers.add_parser(
+                name, help=f"commands of the {entry.module} package (lognn {name} --help)", add_help=False
+            )
     return parser
 
 
@@ -65,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     plugin = plugin_commands().get(arguments[0]) if arguments else None
     if plugin is not None:
         return run_plugin(plugin, arguments[1:])
-    args = build_parser().parse_args(arguments)
+    args = build_parser(modules_needed(arguments)).parse_args(arguments)
     return int(args.handler(args) or 0)
 
 

@@ -128,8 +128,8 @@ def service(monkeypatch) -> Service:
             http_client=httpx.Client(transport=httpx.MockTransport(fake), base_url="http://fake"),
             token=args.token,
             admin_token=args.admin_token,
+            sleep=lambda seconds: None,
         )
-        client._sleep = lambda seconds: None
         return client
 
     monkeypatch.setattr(cli, "make_client", make_client)

@@ -1,11 +1,15 @@
-"""The typed client over httpx.MockTransport: bodies, tokens, every error status, retries."""
+"""The typed client over httpx.MockTransport: bodies, tokens, every error status, retries,
+timeouts, and requests refused before they are sent."""
 
 from __future__ import annotations
 
 import asyncio
 import json
+import socket
+import ssl
 
 import httpx
+import pydantic
 import pytest
 
 from clients import (
@@ -18,16 +22,21 @@ from clients import (
     ErrorItem,
     FinetuneRequest,
     Forbidden,
+    InvalidRequest,
     LognnClient,
     LognnError,
     NotFound,
+    NoWriter,
     Overloaded,
     PayloadTooLarge,
     ResponseFormatError,
     ServerError,
+    StoreUnwritable,
+    Timeout,
     TransportError,
     Unauthorized,
-    ValidationError,
+    Unavailable,
+    User,
     WaitTimeout,
     WarmStart,
 )
@@ -65,10 +74,12 @@ def error_body(code: str, message: str, details: list | None = None) -> dict:
 
 
 def client_for(handler, **options) -> LognnClient:
+    """A client over ``handler`` whose waits are recorded in ``client.sleeps``, not slept; the
+    jitter draws 1.0 unless ``rng`` says otherwise, so each wait is its upper bound."""
     http = httpx.Client(transport=httpx.MockTransport(handler), base_url="http://service")
-    client = LognnClient(http_client=http, **options)
-    client.sleeps = []
-    client._sleep = client.sleeps.append
+    sleeps: list[float] = []
+    client = LognnClient(http_client=http, sleep=sleeps.append, **{"rng": lambda: 1.0, **options})
+    client.sleeps = sleeps
     return client
 
 
@@ -163,11 +174,6 @@ def test_async_allocate_batch_and_options():
     assert seen[1]["warm_start"] == [{"user": "u1", "server": None}] and seen[1]["time_budget_ms"] == 3
 
 
-def test_request_models_reject_unknown_fields():
-    with pytest.raises(Exception, match="extra"):
-        AllocateRequest(users=[], servers=[], channel_gain=[[1.0]])
-
-
 def test_tokens_api_on_allocate_admin_on_finetune():
     seen = {}
 
@@ -199,7 +205,7 @@ def test_no_token_sends_no_authorization_header():
         (404, NotFound),
         (409, Conflict),
         (413, PayloadTooLarge),
-        (422, ValidationError),
+        (422, InvalidRequest),
         (429, Overloaded),
         (503, Overloaded),
         (500, ServerError),
@@ -227,30 +233,59 @@ def test_error_without_spec_body_still_maps():
     assert caught.value.status == 502 and "Bad Gateway" in caught.value.message
 
 
-def test_overload_is_retried_honouring_retry_after():
+@pytest.mark.parametrize(
+    "code, error_type", [("not_ready", Overloaded), ("store_unwritable", StoreUnwritable), ("no_writer", NoWriter)]
+)
+def test_a_503_is_told_apart_by_its_code(code, error_type):
+    client = client_for(lambda request: httpx.Response(503, json=error_body(code, "not now")), retries=0)
+    with pytest.raises(error_type) as caught:
+        client.finetune()
+    assert type(caught.value) is error_type and isinstance(caught.value, Unavailable)
+    assert not isinstance(caught.value, Overloaded) or code == "not_ready"
+
+
+def test_overload_is_retried_after_retry_after_plus_jitter():
     answers = iter(
         [
             httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "2"}),
-            httpx.Response(503, json=error_body("not_ready", "loading"), headers={"Retry-After": "1"}),
+            httpx.Response(503, json=error_body("no_writer", "no trainer"), headers={"Retry-After": "1"}),
             httpx.Response(200, json=ANSWER),
         ]
     )
-    client = client_for(lambda request: next(answers), retries=3)
+    draws = iter([0.5, 0.25])
+    client = client_for(lambda request: next(answers), retries=3, backoff=0.4, rng=lambda: next(draws))
     assert client.allocate(REQUEST).solver == "lognn"
-    assert client.sleeps == [2.0, 1.0]
+    # Never before Retry-After; the jitter spreads the clients it sent away over `backoff` seconds.
+    assert client.sleeps == [2.0 + 0.5 * 0.4, 1.0 + 0.25 * 0.4]
 
 
-def test_overload_without_retry_after_backs_off_exponentially_up_to_the_cap():
+def test_without_retry_after_the_backoff_doubles_up_to_the_cap_with_full_jitter():
+    draws = iter([0.5, 0.5, 0.5, 0.25])
     client = client_for(
         lambda request: httpx.Response(429, json=error_body("overloaded", "busy")),
         retries=4,
         backoff=0.5,
         max_backoff=1.5,
+        rng=lambda: next(draws),
     )
     with pytest.raises(Overloaded) as caught:
         client.allocate(REQUEST)
-    assert client.sleeps == [0.5, 1.0, 1.5, 1.5]
+    assert client.sleeps == [0.25, 0.5, 0.75, 0.375]
     assert caught.value.retry_after is None
+
+
+def test_the_default_jitter_draws_a_different_wait_for_each_client():
+    def busy(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(429, json=error_body("overloaded", "busy"))
+
+    waits = []
+    for _ in range(5):
+        sleeps: list[float] = []
+        http = httpx.Client(transport=httpx.MockTransport(busy), base_url="http://service")
+        with pytest.raises(Overloaded):
+            LognnClient(http_client=http, retries=1, backoff=1.0, sleep=sleeps.append).allocate(REQUEST)
+        waits += sleeps
+    assert len(set(waits)) == 5 and all(0 <= wait < 1.0 for wait in waits)
 
 
 def test_retries_are_bounded_and_the_last_error_carries_retry_after():
@@ -260,23 +295,24 @@ def test_retries_are_bounded_and_the_last_error_carries_retry_after():
         calls.append(request)
         return httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "3"})
 
-    client = client_for(handler, retries=2, max_backoff=10)
+    client = client_for(handler, retries=2, max_backoff=10, rng=lambda: 0.0)
     with pytest.raises(Overloaded) as caught:
         client.allocate(REQUEST)
     assert len(calls) == 3 and client.sleeps == [3.0, 3.0]
     assert caught.value.retry_after == 3.0
 
 
-def test_long_retry_after_is_capped_by_max_backoff():
-    answers = iter(
-        [
-            httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "120"}),
-            httpx.Response(200, json=ANSWER),
-        ]
-    )
-    client = client_for(lambda request: next(answers), max_backoff=4.0)
-    client.allocate(REQUEST)
-    assert client.sleeps == [4.0]
+def test_a_retry_after_beyond_max_backoff_is_raised_not_waited_early():
+    calls = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(request)
+        return httpx.Response(429, json=error_body("overloaded", "busy"), headers={"Retry-After": "120"})
+
+    client = client_for(handler, max_backoff=4.0)
+    with pytest.raises(Overloaded) as caught:
+        client.allocate(REQUEST)
+    assert len(calls) == 1 and client.sleeps == [] and caught.value.retry_after == 120.0
 
 
 @pytest.mark.parametrize("status", [409, 422, 500])
@@ -294,12 +330,154 @@ def test_retry_after_parses_seconds_and_http_dates():
     assert retry_after_seconds("Wed, 21 Oct 2015 07:28:00 GMT") == 0.0
 
 
-def test_connection_failure_is_a_transport_error():
-    def handler(request: httpx.Request) -> httpx.Response:
-        raise httpx.ConnectError("connection refused", request=request)
+def refusing_then_answering(refusals: int, answer: dict | None = None):
+    """A handler that refuses the connection ``refusals`` times, then answers ``answer``."""
+    calls = []
 
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(request.url.path)
+        if len(calls) <= refusals:
+            raise httpx.ConnectError("[Errno 111] Connection refused", request=request)
+        return httpx.Response(200, json=ANSWER if answer is None else answer)
+
+    return handler, calls
+
+
+def test_a_refused_connection_is_retried_with_backoff():
+    handler, calls = refusing_then_answering(2)
+    client = client_for(handler, retries=3, backoff=0.5)
+    assert client.allocate(REQUEST).solver == "lognn"
+    assert len(calls) == 3 and client.sleeps == [0.5, 1.0]
+
+
+def test_a_refused_connection_is_retried_even_for_a_fine_tune():
+    handler, calls = refusing_then_answering(1, {"job_id": "j1", "status_url": "/finetune/j1"})
+    assert client_for(handler, retries=1).finetune().job_id == "j1"
+    assert len(calls) == 2
+
+
+def test_refusals_past_the_retries_are_a_transport_error_saying_it_was_not_sent():
+    handler, calls = refusing_then_answering(10)
+    with pytest.raises(TransportError) as caught:
+        client_for(handler, retries=2).allocate(REQUEST)
+    assert len(calls) == 3 and caught.value.sent is False and not isinstance(caught.value, Timeout)
+    assert isinstance(caught.value.__cause__, httpx.ConnectError)
+
+
+def test_a_real_refused_port_is_retried_then_raised():
+    with socket.socket() as probe:  # a loopback port that nothing listens on once closed
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    sleeps: list[float] = []
+    client = LognnClient(base_url=f"http://127.0.0.1:{port}", retries=2, sleep=sleeps.append, rng=lambda: 1.0)
+    with pytest.raises(TransportError, match="ConnectError"):
+        client.models()
+    assert sleeps == [0.5, 1.0]
+    client.close()
+
+
+def connection_broken_after_sending(request: httpx.Request) -> httpx.Response:
+    raise httpx.RemoteProtocolError("Server disconnected without sending a response.", request=request)
+
+
+def test_a_connection_broken_after_sending_is_retried_only_when_repeating_is_harmless():
+    client = client_for(connection_broken_after_sending, retries=2)
+    with pytest.raises(TransportError) as caught:
+        client.allocate(REQUEST)
+    assert len(client.sleeps) == 2 and caught.value.sent is True
+    client = client_for(connection_broken_after_sending, retries=2)
+    with pytest.raises(TransportError):
+        client.finetune()  # a second POST /finetune could start a second job
+    assert client.sleeps == []
+
+
+def test_health_probes_are_never_retried():
+    handler, calls = refusing_then_answering(10)
     with pytest.raises(TransportError):
         client_for(handler).health()
+    assert len(calls) == 1
+
+
+@pytest.mark.parametrize(
+    "failure", [httpx.ReadTimeout("timed out"), httpx.ConnectTimeout("timed out"), httpx.WriteTimeout("timed out")]
+)
+def test_a_timeout_is_a_timeout_error(failure):
+    def handler(request: httpx.Request) -> httpx.Response:
+        failure.request = request
+        raise failure
+
+    client = client_for(handler, retries=1)
+    with pytest.raises(Timeout) as caught:
+        client.allocate(REQUEST)
+    assert isinstance(caught.value, TransportError) and isinstance(caught.value, LognnError)
+    # A connect timeout sent nothing, so it is retried like a refusal; a read timeout is not.
+    assert caught.value.sent is not isinstance(failure, httpx.ConnectTimeout)
+    assert len(client.sleeps) == (1 if isinstance(failure, httpx.ConnectTimeout) else 0)
+
+
+@pytest.mark.parametrize("timeout", [2.5, httpx.Timeout(5.0, connect=1.0)])
+def test_timeout_takes_seconds_or_an_httpx_timeout_and_reaches_each_request(timeout):
+    seen = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request.extensions["timeout"])
+        return httpx.Response(200, json=ANSWER)
+
+    client_for(handler, timeout=timeout).allocate(REQUEST)
+    assert seen == [httpx.Timeout(timeout).as_dict()]
+
+
+def test_an_injected_client_keeps_its_timeouts_unless_one_is_given():
+    seen = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request.extensions["timeout"])
+        return httpx.Response(200, json=ANSWER)
+
+    http = httpx.Client(transport=httpx.MockTransport(handler), base_url="http://service", timeout=7.0)
+    LognnClient(http_client=http).allocate(REQUEST)
+    assert seen == [httpx.Timeout(7.0).as_dict()]
+
+
+def test_an_own_https_client_verifies_certificates_against_a_ca_bundle():
+    with LognnClient(base_url="https://edge.example:8443") as client:
+        context = client._http._transport._pool._ssl_context
+        assert context.verify_mode == ssl.CERT_REQUIRED and context.check_hostname
+        assert context.cert_store_stats()["x509_ca"] > 0
+
+
+def test_a_typo_in_a_request_model_is_an_invalid_request_naming_the_field():
+    with pytest.raises(InvalidRequest) as caught:
+        AllocateRequest(users=[{"id": "u1", "task_sise": 0.4}], servers=[{"id": "s1", "cpu": 1.0}], links=[])
+    error = caught.value
+    assert isinstance(error, LognnError) and not isinstance(error, pydantic.ValidationError)
+    assert error.sent is False and (error.status, error.code) == (422, "invalid_input")
+    assert {detail["field"] for detail in error.details} == {"users[0].task_size", "users[0].task_sise"}
+    assert "not sent" in str(error) and "users[0].task_sise is not a known field" in str(error.details)
+    with pytest.raises(InvalidRequest, match=r"cells\[1\]\.users\[0\]\.task_size must be a valid number"):
+        BatchRequest.model_validate(
+            {"cells": [REQUEST.body(), {**REQUEST.body(), "users": [{"id": "u", "task_size": "x"}]}]}
+        )
+    with pytest.raises(InvalidRequest, match="task_size is required"):
+        User(id="u1")
+    with pytest.raises(InvalidRequest, match="is not a known field"):
+        AllocateRequest.model_validate_json(json.dumps({**REQUEST.body(), "solvr": "ga"}))
+
+
+def test_a_cell_with_neither_gains_nor_links_is_refused_before_sending():
+    calls = []
+    client = client_for(lambda request: calls.append(request) or httpx.Response(200, json=ANSWER))
+    bare = {"users": [{"id": "u1", "task_size": 0.4}], "servers": [{"id": "s1", "cpu": 1.0}]}
+    with pytest.raises(InvalidRequest, match="one of channel_gains"):
+        AllocateRequest(**bare)
+    with pytest.raises(InvalidRequest, match="not both"):
+        AllocateRequest(**bare, channel_gains=[[0.3]], links=[{"user": "u1", "server": "s1", "gain": 0.3}])
+    with pytest.raises(InvalidRequest, match="one of channel_gains") as caught:
+        client.allocate(bare)
+    assert caught.value.sent is False
+    with pytest.raises(InvalidRequest, match=r"cells\[1\] one of channel_gains"):
+        client.allocate_batch([REQUEST, bare])
+    assert calls == []
 
 
 def test_malformed_success_body_is_a_response_format_error():
@@ -400,13 +578,12 @@ def test_async_client_retries_and_waits():
 
     async def scenario():
         http = httpx.AsyncClient(transport=httpx.MockTransport(lambda request: next(answers)), base_url="http://s")
-        client = AsyncLognnClient(http_client=http, retries=1)
         sleeps = []
 
         async def fake_sleep(seconds):
             sleeps.append(seconds)
 
-        client._sleep = fake_sleep
+        client = AsyncLognnClient(http_client=http, retries=1, sleep=fake_sleep, rng=lambda: 0.0)
         progress = []
 
         async def on_progress(job):

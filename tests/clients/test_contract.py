@@ -8,11 +8,11 @@ from clients import (
     AllocateRequest,
     Conflict,
     Forbidden,
+    InvalidRequest,
     LognnClient,
     NotFound,
     PayloadTooLarge,
     Unauthorized,
-    ValidationError,
 )
 from clients.mec_cell import MecCell, uniform_scenario
 
@@ -58,18 +58,18 @@ def test_solver_override_and_real_unit_cell(app_client):
     assert answer.solver == "equal-split" and answer.predicted_delay.mean > 0
 
 
-def test_invalid_input_is_a_validation_error_naming_the_field(app_client):
+def test_invalid_input_is_an_invalid_request_naming_the_field(app_client):
     body = uniform_scenario(2, 1).body()
     body["users"][1]["task_size"] = -1.0
-    with pytest.raises(ValidationError) as caught:
+    with pytest.raises(InvalidRequest) as caught:
         app_client.allocate(body)
     assert caught.value.status == 422 and "users[1].task_size" in str(caught.value.details)
 
 
 def test_unknown_field_and_unknown_solver_are_rejected(app_client):
-    with pytest.raises(ValidationError, match="not a known field"):
+    with pytest.raises(InvalidRequest, match="not a known field"):
         app_client.allocate({**uniform_scenario(2, 1).body(), "priority": 3})
-    with pytest.raises(ValidationError, match="unknown"):
+    with pytest.raises(InvalidRequest, match="unknown"):
         app_client.allocate(uniform_scenario(2, 1), solver="quantum-annealer")
 
 

@@ -185,7 +185,9 @@ class FakeService:
 
 
 def run_controller(service: FakeService, **options) -> tuple:
-    client = LognnClient(http_client=httpx.Client(transport=httpx.MockTransport(service), base_url="http://fake"))
+    client = LognnClient(
+        http_client=httpx.Client(transport=httpx.MockTransport(service), base_url="http://fake"), sleep=lambda s: None
+    )
     config = ControllerConfig(
         **{
             "steps": 12,
@@ -200,7 +202,6 @@ def run_controller(service: FakeService, **options) -> tuple:
             **options,
         }
     )
-    client._sleep = lambda seconds: None
     return EdgeController(client, MecCell(9, 3, seed=2), config).run(), client
 
 
