@@ -1,13 +1,15 @@
-"""The ``lognn`` console script: every flag documented with its default, and --version."""
+"""The ``lognn`` console script: every flag documented with its default, --version, and each
+command line importing only its own command's module."""
 
 import argparse
+import importlib
 import subprocess
 import sys
 
 import pytest
 
 import benchmarks
-from service.cli import build_parser, version_text
+from service.cli import COMMAND_MODULES, build_parser, modules_needed, version_text
 from tests.conftest import REPO_ROOT
 
 
@@ -52,3 +54,25 @@ def test_bench_paper_writes_under_runs_by_default():
     paper = dict(ALL)["lognn bench paper"]
     assert "runs/bench-paper-" in paper.format_help()
     assert paper.parse_args([]).out is None  # resolved to a fresh runs/bench-paper-<timestamp>
+
+
+def test_each_command_is_registered_by_the_module_the_table_names():
+    for module in set(COMMAND_MODULES.values()):
+        parser = argparse.ArgumentParser()
+        subparsers = parser.add_subparsers()
+        importlib.import_module(module).register(subparsers)
+        assert set(subparsers.choices) == {name for name, owner in COMMAND_MODULES.items() if owner == module}
+
+
+@pytest.mark.parametrize(
+    "arguments, modules",
+    [
+        (["--version"], []),
+        (["health", "--url", "http://edge:8000"], ["clients.cli"]),
+        (["serve", "--port", "9000"], ["service.commands.serve"]),
+        (["--help"], list(dict.fromkeys(COMMAND_MODULES.values()))),
+        (["no-such-command"], list(dict.fromkeys(COMMAND_MODULES.values()))),
+    ],
+)
+def test_a_command_line_imports_only_its_commands_module(arguments, modules):
+    assert modules_needed(arguments) == modules
