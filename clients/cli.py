@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from clients.client import DEFAULT_BASE_URL, LognnClient
-from clients.errors import ApiError, LognnError
+from clients.errors import ApiError, InvalidRequest, LognnError
 from clients.models import (
     AllocateRequest,
     AllocateResponse,
@@ -68,8 +68,7 @@ def _guarded(handler: Callable[[argparse.Namespace, LognnClient], int]) -> Handl
                 return handler(args, client)
         except ApiError as error:
             print(f"error: {error}", file=sys.stderr)
-            for detail in error.details:
-                print(f"  {json.dumps(detail) if not isinstance(detail, str) else detail}", file=sys.stderr)
+            _print_details(error)
             return 1
         except LognnError as error:
             print(f"error: {error}", file=sys.stderr)
@@ -79,6 +78,11 @@ def _guarded(handler: Callable[[argparse.Namespace, LognnClient], int]) -> Handl
             return 2
 
     return run
+
+
+def _print_details(error: ApiError) -> None:
+    for detail in error.details:
+        print(f"  {json.dumps(detail) if not isinstance(detail, str) else detail}", file=sys.stderr)
 
 
 def _positive_int(upper: int) -> Callable[[str], int]:
@@ -177,6 +181,8 @@ def _allocate(args: argparse.Namespace, client: LognnClient) -> int:
             warm_start = None if args.warm_start is None else _read_json(args.warm_start)
     except (OSError, ValueError) as error:
         print(f"error: cannot read the request: {error}", file=sys.stderr)
+        if isinstance(error, InvalidRequest):
+            _print_details(error)
         return 2
     if args.batch is not None:
         result = client.allocate_batch(batch, **options)

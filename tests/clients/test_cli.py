@@ -229,6 +229,20 @@ def test_allocate_unreadable_input_is_exit_2(service, tmp_path):
     assert service.requests == []
 
 
+@pytest.mark.parametrize(
+    "body, problem",
+    [
+        ({"users": [{"id": "a", "task_sise": 1.0}], "servers": [{"id": "b", "cpu": 1.0}], "links": []}, "task_sise"),
+        ({"users": [{"id": "a", "task_size": 1.0}], "servers": [{"id": "b", "cpu": 1.0}]}, "one of channel_gains"),
+    ],
+)
+def test_allocate_refuses_a_typo_or_a_cell_without_links_before_sending(service, tmp_path, capsys, body, problem):
+    path = tmp_path / "request.json"
+    path.write_text(json.dumps(body))
+    assert run("allocate", "--input", str(path)) == 2
+    assert problem in capsys.readouterr().err and service.requests == []
+
+
 @pytest.mark.parametrize("outcome, code", [("succeeded", 0), ("rejected", 0), ("failed", 1)])
 def test_finetune_follows_the_job_and_shows_validation(service, capsys, outcome, code):
     service.outcome = outcome

@@ -599,6 +599,29 @@ def test_async_client_retries_and_waits():
     assert sleeps == [1.0, 0.1] and progress == ["running", "rejected"]
 
 
+def test_async_client_retries_a_refused_connection_and_raises_timeouts_as_timeout():
+    handler, calls = refusing_then_answering(1)
+
+    def timing_out(request: httpx.Request) -> httpx.Response:
+        raise httpx.ReadTimeout("timed out", request=request)
+
+    async def scenario():
+        sleeps = []
+
+        async def fake_sleep(seconds):
+            sleeps.append(seconds)
+
+        async with httpx.AsyncClient(transport=httpx.MockTransport(handler), base_url="http://s") as http:
+            answer = await AsyncLognnClient(http_client=http, sleep=fake_sleep, rng=lambda: 0.5).allocate(REQUEST)
+        async with httpx.AsyncClient(transport=httpx.MockTransport(timing_out), base_url="http://s") as http:
+            with pytest.raises(Timeout):
+                await AsyncLognnClient(http_client=http, sleep=fake_sleep, timeout=httpx.Timeout(1.0)).models()
+        return answer, sleeps
+
+    answer, sleeps = asyncio.run(scenario())
+    assert answer.solver == "lognn" and len(calls) == 2 and sleeps == [0.25]
+
+
 def test_async_client_maps_errors():
     async def scenario():
         http = httpx.AsyncClient(
