@@ -46,7 +46,8 @@ def refusal(error: pydantic.ValidationError) -> InvalidRequest:
 class _Request(BaseModel):
     """A request body, checked where it is built: every failure is an :class:`InvalidRequest`."""
 
-    model_config = ConfigDict(extra="forbid")
+    # Schemas are built on first use: a command that validates one model builds only that one.
+    model_config = ConfigDict(extra="forbid", defer_build=True)
 
     def __init__(self, /, **data: Any) -> None:
         try:
@@ -79,7 +80,7 @@ class _Request(BaseModel):
 
 
 class _Response(BaseModel):
-    model_config = ConfigDict(extra="ignore", protected_namespaces=())
+    model_config = ConfigDict(extra="ignore", protected_namespaces=(), defer_build=True)
 
 
 class User(_Request):
