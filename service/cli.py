@@ -31,6 +31,7 @@ COMMAND_MODULES = {
     "health": "clients.cli",
     "simulate": "clients.cli",
 }
+EVERY_MODULE = list(dict.fromkeys(COMMAND_MODULES.values()))
 DISTRIBUTION = "lognn-service"
 # An entry point NAME = "module:main" in this group adds ``lognn NAME ...``, handed to main(argv).
 PLUGIN_GROUP = "lognn.commands"
@@ -48,26 +49,25 @@ def version_text() -> str:
     return f"lognn {version}"
 
 
-def modules_needed(arguments: Sequence[str]) -> list[str]:
+def modules_needed(arguments: Sequence[str]) -> list[str] | None:
     """The command modules a command line needs: its command's; none for a bare ``--version``;
-    every one otherwise, so that help and usage errors list every command."""
+    None (every one, and the plugins) otherwise, so that help and usage errors list them all."""
     command = next((word for word in arguments if not word.startswith("-")), None)
     if command in COMMAND_MODULES:
         return [COMMAND_MODULES[command]]
     if command is None and "--version" in arguments:
         return []
-    return list(dict.fromkeys(COMMAND_MODULES.values()))
+    return None
 
 
 def build_parser(modules: Sequence[str] | None = None) -> argparse.ArgumentParser:
-    """The parser with the commands of ``modules`` (default: every command and plugin)."""
+    """The parser with the commands of ``modules``; None: every command and plugin."""
     parser = HelpfulParser(prog="lognn", description="LOGNN edge-computing allocation service")
     parser.add_argument("--version", action="version", version=version_text(), help="print the version and exit")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    every_module = list(dict.fromkeys(COMMAND_MODULES.values()))
-    for module in every_module if modules is None else modules:
+    for module in EVERY_MODULE if modules is None else modules:
         importlib.import_module(module).register(subparsers)
-    if modules is None or modules == every_module:
+    if modules is None:
         # Listed for --help only: main() hands their arguments to the plugin's own parser.
         for name, entry in plugin_commands().items():
             subparsers.add_parser(

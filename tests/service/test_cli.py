@@ -9,7 +9,7 @@ import sys
 import pytest
 
 import benchmarks
-from service.cli import COMMAND_MODULES, build_parser, modules_needed, version_text
+from service.cli import COMMAND_MODULES, EVERY_MODULE, build_parser, modules_needed, version_text
 from tests.conftest import REPO_ROOT
 
 
@@ -57,7 +57,7 @@ def test_bench_paper_writes_under_runs_by_default():
 
 
 def test_each_command_is_registered_by_the_module_the_table_names():
-    for module in set(COMMAND_MODULES.values()):
+    for module in EVERY_MODULE:
         parser = argparse.ArgumentParser()
         subparsers = parser.add_subparsers()
         importlib.import_module(module).register(subparsers)
@@ -70,8 +70,8 @@ def test_each_command_is_registered_by_the_module_the_table_names():
         (["--version"], []),
         (["health", "--url", "http://edge:8000"], ["clients.cli"]),
         (["serve", "--port", "9000"], ["service.commands.serve"]),
-        (["--help"], list(dict.fromkeys(COMMAND_MODULES.values()))),
-        (["no-such-command"], list(dict.fromkeys(COMMAND_MODULES.values()))),
+        (["--help"], None),
+        (["no-such-command"], None),
     ],
 )
 def test_a_command_line_imports_only_its_commands_module(arguments, modules):
