@@ -1,5 +1,7 @@
 """Client commands of the ``lognn`` console script: allocate, finetune, models, health, simulate.
 
+The service's ``lognn`` (service/cli.py) registers them beside its own; :func:`main` is the
+``lognn`` of the ``lognn-client`` distribution (clients/pyproject.toml), which has these alone.
 Every command talks to a running service (``--url``, default ``$LOGNN_URL`` or
 http://127.0.0.1:8000) with the bearer tokens from ``--token``/``--admin-token`` or
 ``$LOGNN_API_TOKEN``/``$LOGNN_ADMIN_TOKEN``. Exit codes: 0 done, 1 the service refused or the
@@ -13,12 +15,13 @@ import json
 import math
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 from clients.client import DEFAULT_BASE_URL, LognnClient
-from clients.errors import ApiError, LognnError
+from clients.errors import ApiError, InvalidRequest, LognnError
 from clients.models import (
     AllocateRequest,
     AllocateResponse,
@@ -31,6 +34,7 @@ from clients.models import (
 )
 
 Handler = Callable[[argparse.Namespace], int]
+DISTRIBUTION = "lognn-client"
 
 
 def make_client(args: argparse.Namespace) -> LognnClient:
@@ -51,7 +55,7 @@ def _connection_options() -> argparse.ArgumentParser:
         help="bearer token for /finetune and activation (default: --token)",
     )
     group.add_argument("--timeout", type=float, default=30.0, help="seconds per HTTP request")
-    group.add_argument("--retries", type=int, default=3, help="retries on 429/503")
+    group.add_argument("--retries", type=int, default=3, help="retries on a refused connection or a 429/503")
     return parent
 
 
@@ -64,14 +68,21 @@ def _guarded(handler: Callable[[argparse.Namespace, LognnClient], int]) -> Handl
                 return handler(args, client)
         except ApiError as error:
             print(f"error: {error}", file=sys.stderr)
-            for detail in error.details:
-                print(f"  {json.dumps(detail) if not isinstance(detail, str) else detail}", file=sys.stderr)
+            _print_details(error)
             return 1
         except LognnError as error:
             print(f"error: {error}", file=sys.stderr)
             return 1
+        except ImportError as error:  # numpy or matplotlib: lognn-client installed without its extra
+            print(f"error: {error}; pip install 'lognn-client[simulate]'", file=sys.stderr)
+            return 2
 
     return run
+
+
+def _print_details(error: ApiError) -> None:
+    for detail in error.details:
+        print(f"  {json.dumps(detail) if not isinstance(detail, str) else detail}", file=sys.stderr)
 
 
 def _positive_int(upper: int) -> Callable[[str], int]:
@@ -170,6 +181,8 @@ def _allocate(args: argparse.Namespace, client: LognnClient) -> int:
             warm_start = None if args.warm_start is None else _read_json(args.warm_start)
     except (OSError, ValueError) as error:
         print(f"error: cannot read the request: {error}", file=sys.stderr)
+        if isinstance(error, InvalidRequest):
+            _print_details(error)
         return 2
     if args.batch is not None:
         result = client.allocate_batch(batch, **options)
@@ -580,3 +593,39 @@ def _simulate(args: argparse.Namespace, client: LognnClient) -> int:
     print(f"# summary {json.dumps(summary)}")
     print(f"# wrote {csv_path} and {png_path}")
     return 0
+
+
+# --- the lognn-client console script ----------------------------------------------------
+
+
+class ClientParser(argparse.ArgumentParser):
+    """A parser whose help lists each flag's default; its subparsers are ClientParsers too
+    (``add_subparsers`` builds them with the parent's class)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def version_text() -> str:
+    try:
+        version = metadata.version(DISTRIBUTION)
+    except metadata.PackageNotFoundError:  # the service's install, which carries this package
+        version = "unknown (not installed as lognn-client)"
+    return f"lognn {version} ({DISTRIBUTION})"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = ClientParser(prog="lognn", description="client commands of the LOGNN allocation service")
+    parser.add_argument("--version", action="version", version=version_text(), help="print the version and exit")
+    register(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.handler(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
