@@ -7,21 +7,34 @@ markdown and writes its figures to a result file under ``benchmarks/results/``
 from __future__ import annotations
 
 import argparse
+import importlib
 import shlex
 from collections.abc import Sequence
 
 from service.commands.help import HelpfulParser
 
-from . import adapt, batch, http, paper, profile, quality, replicas, scale, solvers, startup, torchrun
-
-BENCH_MODULES = (quality, adapt, http, batch, scale, profile, paper, solvers, startup, torchrun, replicas)
+# Imported when the parser is built, not with the package: the floor servers
+# (benchmarks.floor) import this package and must not pay for torch.
+BENCH_MODULES = (
+    "quality",
+    "adapt",
+    "http",
+    "batch",
+    "scale",
+    "profile",
+    "paper",
+    "solvers",
+    "startup",
+    "torchrun",
+    "replicas",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = HelpfulParser(prog="lognn bench", description="run a benchmark (see docs/BENCHMARKS.md)")
     kinds = parser.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
-    for module in BENCH_MODULES:
-        module.register(kinds)
+    for name in BENCH_MODULES:
+        importlib.import_module(f"{__name__}.{name}").register(kinds)
     return parser
 
 

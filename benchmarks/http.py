@@ -1,8 +1,8 @@
 """``lognn bench http``: /allocate latency on loopback, beside a minimal FastAPI endpoint.
 
-Both servers run as uvicorn subprocesses on free 127.0.0.1 ports. The floor parses the same
-body with the service's own request model (strict pydantic JSON mode) and answers a few bytes:
-what any FastAPI service with this contract pays for HTTP and parsing. One client sends each
+Both servers run as uvicorn subprocesses on free 127.0.0.1 ports. The floor
+(:mod:`benchmarks.floor`) parses the same body with the service's own request model and
+answers a few bytes: what any FastAPI service with this contract pays for HTTP and parsing. One client sends each
 payload (dense 90 x 30, sparse 400 x 100 with 8 links per user, sparse 3000 x 1000 with 16)
 to both, interleaved in rounds so drift on a shared machine hits both alike. Then:
 
@@ -24,15 +24,12 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from fastapi import Request, Response
-
 from benchmarks import servers
 from benchmarks.cells import dense_cell, request_body, request_bytes, sparse_cell
 from benchmarks.harness import add_results_option, write_results
 
 if TYPE_CHECKING:
     import httpx
-    from fastapi import FastAPI
 
 # Seconds the fine-tune trains alone, to compare its speed with and without /allocate traffic.
 IDLE_TRAINING_S = 3.0
@@ -43,26 +40,6 @@ PAYLOADS = {
 }
 # Requests per payload and server, scaled down for the big payloads.
 REQUEST_SHARE = {"dense 90x30": 1.0, "sparse 400x100, 8 links/user": 0.5, "sparse 3000x1000, 16 links/user": 0.05}
-
-
-def baseline_app() -> FastAPI:
-    """The minimal endpoint: read the body, parse it with the service's request model, answer its size."""
-    from fastapi import FastAPI
-
-    from service.api.schemas import AllocateRequest
-
-    app = FastAPI()
-
-    @app.post("/allocate")
-    async def allocate(request: Request) -> Response:
-        body = AllocateRequest.model_validate_json(await request.body())
-        return Response(f'{{"users": {len(body.users)}}}', media_type="application/json")
-
-    @app.get("/healthz")
-    async def healthz() -> dict:
-        return {"status": "ok"}
-
-    return app
 
 
 def register(kinds: argparse._SubParsersAction) -> None:

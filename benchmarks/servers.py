@@ -78,14 +78,14 @@ def service(store: Path, **settings: str) -> Iterator[str]:
 
 @contextmanager
 def floor(**env: str) -> Iterator[str]:
-    """The minimal FastAPI endpoint of :func:`benchmarks.http.baseline_app`."""
+    """The minimal FastAPI endpoint of :func:`benchmarks.floor.floor_app`."""
     port = free_port()
     command = [
         sys.executable,
         "-m",
         "uvicorn",
         "--factory",
-        "benchmarks.http:baseline_app",
+        "benchmarks.floor:floor_app",
         "--host",
         "127.0.0.1",
         "--port",

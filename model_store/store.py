@@ -33,10 +33,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from model_store.files import atomic_write, write_durably
+
+if TYPE_CHECKING:  # torch is imported where weights are read or written: listing a store needs none
+    import torch
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +96,7 @@ def sha256_of(path: Path) -> str:
 
 # Rebuilds a model from a checkpoint's config and state dict, raising on any mismatch; the
 # store knows nothing of the model's class, the caller passes this in.
-ModelBuilder = Callable[[dict, dict], torch.nn.Module]
+ModelBuilder = Callable[[dict, dict], "torch.nn.Module"]
 
 
 class ModelStore:
@@ -152,6 +154,8 @@ class ModelStore:
 
     def _rebuild(self, version: str, manifest: dict) -> torch.nn.Module:
         """The version's model, from weights whose sha256 has been checked; raises :class:`_Unloadable`."""
+        import torch
+
         try:
             checkpoint = torch.load(self._directory(version) / WEIGHTS_FILE, map_location="cpu", weights_only=True)
             config, state_dict = checkpoint["config"], checkpoint["state_dict"]
@@ -267,6 +271,8 @@ class ModelStore:
         staging = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{os.getpid()}-", dir=self.versions_dir))
         staging.chmod(0o755)  # mkdtemp makes it private; a version is as readable as its store
         try:
+            import torch
+
             weights = staging / WEIGHTS_FILE
             state = {name: tensor.detach().cpu().clone() for name, tensor in state_dict.items()}
             torch.save({"config": config, "state_dict": state}, weights)

@@ -72,7 +72,9 @@ class Settings(BaseSettings):
     solver_processes: bool = Field(
         True, description="run the iterative solvers in their own processes, apart from lognn (false: threads)"
     )
-    solver_prestart: bool = Field(True, description="start those processes with the server, not at first use")
+    solver_prestart: bool = Field(
+        False, description="start those processes once the server is ready, not at their solver's first request"
+    )
     solver_niceness: int = Field(10, ge=0, le=19, description="niceness of those processes")
     solver_concurrency: dict[str, int] = Field(
         {"local-search": 2, "lognn-refine": 1, "ga": 1},
@@ -161,12 +163,14 @@ class Settings(BaseSettings):
     @field_validator("solvers_enabled")
     @classmethod
     def _known_solvers(cls, value: list[str] | None) -> list[str] | None:
+        if value is None:
+            return None  # before the import: the solvers import torch, which the supervisor never needs
         from service.solvers import SOLVERS
 
-        unknown = sorted(set(value or ()) - set(SOLVERS))
+        unknown = sorted(set(value) - set(SOLVERS))
         if unknown:
             raise ValueError(f"unknown solvers {unknown}; known: {sorted(SOLVERS)}")
-        if value is not None and "lognn" not in value:
+        if "lognn" not in value:
             raise ValueError("lognn cannot be switched off: it is the default solver")
         return value
 

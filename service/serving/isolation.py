@@ -8,8 +8,10 @@ are busy the ``lognn`` path gets them first; each has ``torch_threads`` threads.
 travels there as its :class:`service.solvers.SolveRequest`, which pickles as plain arrays; a
 process loads the model versions that ``lognn-refine`` needs from the store itself (read-only,
 by version) and keeps the last few. With ``solver_processes`` false the solvers run on threads
-of the server process instead (no isolation; for development). ``solver_prestart`` starts the
-processes with the server rather than at the first request.
+of the server process instead (no isolation; for development). A process starts when its
+solver's pool has no idle one left (about 330 MB and a few seconds each: torch, the compiled
+moves), so by default a server holds only the processes its traffic has used;
+``solver_prestart`` starts them all in the background once the server is ready.
 
 Budgets are enforced inside the solvers' own loops (local search before each round, the GA
 before each evaluation chunk), so a request's ``time_budget_ms`` bounds its process time too.
@@ -24,7 +26,7 @@ import os
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
@@ -131,6 +133,11 @@ def warm_up_process(solver: str, model_version: str | None) -> None:
     time.sleep(0.2)  # holds this process while the pool's other processes take theirs
 
 
+def _log_failed_warm_up(future: Future) -> None:
+    if not future.cancelled() and future.exception() is not None:
+        log.error("a solver process failed its warm-up: %s", future.exception())
+
+
 class SolverPool:
     """The iterative solvers' processes and per-solver admission (see the module docstring):
     each solver has its own pool of ``concurrency[solver]`` processes, so one solver's long
@@ -175,24 +182,19 @@ class SolverPool:
             self._executors[solver] = executor
         return executor
 
-    def start(self, solvers: list[str], model_version: str | None) -> None:
-        """Start every process of ``solvers`` and wait until each has imported everything,
-        loaded ``model_version`` and run its solver once (importing torch, loading the
-        compiled move rounds and the model take a second or more), so neither the first
-        requests, whose time budgets would be spent on it, nor the readiness that follows
-        pay for it."""
+    def prestart(self, solvers: list[str], model_version: str | None) -> None:
+        """Start every process of ``solvers`` without waiting: each imports everything, loads
+        ``model_version`` and runs its solver once (importing torch, loading the compiled move
+        rounds and the model take a second or more), so the first requests, whose time
+        budgets would be spent on it, do not pay for it."""
         if not self._processes:
             return  # threads of this process: nothing to import or load
-        started = []
         for solver in solvers:
             if solver in self.admissions:
                 pool = self._pool(solver)
                 # One task per process, all at once, so each process takes one.
-                started += [
-                    pool.submit(warm_up_process, solver, model_version) for _ in range(self.admissions[solver].limit)
-                ]
-        for future in started:
-            future.result()
+                for _ in range(self.admissions[solver].limit):
+                    pool.submit(warm_up_process, solver, model_version).add_done_callback(_log_failed_warm_up)
 
     async def solve(self, request: SolveRequest, model_for_threads: Callable[[], LOGNN | None]) -> Outcome:
         """Run ``request`` within its solver's limit; raises :class:`Overloaded` when its queue

@@ -83,9 +83,10 @@ class ModelHolder:
         serving = self.serving
         return serving.version if serving else None
 
-    def load_and_warm_up(self, before_ready: Callable[[str], None], fallback_solver: str) -> None:
-        """Load the active version (or the newest good one), run it on several sizes and
-        ``before_ready(version)``, become ready, then start following the active pointer.
+    def load_and_warm_up(self, after_ready: Callable[[str], None], fallback_solver: str) -> None:
+        """Load the active version (or the newest good one), run it on several sizes, become
+        ready, call ``after_ready(version)`` and start following the active pointer. Readiness
+        waits only for what a ``lognn`` request needs: the model, loaded and warmed up.
         Without a usable version, ``fallback_solver`` answers meanwhile (the log says so)."""
         self._followed_pointer = self.store.active_version()
         try:
@@ -100,7 +101,6 @@ class ModelHolder:
         self.not_ready_reason = "the model is warming up"
         started = time.perf_counter()
         self._warm_up(model)
-        before_ready(loaded.version)
         self._become_ready()
         log.info(
             "model version %s loaded and warmed up in %.2f s",
@@ -108,6 +108,7 @@ class ModelHolder:
             time.perf_counter() - started,
             extra={"model_version": loaded.version},
         )
+        after_ready(loaded.version)
         self.start_watching()
 
     def start_watching(self) -> None:

@@ -109,13 +109,14 @@ class Service:
         return await self.solving.run(fn, *args)
 
     def load_and_warm_up(self) -> None:
-        """Load and warm up the model (and, with ``solver_prestart``, the solver processes)
-        before the service says it is ready; then follow the active pointer."""
+        """Load and warm up the model before the service says it is ready; then, with
+        ``solver_prestart``, start the solver processes in the background (no ``lognn``
+        request needs them, so readiness does not wait) and follow the active pointer."""
         self.models.load_and_warm_up(self._prestart, self.solving.fallback_solver().name)
 
     def _prestart(self, version: str) -> None:
         if self.settings.solver_prestart:
-            self.solving.pool.start(list(self.solvers), version)
+            self.solving.pool.prestart(list(self.solvers), version)
 
     async def activate_through_writer(self, version: str) -> None:
         """A replica's activation: check that ``version`` loads (raises StoreError), ask the
