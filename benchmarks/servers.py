@@ -76,11 +76,9 @@ def service(store: Path, **settings: str) -> Iterator[str]:
         yield url
 
 
-@contextmanager
-def floor(**env: str) -> Iterator[str]:
-    """The minimal FastAPI endpoint of :func:`benchmarks.floor.floor_app`."""
-    port = free_port()
-    command = [
+def floor_command(port: int) -> list[str]:
+    """uvicorn serving :func:`benchmarks.floor.floor_app` on ``port``: one process, no access log."""
+    return [
         sys.executable,
         "-m",
         "uvicorn",
@@ -94,7 +92,13 @@ def floor(**env: str) -> Iterator[str]:
         "--log-level",
         "warning",
     ]
-    with running(command, port, env, "/healthz") as url:
+
+
+@contextmanager
+def floor(**env: str) -> Iterator[str]:
+    """The minimal FastAPI endpoint of :func:`benchmarks.floor.floor_app`."""
+    port = free_port()
+    with running(floor_command(port), port, env, "/healthz") as url:
         yield url
 
 
