@@ -1,10 +1,15 @@
 """``lognn bench http``: /allocate latency on loopback, beside a minimal FastAPI endpoint.
 
-Both servers run as uvicorn subprocesses on free 127.0.0.1 ports. The floor
-(:mod:`benchmarks.floor`) parses the same body with the service's own request model and
-answers a few bytes: what any FastAPI service with this contract pays for HTTP and parsing. One client sends each
-payload (dense 90 x 30, sparse 400 x 100 with 8 links per user, sparse 3000 x 1000 with 16)
-to both, interleaved in rounds so drift on a shared machine hits both alike. Then:
+Both servers run as uvicorn subprocesses on free 127.0.0.1 ports, the service with its
+default settings. The floor (:mod:`benchmarks.floor`, one uvicorn process) parses the same
+body with the service's own request model and answers a few bytes: what any FastAPI service
+with this contract pays for HTTP and parsing. One client sends each payload (dense 90 x 30,
+sparse 400 x 100 with 8 links per user, sparse 3000 x 1000 with 16) to both, interleaved in
+rounds so drift on a shared machine hits both alike; the figures are reported beside the
+floor's as ratios (p50 over the floor's p50, p99 over the floor's p50). Then:
+
+- throughput: ``--clients`` threads, each with its own connection, post the 90 x 30 body as
+  fast as answers come, to the floor and then to the service, in the same rounds;
 
 - isolation: a 6 x 2 lognn request, repeated, while two ``ga`` requests (90 x 30, their 10 s
   budget; the server allows two GA solves at once here) and a ``local-search`` on the
@@ -48,6 +53,8 @@ def register(kinds: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--requests", type=int, default=400, help="measured requests per server at 90 x 30 (bounded)")
     parser.add_argument("--rounds", type=int, default=8, help="interleaved rounds the requests are split into")
+    parser.add_argument("--clients", type=int, default=16, help="concurrent clients of the throughput phase")
+    parser.add_argument("--throughput-s", type=float, default=3.0, help="seconds per server and round of that phase")
     parser.add_argument("--finetune-requests", type=int, default=400, help="requests measured while fine-tuning")
     parser.add_argument("--model-store", type=Path, default=None, help="store to copy (default: the shipped one)")
     add_results_option(parser, "http")
@@ -152,10 +159,69 @@ def _payload_rows(ours: httpx.Client, base: httpx.Client, args: argparse.Namespa
             "allocate": allocate,
             "inference_ms_p50": statistics.median(inference),
             "ratio_p50": allocate["p50_ms"] / floor["p50_ms"],
+            "ratio_p99_to_floor_p50": allocate["p99_ms"] / floor["p50_ms"],
         }
         rows.append(row)
         print(f"  {name}: {allocate['p50_ms']:.2f} ms vs floor {floor['p50_ms']:.2f} ms", flush=True)
     return rows
+
+
+def _answers_per_s(url: str, body: bytes, clients: int, seconds: float) -> float:
+    """Requests per second that ``clients`` threads, one connection each, get answered in ``seconds``."""
+    import httpx
+
+    headers = {"Content-Type": "application/json"}
+    answered = [0] * clients
+    failures: list[str] = []
+    start, stop = threading.Barrier(clients + 1), threading.Event()
+
+    def client(index: int) -> None:
+        try:
+            with httpx.Client(base_url=url, timeout=60) as connection:
+                connection.post("/allocate", content=body, headers=headers)  # opens the connection
+                start.wait()
+                while not stop.is_set():
+                    response = connection.post("/allocate", content=body, headers=headers)
+                    if response.status_code != 200:
+                        raise RuntimeError(f"/allocate answered {response.status_code}: {response.text[:300]}")
+                    answered[index] += 1
+        except Exception as error:
+            failures.append(str(error))
+            start.abort()
+            stop.set()
+
+    threads = [threading.Thread(target=client, args=(index,)) for index in range(clients)]
+    for thread in threads:
+        thread.start()
+    try:
+        start.wait()
+        began = time.perf_counter()
+        stop.wait(seconds)
+    except threading.BrokenBarrierError:
+        pass
+    stop.set()
+    for thread in threads:
+        thread.join()
+    if failures:
+        raise RuntimeError(f"the throughput phase failed: {failures[0]}")
+    return sum(answered) / (time.perf_counter() - began)
+
+
+def _throughput(ours_url: str, base_url: str, args: argparse.Namespace) -> dict:
+    """90 x 30 answers per second at ``args.clients`` concurrent clients, floor and service in turn."""
+    body = request_bytes(dense_cell(90, 30), True)
+    floor, allocate = [], []
+    for _ in range(2):
+        floor.append(_answers_per_s(base_url, body, args.clients, args.throughput_s))
+        allocate.append(_answers_per_s(ours_url, body, args.clients, args.throughput_s))
+    result = {
+        "clients": args.clients,
+        "floor_per_s": statistics.median(floor),
+        "allocate_per_s": statistics.median(allocate),
+    }
+    result["ratio"] = result["allocate_per_s"] / result["floor_per_s"]
+    print(f"  throughput: {result['allocate_per_s']:.0f}/s vs floor {result['floor_per_s']:.0f}/s", flush=True)
+    return result
 
 
 def _isolation(url: str, count: int) -> dict:
@@ -240,6 +306,7 @@ def run(args: argparse.Namespace) -> int:
             httpx.Client(base_url=base_url, timeout=120) as base,
         ):
             rows = _payload_rows(ours, base, args)
+            throughput = _throughput(ours_url, base_url, args)
             idle = _summary(_timed_posts(ours, dense_body, args.finetune_requests))
             memory = _memory_mb(ours_url)
             isolation = _isolation(ours_url, 2000)
@@ -251,6 +318,7 @@ def run(args: argparse.Namespace) -> int:
     during_finetune = {**_summary(tuning_times), **tuning}
     results = {
         "payloads": rows,
+        "throughput_90x30": throughput,
         "allocate_idle": idle,
         "memory_mb": memory,
         "isolation": isolation,
@@ -269,15 +337,21 @@ def run(args: argparse.Namespace) -> int:
 
 def _print(results: dict) -> None:
     print(
-        "\n| payload | links | bytes | floor p50 | /allocate p50 | /allocate p99 | solver p50 (inference_ms) | p50 ratio |"
+        "\n| payload | links | bytes | floor p50 | /allocate p50 | /allocate p99 | solver p50 (inference_ms) "
+        "| p50 / floor p50 | p99 / floor p50 |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for row in results["payloads"]:
         print(
             f"| {row['payload']} | {row['links']} | {row['bytes']} | {row['floor']['p50_ms']:.2f} ms | "
             f"{row['allocate']['p50_ms']:.2f} ms | {row['allocate']['p99_ms']:.2f} ms | "
-            f"{row['inference_ms_p50']:.2f} ms | {row['ratio_p50']:.2f} |"
+            f"{row['inference_ms_p50']:.2f} ms | {row['ratio_p50']:.2f} | {row['ratio_p99_to_floor_p50']:.2f} |"
         )
+    throughput = results["throughput_90x30"]
+    print(
+        f"\n90x30 at {throughput['clients']} concurrent clients: {throughput['allocate_per_s']:.0f} answers/s, "
+        f"floor {throughput['floor_per_s']:.0f}/s, ratio {throughput['ratio']:.2f}"
+    )
     isolation = results["isolation"]
     small = isolation["lognn_6x2"]
     print(
