@@ -29,7 +29,6 @@ from benchmarks.harness import add_results_option, write_results
 from benchmarks.servers import floor_command, free_port, store_copy
 
 POLL_S = 0.05
-SETTLE_S = 3.0  # after /readyz, for processes started in the background (LOGNN_SOLVER_PRESTART) to show
 SERVICE = "lognn serve"
 FLOOR = "floor"
 
@@ -64,6 +63,13 @@ def register(kinds: argparse._SubParsersAction) -> None:
     parser.add_argument("--runs", type=int, default=1, help="rounds, each starting the floor and then the service")
     parser.add_argument("--model-store", type=Path, help="store to copy (default: the shipped one)")
     parser.add_argument("--timeout", type=float, default=300.0, help="seconds a server may take to be ready")
+    parser.add_argument(
+        "--settle",
+        type=float,
+        default=3.0,
+        help="seconds after /readyz before the memory is read (for processes "
+        "started in the background, as with LOGNN_SOLVER_PRESTART=true)",
+    )
     add_results_option(parser, "startup")
     parser.set_defaults(handler=run)
 
@@ -72,8 +78,8 @@ def run(args: argparse.Namespace) -> int:
     starts = []
     for number in range(args.runs):
         print(f"round {number + 1} of {args.runs}", file=sys.stderr)
-        starts.append(measure_floor(args.timeout))
-        starts.append(measure_service(args.model_store, args.timeout))
+        starts.append(measure_floor(args.timeout, args.settle))
+        starts.append(measure_service(args.model_store, args.timeout, args.settle))
     print(table(starts))
     print(ratios(starts))
     write_results(
@@ -86,30 +92,30 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def measure_service(source: Path | None, timeout: float) -> Start:
+def measure_service(source: Path | None, timeout: float, settle: float) -> Start:
     """Start ``lognn serve`` over a copy of ``source`` and time it; the server is stopped after."""
     store = store_copy(source)
     port = free_port()
     env = {"LOGNN_MODEL_STORE": str(store), "LOGNN_HOST": "127.0.0.1", "LOGNN_PORT": str(port)}
     try:
-        return measure(SERVICE, [sys.executable, "-m", "service.cli", "serve"], port, env, timeout)
+        return measure(SERVICE, [sys.executable, "-m", "service.cli", "serve"], port, env, timeout, settle)
     finally:
         shutil.rmtree(store, ignore_errors=True)
 
 
-def measure_floor(timeout: float) -> Start:
+def measure_floor(timeout: float, settle: float) -> Start:
     port = free_port()
-    return measure(FLOOR, floor_command(port), port, {}, timeout)
+    return measure(FLOOR, floor_command(port), port, {}, timeout, settle)
 
 
-def measure(server: str, command: list[str], port: int, env: dict[str, str], timeout: float) -> Start:
+def measure(server: str, command: list[str], port: int, env: dict[str, str], timeout: float, settle: float) -> Start:
     """Run ``command``, time its /healthz and /readyz and read its processes' memory; then stop it."""
     began = time.monotonic()
     process = subprocess.Popen(command, env={**os.environ, **env}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         healthz = wait_for(f"http://127.0.0.1:{port}/healthz", process, began + timeout) - began
         readyz = wait_for(f"http://127.0.0.1:{port}/readyz", process, began + timeout) - began
-        time.sleep(SETTLE_S)
+        time.sleep(settle)
         processes = [Process("server", *memory_mb(process.pid))]
         processes += [Process(role_of(pid), *memory_mb(pid)) for pid in descendants(process.pid)]
         return Start(server, healthz, readyz, processes)
