@@ -120,8 +120,18 @@ def measure(server: str, command: list[str], port: int, env: dict[str, str], tim
         processes += [Process(role_of(pid), *memory_mb(pid)) for pid in descendants(process.pid)]
         return Start(server, healthz, readyz, processes)
     finally:
-        process.terminate()
-        process.wait(30)
+        stop(process)
+
+
+def stop(process: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL for a server still shutting down after a minute (one that waits
+    for its solver processes' warm-ups on a loaded machine), so no run leaves one behind."""
+    process.terminate()
+    try:
+        process.wait(60)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
 
 
 def wait_for(url: str, process: subprocess.Popen, deadline: float) -> float:
