@@ -2,6 +2,7 @@
 
 import multiprocessing
 from concurrent.futures import Future
+from typing import ClassVar
 
 import pytest
 from fastapi.testclient import TestClient
@@ -24,7 +25,7 @@ class UnwaitedFuture(Future):
 class RecordingExecutor:
     """Stands in for a ProcessPoolExecutor: records what is submitted, runs nothing."""
 
-    made: list["RecordingExecutor"] = []
+    made: ClassVar[list["RecordingExecutor"]] = []
 
     def __init__(self, size, **_options) -> None:
         self.size, self.submitted = size, []
@@ -40,7 +41,13 @@ def test_prestart_submits_a_warm_up_per_slot_and_does_not_wait(monkeypatch, tmp_
     RecordingExecutor.made.clear()
     concurrency = {"local-search": 2, "ga": 1}
     pool = SolverPool(
-        store_root=tmp_path, processes=True, threads=1, niceness=0, concurrency=concurrency, queue_length=1, queue_wait_s=1
+        store_root=tmp_path,
+        processes=True,
+        threads=1,
+        niceness=0,
+        concurrency=concurrency,
+        queue_length=1,
+        queue_wait_s=1,
     )
     pool.prestart(["local-search", "ga", "equal-split"], "3")
     assert [executor.size for executor in RecordingExecutor.made] == [2, 1]
