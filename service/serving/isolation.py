@@ -9,8 +9,8 @@ travels there as its :class:`service.solvers.SolveRequest`, which pickles as pla
 process loads the model versions that ``lognn-refine`` needs from the store itself (read-only,
 by version) and keeps the last few. With ``solver_processes`` false the solvers run on threads
 of the server process instead (no isolation; for development). A process starts when its
-solver's pool has no idle one left (about 330 MB and a few seconds each: torch, the compiled
-moves), so by default a server holds only the processes its traffic has used;
+solver's pool has no idle one left (about 190 MB PSS and a few seconds each: torch, the
+compiled moves), so by default a server holds only the processes its traffic has used;
 ``solver_prestart`` starts them all in the background once the server is ready.
 
 Budgets are enforced inside the solvers' own loops (local search before each round, the GA
