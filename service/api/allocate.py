@@ -27,7 +27,7 @@ from .bodies import errors, parse_body, read_raw_body
 from .deps import ServiceDep, require_api_token
 from .errors import ApiError, error_body, invalid, validation_problems
 from .scenarios import ParsedScenario, check_solver, read_scenario
-from .schemas import AllocateRequest, AllocateResponse, BatchResponse
+from .schemas import AllocateRequest, AllocateResponse, BatchResponse, ErrorResponse
 
 router = APIRouter()
 
@@ -41,7 +41,14 @@ ERRORS = errors(401, 403, 404, 413, 415, 422, 429)
     "/allocate",
     response_model=AllocateResponse,
     tags=["allocate"],
-    responses={**ERRORS, 200: {"description": "a feasible allocation and its predicted delay"}},
+    responses={
+        **ERRORS,
+        200: {"description": "a feasible allocation and its predicted delay"},
+        503: {
+            "model": ErrorResponse,
+            "description": "the solver process died while solving this cell (it is replaced); see Retry-After",
+        },
+    },
     openapi_extra={
         "requestBody": {
             "required": True,
@@ -200,7 +207,9 @@ async def allocate_batch(request: Request, service: ServiceDep) -> Response:
         results[index] = _item_body(service, parsed, outcomes[index])
         if "error" not in results[index]:
             service.remember(parsed.scenario)
-    request.state.solver = "batch"
+    # The latency series names a solver only when every answered cell had the same one.
+    answered_by = {result["solver"] for result in results if "error" not in result}
+    request.state.solver = answered_by.pop() if len(answered_by) == 1 else ""
     return json_response({"results": results}, service.model_version)
 
 

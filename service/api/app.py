@@ -22,11 +22,13 @@ from fastapi.responses import HTMLResponse
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
+from service.infra.build import package_version
 from service.infra.metrics import Metrics
 from service.infra.settings import Settings
 from service.serving.runtime import Service
 
 from . import allocate, finetune, models, ops
+from .bodies import ERROR_MEANINGS
 from .errors import install_handlers
 from .middleware import ServiceMiddleware
 from .schemas import AllocateRequest, BatchRequest, FinetuneRequest
@@ -35,7 +37,6 @@ log = logging.getLogger(__name__)
 
 BODY_MODELS = (AllocateRequest, BatchRequest, FinetuneRequest)
 DOCS_ASSETS = "/docs-assets"
-VERSION = "1.0.0"
 DESCRIPTION = """Mobile-edge-computing resource allocation with a link-output GNN.
 
 POST a cell (users with tasks, servers with CPUs, channel gains) to `/allocate` and get back,
@@ -65,6 +66,7 @@ def _openapi(app: FastAPI) -> Callable[[], dict]:
                 components[model.__name__] = body
             split_link_forms(components)
             _use_the_error_body(schema)
+            declare_headers(schema)
             app.openapi_schema = schema
         return app.openapi_schema
 
@@ -101,13 +103,49 @@ def _use_the_error_body(schema: dict) -> None:
         for operation in operations.values():
             answer = operation.get("responses", {}).get("422")
             if answer is not None:
-                answer["content"] = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorResponse"}}}
+                answer["content"] = _error_content()
                 answer["description"] = answer.get("description") or "invalid input; details name every field"
                 if answer["description"] == "Validation Error":
                     answer["description"] = "invalid input; details name every field"
     components = schema["components"]["schemas"]
     for name in ("HTTPValidationError", "ValidationError"):
         components.pop(name, None)
+
+
+HEADERS = {
+    "X-Request-ID": {
+        "description": "the request's id, as sent (1-128 of A-Z a-z 0-9 . _ : -) or made up; the log lines carry it",
+        "schema": {"type": "string"},
+    },
+    "X-Model-Version": {
+        "description": "the model version that answered, 'none' while no model is loaded",
+        "schema": {"type": "string"},
+    },
+    "Retry-After": {
+        "description": "seconds to wait before sending the request again",
+        "schema": {"type": "integer", "minimum": 1},
+    },
+}
+# The statuses whose answers always carry Retry-After (docs/API.md, "Errors").
+RETRY_STATUSES = ("429", "503")
+
+
+def declare_headers(schema: dict) -> None:
+    """Every answer's X-Request-ID and X-Model-Version, Retry-After on 429 and 503, and the 500
+    that any route answers for a bug, all declared in the schema."""
+    schema["components"]["headers"] = HEADERS
+    internal = {"description": ERROR_MEANINGS[500], "content": _error_content()}
+    for operations in schema["paths"].values():
+        for operation in operations.values():
+            answers = operation.setdefault("responses", {})
+            answers.setdefault("500", internal)
+            for status, answer in answers.items():
+                names = ["X-Request-ID", "X-Model-Version", *(["Retry-After"] if status in RETRY_STATUSES else [])]
+                answer["headers"] = {name: {"$ref": f"#/components/headers/{name}"} for name in names}
+
+
+def _error_content() -> dict:
+    return {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorResponse"}}}
 
 
 def _install_docs(app: FastAPI) -> None:
@@ -192,7 +230,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(
         title="LOGNN allocation service",
-        version=VERSION,
+        version=package_version(),
         lifespan=lifespan,
         description=DESCRIPTION,
         docs_url=None,

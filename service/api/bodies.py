@@ -29,6 +29,7 @@ ERROR_MEANINGS = {
     415: "the body is not application/json",
     422: "invalid input; details name every field",
     429: "too many requests in flight; see Retry-After",
+    500: "a bug in the service; its log has the traceback under this answer's X-Request-ID",
     503: "no model is ready, the model store cannot be written, or (on a replica) no writer carried the request out; see Retry-After",
 }
 

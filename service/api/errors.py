@@ -25,9 +25,11 @@ from model_store import CorruptVersion, UnknownVersion
 from service.jobs import JobConflict, JobFinished, StoreUnwritable, TooFewScenarios, UnknownJob
 from service.serving.runtime import WriterUnavailable
 
+from .schemas import ErrorCode
+
 log = logging.getLogger(__name__)
 
-STATUS_CODES = {
+STATUS_CODES: dict[int, ErrorCode] = {
     400: "bad_request",
     401: "unauthorized",
     403: "forbidden",
@@ -51,19 +53,24 @@ class ApiError(Exception):
         status: int,
         message: str,
         *,
-        code: str | None = None,
+        code: ErrorCode | None = None,
         details: Iterable[dict] = (),
         headers: dict[str, str] | None = None,
     ) -> None:
         super().__init__(message)
         self.status = status
-        self.code = code or STATUS_CODES.get(status, "error")
+        self.code: ErrorCode = code or status_code(status)
         self.message = message
         self.details = list(details)
         self.headers = headers or {}
 
 
-def invalid(problems: list[tuple[str | None, str]], status: int = 422, code: str | None = None) -> ApiError:
+def status_code(status: int) -> ErrorCode:
+    """The code of an HTTP status that has no code of its own."""
+    return STATUS_CODES.get(status, "bad_request" if status < 500 else "internal_error")
+
+
+def invalid(problems: list[tuple[str | None, str]], status: int = 422, code: ErrorCode | None = None) -> ApiError:
     """One error for a list of ``(field, message)`` problems; the first one leads the message."""
     details = [{"field": field, "message": message} for field, message in problems]
     lead = problems[0][1]
@@ -128,7 +135,7 @@ class ErrorAnswer:
     """
 
     status: int
-    code: str | None = None
+    code: ErrorCode | None = None
     message: str = "{error}"
     field: str | None = None
     retry_after: int | Literal["configured"] | None = None
@@ -187,7 +194,7 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, error: StarletteHTTPException) -> JSONResponse:
-        message = error.detail if isinstance(error.detail, str) else STATUS_CODES.get(error.status_code, "error")
+        message = error.detail if isinstance(error.detail, str) else status_code(error.status_code)
         if error.status_code == 404 and message == "Not Found":
             message = f"no route {request.method} {request.url.path}"
         return error_response(ApiError(error.status_code, message, headers=dict(error.headers or {})), request)

@@ -14,6 +14,7 @@ import time
 import uuid
 from collections.abc import Callable
 
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.infra.logs import request_id_var
@@ -22,6 +23,9 @@ from service.infra.metrics import Metrics
 log = logging.getLogger("service.access")
 
 _VALID_REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
+# Answers that are not failures of the service, kept out of lognn_http_errors_total: readiness
+# saying "not yet" while the model loads is what a starting service should say.
+NOT_ERRORS = {("/readyz", "not_ready")}
 
 
 class ServiceMiddleware:
@@ -66,13 +70,12 @@ class ServiceMiddleware:
             request_id_var.reset(token)
 
     def _record(self, scope: Scope, status: int, error_code: str | None, elapsed: float) -> None:
-        route = scope.get("route")
-        route_path = getattr(route, "path", None) or "unmatched"
+        route_path = route_label(scope)
         state = scope.get("state") or {}
         solver, pipeline = state.get("solver") or "", state.get("pipeline") or ""
         error_code = error_code or state.get("error_code")
         self.metrics.request_latency.labels(route_path, scope["method"], solver, pipeline, str(status)).observe(elapsed)
-        if status >= 400:
+        if status >= 400 and (route_path, error_code) not in NOT_ERRORS:
             self.metrics.errors.labels(route_path, str(status), error_code or "error").inc()
         fields = {
             "method": scope["method"],
@@ -87,6 +90,18 @@ class ServiceMiddleware:
         if status >= 400:
             fields["error_code"] = error_code
         log.info("%s %s %d", scope["method"], scope["path"], status, extra=fields)
+
+
+def route_label(scope: Scope) -> str:
+    """The route template the request matched, "unmatched" for none. FastAPI leaves its own
+    routes in the scope; the others (/openapi.json, the static mounts) are matched again here,
+    on the original path (a mount rewrites the scope's root path as it passes it on)."""
+    route = scope.get("route")
+    if route is None:
+        probe = {"type": "http", "path": scope["path"], "root_path": "", "method": scope["method"]}
+        routes = getattr(scope.get("router"), "routes", ())
+        route = next((candidate for candidate in routes if candidate.matches(probe)[0] is Match.FULL), None)
+    return getattr(route, "path_format", None) or "unmatched"
 
 
 def _incoming_request_id(scope: Scope) -> str | None:

@@ -6,12 +6,16 @@ from fastapi import APIRouter, Depends, Response
 
 from service.serving.runtime import Service
 
-from .bodies import READ_ERRORS, errors
+from .bodies import READ_ERRORS
 from .deps import ServiceDep, read_guard
 from .errors import ApiError
-from .schemas import LivenessOut, ReadinessOut
+from .schemas import ErrorResponse, LivenessOut, ReadinessOut
 
 router = APIRouter(tags=["operations"])
+
+NOT_READY: dict[int | str, dict] = {
+    503: {"model": ErrorResponse, "description": "the model is not loaded and warmed up yet; see Retry-After"}
+}
 
 
 @router.get("/healthz", response_model=LivenessOut)
@@ -20,15 +24,15 @@ async def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.get("/readyz", response_model=ReadinessOut, responses=errors(503))
+@router.get("/readyz", response_model=ReadinessOut, responses=NOT_READY)
 async def readyz(service: ServiceDep) -> dict:
-    """Readiness: 503 until the model is loaded and warmed up, and while /allocate is overloaded
-    (every slot at work and its queue full), so a load balancer sends new traffic elsewhere."""
+    """Readiness: 503 until the model is loaded and warmed up. An overloaded service stays ready:
+    admission refuses what it cannot take (429 with Retry-After) instead of leaving the load balancer."""
     _check_ready(service)
     return {"status": "ready", "model_version": service.model_version}
 
 
-@router.head("/readyz", response_class=Response, responses=errors(503))
+@router.head("/readyz", response_class=Response, responses=NOT_READY)
 async def readyz_head(service: ServiceDep) -> Response:
     """Readiness for probes that send HEAD: 200 or 503, no body."""
     _check_ready(service)
@@ -44,20 +48,24 @@ async def healthz_head() -> Response:
 def _check_ready(service: Service) -> None:
     if not service.ready:
         raise ApiError(503, service.not_ready_reason, headers={"Retry-After": str(service.settings.retry_after_s)})
-    admission = service.admission
-    if admission.saturated:
-        raise ApiError(
-            503,
-            f"overloaded: {admission.in_flight} /allocate requests at work and {admission.waiting} queued",
-            code="overloaded",
-            headers={"Retry-After": str(admission.retry_after_s())},
-        )
+
+
+METRICS_EXAMPLE = """# HELP lognn_ready 1 once the model is loaded and warmed up
+# TYPE lognn_ready gauge
+lognn_ready 1.0
+"""
 
 
 @router.get(
     "/metrics",
     response_class=Response,
-    responses={**READ_ERRORS, 200: {"description": "Prometheus text format", "content": {"text/plain": {}}}},
+    responses={
+        **READ_ERRORS,
+        200: {
+            "description": "Prometheus text exposition format 0.0.4 (docs/OPERATIONS.md lists the series)",
+            "content": {"text/plain": {"schema": {"type": "string"}, "example": METRICS_EXAMPLE}},
+        },
+    },
     dependencies=[Depends(read_guard("metrics"))],
 )
 async def metrics(service: ServiceDep) -> Response:

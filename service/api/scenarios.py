@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from service.api.errors import ApiError, invalid
-from service.api.schemas import AllocateRequest, UserIn
+from service.api.schemas import AllocateRequest, ErrorCode, UserIn
 from service.core.problem import NumericalRangeError, Params, Scenario
 from service.core.problem.types import stable_order
 from service.infra.settings import Settings
@@ -273,5 +273,5 @@ def check_solver(name: str, known: list[str], field: str = "solver") -> None:
         raise invalid([(field, f"{field} {name!r} is unknown; known solvers: {', '.join(sorted(known))}")])
 
 
-def bad_request(message: str, status: int = 422, code: str | None = None) -> ApiError:
+def bad_request(message: str, status: int = 422, code: ErrorCode | None = None) -> ApiError:
     return ApiError(status, message, code=code, details=[{"field": None, "message": message}])

@@ -9,12 +9,34 @@ in the JSON schema (see :func:`optional`): omit a field to get its default.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 from typing_extensions import TypedDict
 
 from service.core.problem import Params
+
+# Every error code the service answers with (docs/API.md, "Errors"); an ApiError takes no other.
+ErrorCode = Literal[
+    "bad_request",
+    "unauthorized",
+    "forbidden",
+    "not_found",
+    "model_version_not_found",
+    "method_not_allowed",
+    "conflict",
+    "version_corrupt",
+    "payload_too_large",
+    "unsupported_media_type",
+    "invalid_input",
+    "numerically_out_of_range",
+    "unanswerable",
+    "overloaded",
+    "not_ready",
+    "store_unwritable",
+    "no_writer",
+    "internal_error",
+]
 
 Identifier = Annotated[str, Field(min_length=1, max_length=128)]
 Positive = Annotated[float, Field(gt=0)]
@@ -58,11 +80,10 @@ class ServerIn(RequestModel):
     cpu: Positive = Field(description="f_j, the server's CPU capacity in cycles/s, shared by the users it serves")
 
 
+# A TypedDict rather than a model: a large cell lists 10^4-10^5 links, and validating them into
+# plain dicts is about 5x faster than building a model instance per link (docs/BENCHMARKS.md).
 class LinkIn(TypedDict):
-    """One user-server link of the sparse form; an absent pair has no link.
-
-    A TypedDict rather than a model: a large cell lists 10^4-10^5 links, and validating them
-    into plain dicts is about 5x faster than building a model instance per link (docs/BENCHMARKS.md)."""
+    """One user-server link of the sparse form; an absent pair has no link."""
 
     __pydantic_config__ = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)  # type: ignore[misc]
 
@@ -288,7 +309,7 @@ class ErrorDetail(BaseModel):
 class ErrorBody(BaseModel):
     """What went wrong."""
 
-    code: str = Field(description="machine-readable, e.g. invalid_input or model_version_not_found (docs/API.md)")
+    code: ErrorCode = Field(description="machine-readable; docs/API.md, 'Errors', says when each one is answered")
     message: str = Field(description="for people; repeats the first detail")
     details: list[ErrorDetail] = Field(default_factory=list, description="every problem found")
 

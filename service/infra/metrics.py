@@ -5,8 +5,11 @@ docs/OPERATIONS.md lists every series and has a Grafana dashboard that uses them
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import platform
+from collections.abc import Callable, Iterable, Iterator
+from typing import NamedTuple
 
+import torch
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
     CollectorRegistry,
@@ -20,6 +23,10 @@ from prometheus_client import (
     disable_created_metrics,
     generate_latest,
 )
+from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.registry import Collector
+
+from .build import package_version
 
 # A ``*_created`` timestamp per series doubles the exposition and no dashboard reads it.
 disable_created_metrics()
@@ -28,6 +35,43 @@ disable_created_metrics()
 LATENCY_BUCKETS = (0.001, 0.002, 0.004, 0.006, 0.008, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
 # Relative gaps to local-search: 0 is a tie, 0.05 is 5 % worse.
 GAP_BUCKETS = (-0.05, -0.01, 0.0, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+
+
+class QueueState(NamedTuple):
+    """One admission queue as the scrape reads it (service.serving.admission.Admission)."""
+
+    name: str
+    in_flight: int
+    waiting: int
+    limit: int
+    queue_length: int
+
+
+class AdmissionCollector(Collector):
+    """``lognn_admission_*``, one series per admission queue, read from ``queues()`` at each scrape."""
+
+    def __init__(self, queues: Callable[[], Iterable[QueueState]]) -> None:
+        self.queues = queues
+
+    def collect(self) -> Iterator[GaugeMetricFamily]:
+        families = {
+            "in_flight": GaugeMetricFamily(
+                "lognn_admission_in_flight", "requests holding a slot of this queue", labels=["queue"]
+            ),
+            "waiting": GaugeMetricFamily(
+                "lognn_admission_waiting", "requests waiting in this queue for a slot", labels=["queue"]
+            ),
+            "limit": GaugeMetricFamily(
+                "lognn_admission_slots", "slots of this queue (requests at work at once)", labels=["queue"]
+            ),
+            "queue_length": GaugeMetricFamily(
+                "lognn_admission_queue_length", "requests this queue holds before it refuses (429)", labels=["queue"]
+            ),
+        }
+        for queue in self.queues():
+            for field, family in families.items():
+                family.add_metric([queue.name], getattr(queue, field))
+        yield from families.values()
 
 
 class Metrics:
@@ -80,7 +124,7 @@ class Metrics:
             registry=registry,
         )
         self.quality_gap = Gauge(
-            "lognn_quality_gap",
+            "lognn_quality_gap_mean_ratio",
             "mean relative delay gap to local-search over the last sampled answers (LOGNN_QUALITY_SAMPLE)",
             ["solver"],
             registry=registry,
@@ -99,6 +143,13 @@ class Metrics:
             registry=registry,
         )
         self.active_model.info({"version": "none", "parent": "none", "created_at": "none"})
+        Info("lognn_build", "the service's package version and the runtime it runs on", registry=registry).info(
+            {"version": package_version(), "python": platform.python_version(), "torch": torch.__version__}
+        )
+
+    def watch_admission(self, queues: Callable[[], Iterable[QueueState]]) -> None:
+        """Read the ``lognn_admission_*`` gauges from ``queues()`` at every scrape."""
+        self.registry.register(AdmissionCollector(queues))
 
     def watch_jobs(self, busy: Callable[[], bool]) -> None:
         """Read ``lognn_finetune_running`` from ``busy()`` at every scrape."""

@@ -93,7 +93,7 @@ class Settings(BaseSettings):
         ge=0,
         le=1,
         description="fraction of model-solver /allocate answers compared with local-search off the request "
-        "path, for the lognn_quality_gap metric (0: off)",
+        "path, for the lognn_quality_gap_mean_ratio metric (0: off)",
     )
 
     recent_traffic: int = Field(256, ge=0, description="scenarios kept from /allocate for fine-tuning")

@@ -46,7 +46,9 @@ class Validation(BaseModel):
 
 
 class JobRecord(BaseModel):
-    """One job, from queued to its final status; persisted as JSON under ``<store>/jobs/``."""
+    """One job, from queued to its final status; kept across restarts."""
+
+    # Persisted as JSON under ``<store>/jobs/``.
 
     job_id: str = Field(description="the job's id")
     status: JobStatus = Field(description="queued, running, then succeeded, rejected, failed or cancelled")

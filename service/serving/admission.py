@@ -9,7 +9,8 @@ for that long finds room even while others send without pause. Without it, a pol
 could be refused at every try by clients whose next request arrives the moment a slot frees.
 The promised room is bounded by the queue's own length, so the queue at most doubles.
 
-Every method runs on the event loop (no locks needed); :attr:`saturated` is what /readyz reports.
+Every method runs on the event loop (no locks needed). Overload is shed here, by refusals, and
+never by /readyz: a replica that left its Service under load would push its share onto the others.
 """
 
 from __future__ import annotations
@@ -55,11 +56,6 @@ class Admission:
     @property
     def waiting(self) -> int:
         return len(self._waiting)
-
-    @property
-    def saturated(self) -> bool:
-        """True while a new request would be refused: every slot busy and the queue full."""
-        return self.in_flight >= self.limit and self.waiting >= self.queue_length
 
     def retry_after_s(self) -> int:
         """Seconds for the work at hand and in the queue to drain at the recent pace (>= 1)."""

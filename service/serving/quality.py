@@ -3,7 +3,7 @@
 With ``LOGNN_QUALITY_SAMPLE`` = q > 0, each /allocate answer of a solver other than
 local-search is picked with probability q; one background thread at the lowest scheduling
 priority solves the same cell with local-search and records the relative gap
-(answer mean delay / local-search mean delay - 1) in ``lognn_quality_gap`` (mean of the last
+(answer mean delay / local-search mean delay - 1) in ``lognn_quality_gap_mean_ratio`` (mean of the last
 ``WINDOW`` samples per solver) and ``lognn_quality_gap_ratio``. At most one sample is queued
 or running; a pick while it is busy is counted as skipped, so the request path never waits.
 """

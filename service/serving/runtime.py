@@ -23,7 +23,7 @@ from service.cluster.lease import writer_alive
 from service.cluster.queue import StoreJobs, enqueue_activation
 from service.cluster.traffic import TrafficRecorder, read_traffic
 from service.core.problem import Scenario
-from service.infra.metrics import Metrics
+from service.infra.metrics import Metrics, QueueState
 from service.infra.settings import Settings
 from service.infra.storage import open_store
 from service.jobs import JobRunner
@@ -80,7 +80,15 @@ class Service:
             )
         )
         metrics.watch_jobs(self.jobs.busy)
+        metrics.watch_admission(self.queue_states)
         self.quality = QualitySampler(settings.quality_sample, metrics)
+
+    def queue_states(self) -> list[QueueState]:
+        """Every admission queue now: /allocate's, then each iterative solver's."""
+        return [
+            QueueState(admission.name, admission.in_flight, admission.waiting, admission.limit, admission.queue_length)
+            for admission in (self.admission, *self.solving.pool.admissions.values())
+        ]
 
     # The model holder's state, as the finetune, models and ops routes read it.
 

@@ -131,3 +131,58 @@ def test_docs_pages_load_their_assets_from_the_service(client, page, asset):
     script = client.get(f"/docs-assets/{asset}")
     assert script.status_code == 200 and len(script.content) > 100_000
     assert client.get("/docs-assets/swagger-ui.css").status_code == 200
+
+
+def test_allocate_declares_the_internal_error_and_the_dead_solver_answers(schema):
+    answers = schema["paths"]["/allocate"]["post"]["responses"]
+    assert {"500", "503"} <= set(answers)
+    assert "solver process died" in answers["503"]["description"]
+
+
+def test_every_answer_declares_its_request_id_and_model_version_and_overload_its_retry_after(schema):
+    headers = schema["components"]["headers"]
+    assert headers["Retry-After"]["schema"] == {"type": "integer", "minimum": 1}
+    for method, path, operation in operations(schema):
+        for status, answer in operation["responses"].items():
+            declared = {name for name, ref in answer["headers"].items() if ref["$ref"].endswith(f"/{name}")}
+            expected = {"X-Request-ID", "X-Model-Version"} | ({"Retry-After"} if status in ("429", "503") else set())
+            assert declared == expected, (method, path, status)
+
+
+def test_the_error_code_is_an_enum_of_the_codes_the_service_answers_with(schema):
+    from service.api.errors import ERROR_ANSWERS, STATUS_CODES
+
+    codes = set(schema["components"]["schemas"]["ErrorBody"]["properties"]["code"]["enum"])
+    assert set(STATUS_CODES.values()) <= codes
+    assert {answer.code for answer in ERROR_ANSWERS.values() if answer.code} <= codes
+    assert {"model_version_not_found", "numerically_out_of_range", "unanswerable"} <= codes
+
+
+def test_metrics_declare_a_text_schema(schema):
+    content = schema["paths"]["/metrics"]["get"]["responses"]["200"]["content"]["text/plain"]
+    assert content["schema"] == {"type": "string"} and "# TYPE" in content["example"]
+
+
+def test_the_documented_version_is_the_package_version(schema):
+    from importlib import metadata
+
+    assert schema["info"]["version"] == metadata.version("lognn-service")
+
+
+IMPLEMENTATION_WORDS = ("TypedDict", "pydantic", "orjson", "faster", "tensor", "torch")
+
+
+def test_descriptions_are_written_for_users_not_about_the_implementation(schema):
+    def descriptions(node):
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if key == "description" and isinstance(value, str):
+                    yield value
+                else:
+                    yield from descriptions(value)
+        elif isinstance(node, list):
+            for item in node:
+                yield from descriptions(item)
+
+    leaks = [text for text in descriptions(schema) for word in IMPLEMENTATION_WORDS if word.lower() in text.lower()]
+    assert leaks == []

@@ -89,6 +89,47 @@ def test_errors_are_counted_by_route_status_and_code(client):
     assert errors[(("code", "not_found"), ("route", "unmatched"), ("status", "404"))] == 1.0
 
 
+def test_the_schema_and_the_docs_assets_are_labelled_with_their_route(client):
+    client.get("/openapi.json")
+    client.get("/docs-assets/swagger-ui.css")
+    routes = {
+        dict(labels)["route"] for name, labels in scrape(client) if name.startswith("lognn_http_request_duration")
+    }
+    assert {"/openapi.json", "/docs-assets/{path}"} <= routes and "unmatched" not in routes
+
+
+def test_readiness_saying_not_yet_is_no_error_but_other_503s_are(tmp_path, make_client):
+    client = make_client(wait=False, model_store=tmp_path / "empty")
+    assert client.get("/readyz").status_code == 503
+    assert client.post("/finetune", json={}).status_code == 503
+    samples = scrape(client)
+    errors = {dict(labels)["route"] for name, labels in samples if name == "lognn_http_errors_total"}
+    assert errors == {"/finetune"}
+    readiness = (("method", "GET"), ("pipeline", ""), ("route", "/readyz"), ("solver", ""), ("status", "503"))
+    assert samples[("lognn_http_request_duration_seconds_count", readiness)] >= 1.0
+
+
+def test_build_info_names_the_package_version_and_the_runtime(client):
+    from importlib import metadata
+
+    [build] = [dict(labels) for name, labels in scrape(client) if name == "lognn_build_info"]
+    assert build["version"] == metadata.version("lognn-service")
+    assert build["python"].count(".") == 2 and build["torch"].startswith("2.")
+
+
+def test_a_batch_is_labelled_with_its_cells_solver_and_a_mixed_one_with_none(client):
+    two = {"cells": [dense_body(3, 2), dense_body(4, 2)]}
+    mixed = {"cells": [dense_body(3, 2), dense_body(4, 2, solver="equal-split")]}
+    assert client.post("/allocate/batch", json=two).status_code == 200
+    assert client.post("/allocate/batch", json=mixed).status_code == 200
+    batches = [
+        dict(labels)["solver"]
+        for name, labels in scrape(client)
+        if name == "lognn_http_request_duration_seconds_count" and dict(labels)["route"] == "/allocate/batch"
+    ]
+    assert sorted(batches) == ["", "lognn"]
+
+
 @pytest.mark.live  # the quality sampler's solver process
 def test_quality_gap_is_sampled_off_the_request_path(make_client):
     client = make_client(quality_sample=1.0)
@@ -102,9 +143,11 @@ def test_quality_gap_is_sampled_off_the_request_path(make_client):
     assert measured + skipped == 3.0 and measured >= 1
     assert samples[("lognn_quality_gap_ratio_count", (("solver", "lognn"),))] == measured
     # lognn's answer keeps the best of its candidates, local-search runs longer: the gap is small.
-    assert -0.5 < samples[("lognn_quality_gap", (("solver", "lognn"),))] < 1.0
+    assert -0.5 < samples[("lognn_quality_gap_mean_ratio", (("solver", "lognn"),))] < 1.0
     assert not [
-        labels for name, labels in samples if name == "lognn_quality_gap" and ("solver", "local-search") in labels
+        labels
+        for name, labels in samples
+        if name == "lognn_quality_gap_mean_ratio" and ("solver", "local-search") in labels
     ]
 
 

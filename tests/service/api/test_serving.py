@@ -13,6 +13,7 @@ from service.core.problem import evaluate, feasibility_violations
 from tests.conftest import wait_until
 
 from .payloads import dense_body, returned_allocation
+from .test_operations import scrape
 
 
 def large_sparse_body(users: int, servers: int, per_user: int, seed: int = 0) -> dict:
@@ -124,7 +125,7 @@ def test_a_solver_switched_off_is_refused_by_name(make_client):
     assert client.post("/allocate", json=dense_body(4, 2)).status_code == 200
 
 
-def test_readyz_reports_overload_while_every_slot_is_busy_and_the_queue_full(make_client):
+def test_an_overloaded_service_stays_ready_and_shows_its_queue_while_admission_refuses(make_client):
     client = make_client(max_concurrent_requests=1, queue_length=0)
     service = client.app.state.service
     release, entered = threading.Event(), threading.Event()
@@ -140,13 +141,21 @@ def test_readyz_reports_overload_while_every_slot_is_busy_and_the_queue_full(mak
     worker.start()
     try:
         assert entered.wait(10)
-        busy = client.get("/readyz")
+        ready = client.get("/readyz")
+        refused = client.post("/allocate", json=dense_body(4, 2))
+        samples = scrape(client)
     finally:
         release.set()
         worker.join(10)
-    assert busy.status_code == 503 and busy.json()["error"]["code"] == "overloaded"
-    assert int(busy.headers["Retry-After"]) >= 1
-    assert client.get("/readyz").status_code == 200
+    assert ready.status_code == 200
+    assert refused.status_code == 429 and int(refused.headers["Retry-After"]) >= 1
+    allocate = (("queue", "/allocate"),)
+    assert samples[("lognn_admission_in_flight", allocate)] == 1.0
+    assert samples[("lognn_admission_waiting", allocate)] == 0.0
+    assert samples[("lognn_admission_slots", allocate)] == 1.0
+    assert samples[("lognn_admission_queue_length", allocate)] == 0.0
+    assert ("lognn_admission_slots", (("queue", "solver=local-search"),)) in samples
+    assert scrape(client)[("lognn_admission_in_flight", allocate)] == 0.0
 
 
 @pytest.mark.live  # two solver processes

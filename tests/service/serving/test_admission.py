@@ -43,7 +43,7 @@ def test_a_full_queue_refuses_at_once_with_a_retry_after_of_at_least_one_second(
         first = asyncio.create_task(hold(admission, release, [], 0))
         second = asyncio.create_task(hold(admission, release, [], 1))
         await asyncio.sleep(0.01)
-        assert admission.saturated
+        assert (admission.in_flight, admission.waiting) == (1, 1)
         with pytest.raises(Overloaded) as refused:
             async with admission.slot():
                 pass
@@ -53,7 +53,7 @@ def test_a_full_queue_refuses_at_once_with_a_retry_after_of_at_least_one_second(
 
     refusal, admission = run(scenario())
     assert refusal.retry_after_s >= 1
-    assert not admission.saturated and admission.in_flight == 0
+    assert (admission.in_flight, admission.waiting) == (0, 0)
 
 
 def test_a_wait_that_runs_out_is_refused_and_leaves_the_queue():
