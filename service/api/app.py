@@ -31,6 +31,7 @@ from . import allocate, finetune, models, ops
 from .bodies import ERROR_MEANINGS
 from .errors import install_handlers
 from .middleware import ServiceMiddleware
+from .page import install_page
 from .schemas import AllocateRequest, BatchRequest, FinetuneRequest
 
 log = logging.getLogger(__name__)
@@ -242,6 +243,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (allocate, finetune, models, ops):
         app.include_router(module.router)
     _install_docs(app)
+    install_page(app)
     app.openapi = _openapi(app)  # type: ignore[method-assign]
     app.add_middleware(ServiceMiddleware, metrics=metrics, model_version=lambda: _serving_version(app))
     return app

@@ -6,7 +6,9 @@ the runtime are answered from :data:`service.api.errors.ERROR_ANSWERS`.
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request, Response
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.responses import JSONResponse
 
 from service.cluster.lease import writer_alive
@@ -18,7 +20,7 @@ from .bodies import errors, parse_body, read_raw_body
 from .deps import ServiceDep, require_admin_token
 from .errors import ApiError, invalid
 from .scenarios import read_scenario
-from .schemas import ErrorResponse, FinetuneAccepted, FinetuneRequest
+from .schemas import ErrorResponse, FinetuneAccepted, FinetuneRequest, JobsOut
 
 router = APIRouter(tags=["finetune"], dependencies=[Depends(require_admin_token)])
 
@@ -89,6 +91,14 @@ def _check_limits(body: FinetuneRequest, settings: Settings) -> None:
     if len(body.scenarios) > settings.finetune_max_scenarios:
         message = f"scenarios has {len(body.scenarios)} entries, the limit is {settings.finetune_max_scenarios}"
         raise invalid([("scenarios", message)], status=413)
+
+
+@router.get("/finetune", response_model=JobsOut, responses=errors(401, 403))
+async def list_finetunes(
+    service: ServiceDep, limit: Annotated[int, Query(ge=1, le=100, description="how many of the newest jobs")] = 20
+) -> dict:
+    """The newest fine-tune jobs with their progress and the publish gate's figures and reason."""
+    return {"jobs": await service.run(service.jobs.recent, limit)}
 
 
 @router.get("/finetune/{job_id}", response_model=JobRecord, responses=errors(401, 403, 404))

@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from typing_extensions import TypedDict
 
 from service.core.problem import Params
+from service.jobs.records import JobRecord
 
 # Every error code the service answers with (docs/API.md, "Errors"); an ApiError takes no other.
 ErrorCode = Literal[
@@ -326,3 +327,26 @@ class BatchResponse(BaseModel):
     results: list[AllocateResponse | ErrorResponse] = Field(
         description="one item per cell, in order: an allocate answer, or {'error': {...}} for that cell alone"
     )
+
+
+class RecentCell(BaseModel):
+    """A cell /allocate answered, as a sparse allocate body: send it back to /allocate to see a
+    decision. Its ids are made up (u0, u1, ... and s0, s1, ...), and its unserved users are gone."""
+
+    users: list[UserIn] = Field(description="the served users")
+    servers: list[ServerIn] = Field(description="the servers")
+    links: list[LinkIn] = Field(description="every link with a positive gain")
+    params: ParamsIn = Field(description="the cell's physical constants")
+
+
+class RecentTraffic(BaseModel):
+    """The newest cells /allocate answered, newest first."""
+
+    cells: list[RecentCell] = Field(description="up to `limit` cells, newest first")
+    left_out: int = Field(description="cells among the newest `limit` left out for having more than `max_links` links")
+
+
+class JobsOut(BaseModel):
+    """The newest fine-tune jobs."""
+
+    jobs: list[JobRecord] = Field(description="up to `limit` jobs, newest first")

@@ -207,6 +207,16 @@ class StoreJobs:
     def get(self, job_id: str) -> JobRecord:
         return read_record(self.root, job_id)
 
+    def recent(self, limit: int) -> list[JobRecord]:
+        """The newest ``limit`` jobs' records in the store, newest first (unreadable ones skipped)."""
+        records = []
+        for path in jobs_dir(self.root).glob("*.json"):
+            try:
+                records.append(JobRecord.model_validate_json(path.read_bytes()))
+            except (OSError, ValidationError):  # written or rotated meanwhile: the next poll has it
+                continue
+        return sorted(records, key=lambda record: record.created_at, reverse=True)[:limit]
+
     def cancel(self, job_id: str) -> JobRecord:
         """Leave a cancel marker the writer honours; the record says ``cancelled`` once it has."""
         record = read_record(self.root, job_id)

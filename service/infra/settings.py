@@ -84,7 +84,7 @@ class Settings(BaseSettings):
 
     api_token: SecretStr | None = None
     admin_token: SecretStr | None = None
-    public_routes: set[Literal["models", "metrics"]] = Field(
+    public_routes: set[Literal["models", "metrics", "traffic"]] = Field(
         set(),
         description="read routes left open when tokens are set (otherwise they need the API or the admin token)",
     )

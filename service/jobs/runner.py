@@ -129,6 +129,12 @@ class JobRunner:
             raise JobFinished(f"job {job_id} has already committed to publishing its candidate")
         return self.get(job_id)
 
+    def recent(self, limit: int) -> list[JobRecord]:
+        """Copies of the newest ``limit`` jobs' records, newest first."""
+        with self._lock:
+            newest = sorted(self._records.values(), key=lambda record: record.created_at, reverse=True)[:limit]
+            return [record.model_copy(deep=True) for record in newest]
+
     def busy(self) -> bool:
         with self._lock:
             return self._current is not None and not self._current.record.finished

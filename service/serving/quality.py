@@ -30,6 +30,10 @@ from service.solvers import SolveRequest, get_solver
 log = logging.getLogger(__name__)
 
 REFERENCE_SOLVER = "local-search"
+# The reference's wall-time cap. Not the solver's default (0.3 s): this thread runs at the
+# lowest priority, so on a busy node that budget ran out early and gave a poor reference, and
+# lognn looked up to 75 % better than local-search (measured on the 2-core VM, 2026-12-24).
+REFERENCE_BUDGET_S = 10.0
 WINDOW = 32
 
 
@@ -50,7 +54,8 @@ def _lowest_priority() -> None:
 
 
 def _reference_answer(scenario: Scenario) -> Allocation:
-    return get_solver(REFERENCE_SOLVER).solve(SolveRequest(scenario, REFERENCE_SOLVER)).allocation
+    request = SolveRequest(scenario, REFERENCE_SOLVER, time_budget_s=REFERENCE_BUDGET_S)
+    return get_solver(REFERENCE_SOLVER).solve(request).allocation
 
 
 class QualitySampler:

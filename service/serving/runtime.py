@@ -13,6 +13,7 @@ goes to the store's traffic files.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import time
 from collections import deque
 from collections.abc import Callable
@@ -165,6 +166,13 @@ class Service:
         self.traffic.flush()
         cells, sources = read_traffic(self.settings.model_store, limit)
         return cells, {"traffic_replicas": sources}
+
+    def recent_cells(self, limit: int) -> list[Scenario]:
+        """The newest ``limit`` answered cells, newest first: this process's buffer when
+        standalone; every replica's traffic files in the replica role (what a fine-tune reads)."""
+        if self.traffic is None:
+            return list(itertools.islice(reversed(self.recent_traffic), limit))
+        return read_traffic(self.settings.model_store, limit)[0]
 
     def remember(self, scenario: Scenario) -> None:
         if self.traffic is not None:
