@@ -8,6 +8,8 @@ const POLL_MS = 5000;
 const HISTORY_MS = 15 * 60 * 1000;
 const MAX_GREY_LINKS = 4000;
 const MAX_TABLE_ROWS = 300;
+// Beyond this many servers their labels would overlap: the tooltips name them instead.
+const MAX_SERVER_LABELS = 12;
 // The servers' circle, as a share of the drawing's side.
 const RING = 0.26;
 const EXAMPLE_CELL = {
@@ -474,9 +476,13 @@ function drawCell(cell, answer) {
   };
 
   const layers = {links: [], decisions: [], servers: [], users: []};
+  // Unused links fade as they multiply, so the decision stays readable on a dense cell.
+  const fade = Math.min(1, 600 / Math.max(links.length, 1)).toFixed(3);
   if (links.length <= MAX_GREY_LINKS) {
     for (const link of links) {
-      layers.links.push(svg("line", {class: "link", x1: link.user.x, y1: link.user.y, x2: link.server.x, y2: link.server.y}));
+      layers.links.push(svg("line", {
+        class: "link", x1: link.user.x, y1: link.user.y, x2: link.server.x, y2: link.server.y, "stroke-opacity": fade,
+      }));
     }
   }
   const cpuUsed = new Map(servers.map((server) => [server.id, 0]));
@@ -494,16 +500,22 @@ function drawCell(cell, answer) {
     }, `${user.id} → ${server.id}: offload ${fixed(row.offload)}, power ${fixed(row.power)} W, cpu ${fixed(row.cpu)}`));
   }
   const maxCpu = Math.max(...servers.map((server) => server.cpu));
+  const largest = Math.min(34, (0.75 * 2 * Math.PI * ring) / servers.length || 34);
   for (const server of servers) {
-    const side = 14 + 20 * Math.sqrt(server.cpu / maxCpu);
+    const side = largest * (0.4 + 0.6 * Math.sqrt(server.cpu / maxCpu));
     const use = cpuUsed.get(server.id) / server.cpu;
     layers.servers.push(svg("rect", {
       class: "server", x: server.x - side / 2, y: server.y - side / 2, width: side, height: side, rx: 3,
       fill: serverColour(server.index), stroke: "#1d232b", "stroke-width": 1, "data-server": server.id,
     }, `${server.id}: cpu ${fixed(server.cpu)}, ${percent(use)} given to ${served.get(server.id)} users`));
-    const text = svg("text", {class: "server-label", x: server.x, y: server.y + side / 2 + 12, "text-anchor": "middle"});
+    // The label goes on the side towards the middle: the server's users sit outside it.
+    const inward = servers.length === 1 ? {x: 0, y: -1} : {x: -Math.cos(server.angle), y: -Math.sin(server.angle)};
+    const reach = side / 2 + 14;
+    const text = svg("text", {
+      class: "server-label", x: server.x + reach * inward.x, y: server.y + reach * inward.y + 4, "text-anchor": "middle",
+    });
     text.textContent = `${server.id} · ${served.get(server.id)} users`;
-    layers.servers.push(text);
+    if (servers.length <= MAX_SERVER_LABELS) layers.servers.push(text);
   }
   for (const user of users) {
     const rows = decided.get(user.id);
