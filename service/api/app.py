@@ -115,15 +115,18 @@ def _use_the_error_body(schema: dict) -> None:
 
 HEADERS = {
     "X-Request-ID": {
+        "required": True,
         "description": "the request's id, as sent (1-128 of A-Z a-z 0-9 . _ : -) or made up; the log lines carry it",
         "schema": {"type": "string"},
     },
     "X-Model-Version": {
+        "required": True,
         "description": "the model version that answered, 'none' while no model is loaded",
         "schema": {"type": "string"},
     },
     "Retry-After": {
         "description": "seconds to wait before sending the request again",
+        "required": True,
         "schema": {"type": "integer", "minimum": 1},
     },
 }

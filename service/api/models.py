@@ -43,7 +43,11 @@ async def active_model(service: ServiceDep) -> dict:
     """The version answering /allocate (the store's pointer, or its fallback when that is corrupt)."""
     serving = service.model_version
     if serving is None:
-        raise ApiError(503, f"no model is being served: {service.not_ready_reason}")
+        raise ApiError(
+            503,
+            f"no model is being served: {service.not_ready_reason}",
+            headers={"Retry-After": str(service.settings.retry_after_s)},
+        )
     entries = await service.run(service.store.versions)
     gone = {
         "version": serving,

@@ -10,12 +10,14 @@ PROTECTED = {
     ("post", "/allocate"): [{"apiToken": []}],
     ("post", "/allocate/batch"): [{"apiToken": []}],
     ("post", "/finetune"): [{"adminToken": []}],
+    ("get", "/finetune"): [{"adminToken": []}],
     ("get", "/finetune/{job_id}"): [{"adminToken": []}],
     ("delete", "/finetune/{job_id}"): [{"adminToken": []}],
     ("post", "/models/{version}/activate"): [{"adminToken": []}],
     ("get", "/models"): [{"apiToken": []}, {"adminToken": []}],
     ("get", "/models/active"): [{"apiToken": []}, {"adminToken": []}],
     ("get", "/metrics"): [{"apiToken": []}, {"adminToken": []}],
+    ("get", "/traffic/recent"): [{"apiToken": []}, {"adminToken": []}],
 }
 
 

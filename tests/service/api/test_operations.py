@@ -109,6 +109,13 @@ def test_readiness_saying_not_yet_is_no_error_but_other_503s_are(tmp_path, make_
     assert samples[("lognn_http_request_duration_seconds_count", readiness)] >= 1.0
 
 
+def test_every_503_without_a_model_says_when_to_retry(tmp_path, make_client):
+    client = make_client(wait=False, model_store=tmp_path / "empty")
+    answers = [client.get("/readyz"), client.get("/models/active"), client.post("/finetune", json={})]
+    assert [answer.status_code for answer in answers] == [503, 503, 503]
+    assert all(int(answer.headers["Retry-After"]) >= 1 for answer in answers)
+
+
 def test_build_info_names_the_package_version_and_the_runtime(client):
     from importlib import metadata
 
