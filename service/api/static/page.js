@@ -24,7 +24,7 @@ const EXAMPLE_CELL = {
 };
 
 const $ = (id) => document.getElementById(id);
-const state = {history: [], previous: null, recent: []};
+const state = {history: [], previous: null, recent: [], notices: new Map()};
 
 // -- HTTP --------------------------------------------------------------------------------
 
@@ -40,18 +40,30 @@ async function call(path, {method = "GET", body, admin = false, text = false} = 
   if (bearer) headers.Authorization = `Bearer ${bearer}`;
   if (body !== undefined) headers["Content-Type"] = "application/json";
   const response = await fetch(path, {method, headers, body: body === undefined ? undefined : JSON.stringify(body)});
-  const data = text ? await response.text() : await response.json().catch(() => null);
+  const raw = await response.text();
   if (!response.ok) {
-    const error = data && data.error ? data.error : {code: String(response.status), message: response.statusText};
+    const body = parsed(raw);
+    const error = body && body.error ? body.error : {code: String(response.status), message: response.statusText};
     throw Object.assign(new Error(`${method} ${path}: ${error.message}`), {status: response.status, error});
   }
-  return data;
+  return text ? raw : parsed(raw);
 }
 
-function notice(message) {
+function parsed(raw) {
+  try {
+    return JSON.parse(raw);
+  } catch {
+    return null;
+  }
+}
+
+// One line per subject (versions, recent traffic, ...), each replaced by its next message.
+function notice(subject, message) {
+  if (message) state.notices.set(subject, message);
+  else state.notices.delete(subject);
   const box = $("notice");
-  box.hidden = !message;
-  box.textContent = message || "";
+  box.hidden = state.notices.size === 0;
+  box.replaceChildren(...[...state.notices.values()].map((line) => element("div", {}, line)));
 }
 
 function explain(error, what) {
@@ -130,9 +142,10 @@ async function refreshVersions() {
   try {
     models = await call("models");
   } catch (error) {
-    notice(explain(error, "versions"));
+    notice("versions", explain(error, "versions"));
     return;
   }
+  notice("versions");
   const rows = models.versions.slice().reverse().map((entry) => {
     const states = [entry.serving && "serving", entry.active && "active", !entry.good && "corrupt"].filter(Boolean);
     const activate = entry.good && !entry.serving
@@ -152,9 +165,9 @@ async function refreshVersions() {
 async function activate(version) {
   try {
     await call(`models/${encodeURIComponent(version)}/activate`, {method: "POST", admin: true});
-    notice(`version ${version} activated`);
+    notice("action", `version ${version} activated`);
   } catch (error) {
-    notice(explain(error, `activating version ${version}`));
+    notice("action", explain(error, `activating version ${version}`));
   }
   await Promise.all([refreshServing(), refreshVersions()]);
 }
@@ -194,9 +207,9 @@ async function startFinetune(event) {
   event.preventDefault();
   try {
     const accepted = await call("finetune", {method: "POST", admin: true, body: {steps: Number($("finetune-steps").value)}});
-    notice(`fine-tune job ${accepted.job_id} queued`);
+    notice("action", `fine-tune job ${accepted.job_id} queued`);
   } catch (error) {
-    notice(explain(error, "fine-tune"));
+    notice("action", explain(error, "fine-tune"));
   }
   await refreshJobs();
 }
@@ -205,7 +218,7 @@ async function cancelJob(jobId) {
   try {
     await call(`finetune/${encodeURIComponent(jobId)}`, {method: "DELETE", admin: true});
   } catch (error) {
-    notice(explain(error, `cancelling job ${jobId}`));
+    notice("action", explain(error, `cancelling job ${jobId}`));
   }
   await refreshJobs();
 }
@@ -373,9 +386,10 @@ async function loadRecent() {
   const select = $("recent-cells");
   try {
     state.recent = (await call("traffic/recent?limit=10")).cells;
+    notice("recent traffic");
   } catch (error) {
     state.recent = [];
-    notice(explain(error, "recent traffic"));
+    notice("recent traffic", explain(error, "recent traffic"));
   }
   const options = state.recent.map((cell, index) => element("option", {value: String(index)},
     `#${index + 1} (newest first): ${cell.users.length} users, ${cell.servers.length} servers, ${cell.links.length} links`));
@@ -598,15 +612,18 @@ function keepTokens() {
   for (const id of ["api-token", "admin-token"]) {
     const input = $(id);
     input.value = sessionStorage.getItem(id) || "";
-    input.addEventListener("change", () => {
+    input.addEventListener("change", async () => {
       sessionStorage.setItem(id, input.value);
-      refreshAll();
+      await refreshAll();
+      if (!document.body.dataset.drawn) {
+        await loadRecent();
+        await solveCell();
+      }
     });
   }
 }
 
 async function refreshAll() {
-  notice("");
   await Promise.all([refreshServing(), refreshVersions(), refreshJobs(), pollMetrics()]);
 }
 
