@@ -9,12 +9,35 @@ in the JSON schema (see :func:`optional`): omit a field to get its default.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 from typing_extensions import TypedDict
 
 from service.core.params import Params
+from service.jobs.records import JobRecord
+
+# Every error code the service answers with (docs/API.md, "Errors"); an ApiError takes no other.
+ErrorCode = Literal[
+    "bad_request",
+    "unauthorized",
+    "forbidden",
+    "not_found",
+    "model_version_not_found",
+    "method_not_allowed",
+    "conflict",
+    "version_corrupt",
+    "payload_too_large",
+    "unsupported_media_type",
+    "invalid_input",
+    "numerically_out_of_range",
+    "unanswerable",
+    "overloaded",
+    "not_ready",
+    "store_unwritable",
+    "no_writer",
+    "internal_error",
+]
 
 Identifier = Annotated[str, Field(min_length=1, max_length=128)]
 Positive = Annotated[float, Field(gt=0)]
@@ -58,11 +81,10 @@ class ServerIn(RequestModel):
     cpu: Positive = Field(description="f_j, the server's CPU capacity in cycles/s, shared by the users it serves")
 
 
+# A TypedDict rather than a model: a large cell lists 10^4-10^5 links, and validating them into
+# plain dicts is about 5x faster than building a model instance per link (docs/BENCHMARKS.md).
 class LinkIn(TypedDict):
-    """One user-server link of the sparse form; an absent pair has no link.
-
-    A TypedDict rather than a model: a large cell lists 10^4-10^5 links, and validating them
-    into plain dicts is about 5x faster than building a model instance per link (docs/BENCHMARKS.md)."""
+    """One user-server link of the sparse form; an absent pair has no link."""
 
     __pydantic_config__ = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)  # type: ignore[misc]
 
@@ -288,7 +310,7 @@ class ErrorDetail(BaseModel):
 class ErrorBody(BaseModel):
     """What went wrong."""
 
-    code: str = Field(description="machine-readable, e.g. invalid_input or model_version_not_found (docs/API.md)")
+    code: ErrorCode = Field(description="machine-readable; docs/API.md, 'Errors', says when each one is answered")
     message: str = Field(description="for people; repeats the first detail")
     details: list[ErrorDetail] = Field(default_factory=list, description="every problem found")
 
@@ -305,3 +327,26 @@ class BatchResponse(BaseModel):
     results: list[AllocateResponse | ErrorResponse] = Field(
         description="one item per cell, in order: an allocate answer, or {'error': {...}} for that cell alone"
     )
+
+
+class RecentCell(BaseModel):
+    """A cell /allocate answered, as a sparse allocate body: send it back to /allocate to see a
+    decision. Its ids are made up (u0, u1, ... and s0, s1, ...), and its unserved users are gone."""
+
+    users: list[UserIn] = Field(description="the served users")
+    servers: list[ServerIn] = Field(description="the servers")
+    links: list[LinkIn] = Field(description="every link with a positive gain")
+    params: ParamsIn = Field(description="the cell's physical constants")
+
+
+class RecentTraffic(BaseModel):
+    """The newest cells /allocate answered, newest first."""
+
+    cells: list[RecentCell] = Field(description="up to `limit` cells, newest first")
+    left_out: int = Field(description="cells among the newest `limit` left out for having more than `max_links` links")
+
+
+class JobsOut(BaseModel):
+    """The newest fine-tune jobs."""
+
+    jobs: list[JobRecord] = Field(description="up to `limit` jobs, newest first")

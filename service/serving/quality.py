@@ -3,7 +3,7 @@
 With ``LOGNN_QUALITY_SAMPLE`` = q > 0, each /allocate answer of a solver other than
 local-search is picked with probability q; one background thread at the lowest scheduling
 priority solves the same cell with local-search and records the relative gap
-(answer mean delay / local-search mean delay - 1) in ``lognn_quality_gap`` (mean of the last
+(answer mean delay / local-search mean delay - 1) in ``lognn_quality_gap_mean_ratio`` (mean of the last
 ``WINDOW`` samples per solver) and ``lognn_quality_gap_ratio``. At most one sample is queued
 or running; a pick while it is busy is counted as skipped, so the request path never waits.
 """
@@ -30,6 +30,10 @@ from service.solvers import SolveRequest, get_solver
 log = logging.getLogger(__name__)
 
 REFERENCE_SOLVER = "local-search"
+# The reference's wall-time cap. Not the solver's default (0.3 s): this thread runs at the
+# lowest priority, so on a busy node that budget ran out early and gave a poor reference, and
+# lognn looked up to 75 % better than local-search (measured on the 2-core VM, 2026-12-24).
+REFERENCE_BUDGET_S = 10.0
 WINDOW = 32
 
 
@@ -50,7 +54,8 @@ def _lowest_priority() -> None:
 
 
 def _reference_answer(scenario: Scenario) -> Allocation:
-    return get_solver(REFERENCE_SOLVER).solve(SolveRequest(scenario, REFERENCE_SOLVER)).allocation
+    request = SolveRequest(scenario, REFERENCE_SOLVER, time_budget_s=REFERENCE_BUDGET_S)
+    return get_solver(REFERENCE_SOLVER).solve(request).allocation
 
 
 class QualitySampler:

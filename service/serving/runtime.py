@@ -13,6 +13,7 @@ goes to the store's traffic files.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import time
 from collections import deque
 from collections.abc import Callable
@@ -23,7 +24,7 @@ from service.cluster.lease import writer_alive
 from service.cluster.queue import StoreJobs, enqueue_activation
 from service.cluster.traffic import TrafficRecorder, read_traffic
 from service.core.problem import Scenario
-from service.infra.metrics import Metrics
+from service.infra.metrics import Metrics, QueueState
 from service.infra.settings import Settings
 from service.infra.storage import open_store
 from service.jobs import JobRunner
@@ -80,7 +81,15 @@ class Service:
             )
         )
         metrics.watch_jobs(self.jobs.busy)
+        metrics.watch_admission(self.queue_states)
         self.quality = QualitySampler(settings.quality_sample, metrics)
+
+    def queue_states(self) -> list[QueueState]:
+        """Every admission queue now: /allocate's, then each iterative solver's."""
+        return [
+            QueueState(admission.name, admission.in_flight, admission.waiting, admission.limit, admission.queue_length)
+            for admission in (self.admission, *self.solving.pool.admissions.values())
+        ]
 
     # The model holder's state, as the finetune, models and ops routes read it.
 
@@ -158,6 +167,13 @@ class Service:
         self.traffic.flush()
         cells, sources = read_traffic(self.settings.model_store, limit)
         return cells, {"traffic_replicas": sources}
+
+    def recent_cells(self, limit: int) -> list[Scenario]:
+        """The newest ``limit`` answered cells, newest first: this process's buffer when
+        standalone; every replica's traffic files in the replica role (what a fine-tune reads)."""
+        if self.traffic is None:
+            return list(itertools.islice(reversed(self.recent_traffic), limit))
+        return read_traffic(self.settings.model_store, limit)[0]
 
     def remember(self, scenario: Scenario) -> None:
         if self.traffic is not None:

@@ -20,9 +20,6 @@ MONITORING = REPO_ROOT / "deploy" / "monitoring"
 SERIES = re.compile(r"\b((?:lognn|process|python)_\w+)")
 SUFFIXES = re.compile(r"_(bucket|count|sum|total|info)$")
 DURATION = re.compile(r"^\d+[smhd]$")
-# Issue 20 renames lognn_quality_gap to lognn_quality_gap_mean_ratio and adds lognn_build_info
-# on branch `page`; the files already use the new names. Empty this once that branch is merged.
-NOT_YET_EXPORTED = {"lognn_quality_gap_mean_ratio", "lognn_build"}
 
 
 def family(name: str) -> str:
@@ -88,7 +85,7 @@ def test_every_series_queried_is_one_the_service_exports(source):
     expressions = dashboard_expressions() if source == "dashboard" else [rule["expr"] for rule in rules()]
     used = named_in(expressions)
     assert "lognn_ready" in used
-    assert used - exported() <= NOT_YET_EXPORTED
+    assert used - exported() == set()
 
 
 def test_the_series_check_catches_a_misspelt_name():
