@@ -192,7 +192,9 @@ def test_user_delays_match_the_loop_reference(seed, scenarios):
     for b in range(batch.num_scenarios):
         u0, u1 = int(batch.user_offsets[b]), int(batch.user_offsets[b + 1])
         expected = reference_user_delays(batch.scenario(b), allocation.scenario(batch, b))
-        assert delays[u0:u1].tolist() == pytest.approx(expected, rel=1e-12)
+        # The vectorised interference sums in another order than the loop: float64 rounding
+        # differs by a few ulps per term (hypothesis found 2.5e-12 relative), never more.
+        assert delays[u0:u1].tolist() == pytest.approx(expected, rel=1e-10)
 
 
 def random_choice(batch, rng: random.Random) -> torch.Tensor:
