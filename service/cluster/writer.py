@@ -3,8 +3,8 @@
 On taking the lease (:class:`service.cluster.lease.WriterLease`) it cleans what interrupted
 writes left in the store (only the writer may: a replica on another host cannot tell
 whether a pid in a temporary's name is alive), settles the jobs a dead writer left
-(``running`` ones failed as lost, their requests removed; ``queued`` ones with a request
-kept, to run now), then polls ``queue/`` every :data:`POLL_INTERVAL_S`:
+(``running`` ones failed as lost, or succeeded when the store holds the version they
+published, their requests removed; ``queued`` ones with a request kept, to run now), then polls ``queue/`` every :data:`POLL_INTERVAL_S`:
 
 - an ``activate`` request points the store at its version (after a load check) and is removed;
 - a ``finetune`` request runs through the usual :class:`service.jobs.JobRunner` (one job at a
@@ -25,6 +25,7 @@ from model_store import StoreError
 from service.infra.settings import Settings
 from service.infra.storage import open_store
 from service.jobs import JobConflict, JobFinished, JobRunner, UnknownJob
+from service.jobs.reconcile import published_by_job, reconcile
 from service.jobs.records import now
 
 from .lease import WriterLease
@@ -67,17 +68,20 @@ class Writer:
     def take_over(self) -> None:
         """Clean temporaries, settle a dead writer's jobs, and start the job runner."""
         self.store.clean_temporaries()
-        waiting = self._settle_requests()
+        published = published_by_job(self.store)
+        waiting = self._settle_requests(published)
         self.jobs = JobRunner(
             self.root / "jobs",
             on_candidate=self._activate_candidate,
             on_finished=lambda status: None,
             waiting=lambda job_id: job_id in waiting,
+            published=published,
         )
 
-    def _settle_requests(self) -> set[str]:
+    def _settle_requests(self, published: dict[str, str]) -> set[str]:
         """Requests of jobs that already ended, or that a dead writer was running, are removed
-        (the running ones recorded as lost); returns the job ids still waiting to run."""
+        (the running ones reconciled with the versions jobs ``published``, else recorded as
+        lost); returns the job ids still waiting to run."""
         waiting = set()
         for request in pending_finetunes(self.root):
             try:
@@ -89,12 +93,8 @@ class Writer:
             if record.status == "queued":
                 waiting.add(record.job_id)
                 continue
-            if not record.finished:
-                lost = record.status
-                record.status, record.finished_at = "failed", now()
-                record.error = f"lost: the writer stopped while this job was {lost}"
+            if reconcile(record, published, "writer"):
                 write_record(self.root, record)
-                log.warning("fine-tune job %s was lost with the previous writer", record.job_id)
             request.remove()
         return waiting
 

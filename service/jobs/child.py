@@ -28,6 +28,7 @@ from service.core.model import LOGNN
 from service.core.problem import Scenario
 from service.core.training import Callback, FineTuneOutcome, PublishGate, fine_tune, fine_tune_config
 from service.core.training.distributed import ProcessGroup, World
+from service.infra import lifeline
 from service.infra.storage import open_store, publish_model, reference_set
 
 
@@ -49,6 +50,8 @@ class JobSpec:
     # Data-parallel processes of the training (LOGNN_FINETUNE_PROCESSES): this child is rank 0,
     # the others are helper subprocesses (:func:`_data_parallel`).
     processes: int = 1
+    # The job's record id (set by the runner), named in the published version's manifest.
+    job_id: str = ""
 
 
 class PublishGuard:
@@ -90,8 +93,15 @@ class PublishGuard:
         return bool(self._committed.value)
 
 
+def training_process_main(spec: JobSpec, messages: Any, guard: PublishGuard, parent_pid: int) -> None:
+    """Entry point of the spawned child: tied to its parent (:mod:`service.infra.lifeline`),
+    then :func:`run_training_process`."""
+    lifeline.install(parent_pid)
+    run_training_process(spec, messages, guard, parent_pid)
+
+
 def run_training_process(spec: JobSpec, messages: Any, guard: PublishGuard, parent_pid: int) -> None:
-    """Entry point of the spawned child: fine-tune, compare on the held-out part, maybe publish."""
+    """Fine-tune, compare on the held-out part, maybe publish; reports go to ``messages``."""
     try:
         messages.put(_fine_tune(spec, messages, guard, parent_pid))
     except Exception as error:  # report, then exit; the parent turns it into a failed job
@@ -124,8 +134,7 @@ def _fine_tune(spec: JobSpec, messages: Any, guard: PublishGuard, parent_pid: in
     report = _Report(messages, guard.cancelled, parent_pid)
     with _data_parallel(spec) as group:
         outcome = _train(spec, [report], group)
-    if report.should_stop():
-        return {"kind": "done", "status": "cancelled"}
+    # The gate's figures go first: a cancelled job's record keeps them too.
     messages.put({"kind": "validation", "validation": outcome.report.as_record()})
     if report.should_stop():
         return {"kind": "done", "status": "cancelled"}
@@ -133,7 +142,11 @@ def _fine_tune(spec: JobSpec, messages: Any, guard: PublishGuard, parent_pid: in
         return {"kind": "done", "status": "rejected", "error": outcome.report.reason}
     if not guard.commit(report.parent_alive):
         return {"kind": "done", "status": "cancelled"}
-    return {"kind": "done", "status": "succeeded", "version": _publish(spec, outcome)}
+    # Committed while the parent lived: an orphan finishes the publish (its job's record is
+    # reconciled with the store at the next start, service.jobs.reconcile) before it exits.
+    with lifeline.finishing():
+        version = _publish(spec, outcome)
+    return {"kind": "done", "status": "succeeded", "version": version}
 
 
 def _train(spec: JobSpec, callbacks: list[Callback], group: ProcessGroup | None) -> FineTuneOutcome:
@@ -223,6 +236,7 @@ class _FollowRankZero(Callback):
 
 def run_helper_rank(spec_file: Path, rank: int, init: str, parent_pid: int) -> None:
     """A helper rank: the same recipe as rank 0, without reports or publishing."""
+    lifeline.install(parent_pid)
     spec: JobSpec = pickle.loads(spec_file.read_bytes())
     torch.set_num_threads(spec.threads)
     os.nice(spec.niceness)
@@ -237,6 +251,7 @@ def _publish(spec: JobSpec, outcome: FineTuneOutcome) -> str:
     training_data = {
         **spec.data,
         "source": "fine-tune",
+        "job_id": spec.job_id,
         "steps": spec.steps,
         "learning_rate": spec.learning_rate,
         "seed": spec.seed,

@@ -9,12 +9,15 @@ worse than the base model's; the parent then activates it. Progress, loss, valid
 and the outcome come back over a queue, and the parent keeps one JSON record per job
 under ``<model store>/jobs/``. A record still ``queued`` or ``running`` when the service
 starts belongs to a process that died with the previous service; it is marked ``failed``
-with the reason, so no job silently disappears.
+with the reason, so no job silently disappears, unless the store holds the version that job
+published, which it then names (:mod:`.reconcile`). A job whose cancel was accepted ends
+``cancelled``, with the gate's figures when it got that far.
 """
 
 from __future__ import annotations
 
 import contextvars
+import gc
 import logging
 import math
 import multiprocessing
@@ -22,7 +25,8 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +34,8 @@ from pydantic import ValidationError
 
 from model_store.files import atomic_write
 
-from .child import JobSpec, PublishGuard, run_training_process
+from .child import JobSpec, PublishGuard, training_process_main
+from .reconcile import reconcile
 from .records import JobRecord, JobStatus, Progress, Validation, now, wait_until_finished
 
 log = logging.getLogger(__name__)
@@ -70,6 +75,8 @@ class JobRunner:
     ``on_finished(status)`` is called once per finished job (metrics). ``waiting(job_id)``
     says whether a ``queued`` record is still waiting in the store's queue for this runner
     (the writer of :mod:`service.cluster`), so recovery leaves it queued rather than lost.
+    ``published`` maps job ids to the versions their manifests name (:func:`.reconcile.published_by_job`):
+    the records of earlier runs are reconciled with it (:func:`.reconcile.reconcile`).
     """
 
     def __init__(
@@ -78,6 +85,7 @@ class JobRunner:
         on_candidate: Callable[[str, str], str | None],
         on_finished: Callable[[str], None] = lambda status: None,
         waiting: Callable[[str], bool] = lambda job_id: False,
+        published: Mapping[str, str] | None = None,
     ) -> None:
         self.jobs_dir = Path(jobs_dir)
         self.on_candidate = on_candidate
@@ -87,7 +95,7 @@ class JobRunner:
         self._records: dict[str, JobRecord] = {}
         self._current: _RunningJob | None = None
         self.shutting_down = False
-        self._recover()
+        self._recover(published or {})
 
     # -- API used by the routes -----------------------------------------------------------
 
@@ -105,7 +113,8 @@ class JobRunner:
             except OSError as error:  # nothing registered: no phantom "queued" job
                 raise StoreUnwritable(f"cannot write the job record into the model store: {error}") from error
             self._records[record.job_id] = record
-            job = self._current = _RunningJob(self, record, spec)
+            # The job's id goes into its version's manifest, for reconcile() after a crash.
+            job = self._current = _RunningJob(self, record, replace(spec, job_id=record.job_id))
         job.start()
         log.info("fine-tune job %s queued", record.job_id, extra={"job_id": record.job_id})
         return self.get(record.job_id)
@@ -180,7 +189,7 @@ class JobRunner:
         self.jobs_dir.mkdir(parents=True, exist_ok=True)
         atomic_write(self.jobs_dir / f"{record.job_id}.json", record.model_dump_json(indent=1).encode())
 
-    def _recover(self) -> None:
+    def _recover(self, published: Mapping[str, str]) -> None:
         if not self.jobs_dir.is_dir():
             return
         for path in sorted(self.jobs_dir.glob("*.json")):
@@ -189,12 +198,9 @@ class JobRunner:
             except (OSError, ValidationError) as error:
                 log.error("unreadable fine-tune job record %s skipped: %s", path, error)
                 continue
-            if not record.finished and not (record.status == "queued" and self.waiting(record.job_id)):
-                lost = record.status
-                record.status, record.finished_at = "failed", now()
-                record.error = f"lost: the service stopped while this job was {lost}"
+            waiting = record.status == "queued" and self.waiting(record.job_id)
+            if not waiting and reconcile(record, published, "service"):
                 self._persist(record)
-                log.warning("fine-tune job %s was lost in a restart", record.job_id, extra={"job_id": record.job_id})
             self._records[record.job_id] = record
 
 
@@ -210,7 +216,7 @@ class _RunningJob:
         self.guard = PublishGuard(context)
         self.cancelled = self.guard.cancelled
         self.process = context.Process(
-            target=run_training_process,
+            target=training_process_main,
             args=(spec, self.messages, self.guard, os.getpid()),
             name=f"finetune-{record.job_id}",
             daemon=True,
@@ -225,13 +231,21 @@ class _RunningJob:
         self.thread.start()
 
     def cancel(self) -> bool:
-        """False when the job has already committed to publishing (see :class:`PublishGuard`)."""
-        return self.guard.cancel(timeout=CANCEL_GRACE_S)
+        """False when the job has already committed to publishing (see :class:`PublishGuard`),
+        or has ended and released its guard."""
+        guard = getattr(self, "guard", None)
+        return guard is not None and guard.cancel(timeout=CANCEL_GRACE_S)
 
     def join(self, timeout: float) -> None:
         self.thread.join(timeout)
 
     def _follow(self) -> None:
+        try:
+            self._run()
+        finally:
+            self._release()
+
+    def _run(self) -> None:
         record = self.record
         if self.cancelled.is_set():
             self.runner.finish(record, "cancelled")
@@ -247,11 +261,20 @@ class _RunningJob:
         if self.process.is_alive():
             self.process.terminate()
             self.process.join(CANCEL_GRACE_S)
-        # Release the queue's feeder thread and semaphores now, not at interpreter exit, where
-        # the resource tracker would print a "leaked semaphore" line into the JSON log.
+        self._conclude(outcome)
+
+    def _release(self) -> None:
+        """Free the queue's and the guard's semaphores now. uvicorn ends a SIGTERM'd server by
+        re-raising the signal, so no atexit finalizer runs, and the resource tracker would
+        print a "leaked semaphore" line into the JSON log; each semaphore is unlinked when its
+        last reference goes, and the job's are all here (the process object keeps its
+        arguments)."""
         self.messages.close()
         self.messages.join_thread()
-        self._conclude(outcome)
+        if not self.process.is_alive():
+            self.process.close()
+        del self.messages, self.guard, self.cancelled, self.process
+        gc.collect()  # the queue's feeder and finalizer objects refer to each other
 
     def _drain(self) -> dict | None:
         """Apply progress messages until the final one; None if the process died without one."""
@@ -304,7 +327,11 @@ class _RunningJob:
                 )
                 return
             self.runner.finish(record, "succeeded", model_version=version, error=note)
-        elif status == "cancelled" and self.runner.shutting_down:
+        elif self.runner.shutting_down and (status == "cancelled" or self.cancelled.is_set()):
             self.runner.finish(record, "failed", error="interrupted: the service shut down while the job ran")
+        elif self.cancelled.is_set():
+            # An accepted cancel (DELETE answered 200) ends cancelled, even when the gate had
+            # already rejected the candidate; the record keeps the gate's figures.
+            self.runner.finish(record, "cancelled")
         else:
             self.runner.finish(record, status, error=outcome.get("error"))

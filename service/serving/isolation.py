@@ -35,6 +35,7 @@ import torch
 from service.core.data import paper_scenario
 from service.core.model import LOGNN
 from service.core.problem import Allocation, NumericalRangeError
+from service.infra import lifeline
 from service.serving.admission import Admission, Overloaded
 from service.solvers import SOLVERS, SolveRequest
 
@@ -70,7 +71,8 @@ class _ProcessState:
     models: ClassVar[OrderedDict] = OrderedDict()
 
 
-def _init_process(store_root: str, threads: int, niceness: int) -> None:
+def _init_process(store_root: str, threads: int, niceness: int, server_pid: int) -> None:
+    lifeline.install(server_pid)  # a killed server leaves no solver process behind
     torch.set_num_threads(threads)
     if niceness:
         os.nice(niceness)
@@ -166,7 +168,7 @@ class SolverPool:
                     size,
                     mp_context=multiprocessing.get_context("spawn"),
                     initializer=_init_process,
-                    initargs=(str(self._store_root), self._threads, self._niceness),
+                    initargs=(str(self._store_root), self._threads, self._niceness, os.getpid()),
                 )
             else:
                 executor = ThreadPoolExecutor(

@@ -27,6 +27,7 @@ from service.infra.metrics import Metrics
 from service.infra.settings import Settings
 from service.infra.storage import open_store
 from service.jobs import JobRunner
+from service.jobs.reconcile import published_by_job
 from service.serving.admission import Admission
 from service.serving.models import ModelHolder, Serving
 from service.serving.quality import QualitySampler
@@ -77,6 +78,7 @@ class Service:
                 settings.jobs_dir,
                 on_candidate=self.models.activate_candidate,
                 on_finished=lambda status: self.metrics.finetune_jobs.labels(status).inc(),
+                published=published_by_job(self.store),
             )
         )
         metrics.watch_jobs(self.jobs.busy)
