@@ -33,7 +33,7 @@ def start_app(tmp_path_factory, **overrides) -> TestClient:
     return client
 
 
-def start_live(store_root: Path, log_path: Path, env: dict[str, str]) -> LiveService:
+def start_live(store_root: Path, log_path: Path, env: dict[str, str], ready_timeout_s: float = 60) -> LiveService:
     """``lognn serve`` on a free loopback port (for a module-scoped fixture; the caller stops it)."""
     port = free_port()
     environment = {
@@ -55,7 +55,7 @@ def start_live(store_root: Path, log_path: Path, env: dict[str, str]) -> LiveSer
         )
     service = LiveService(f"http://127.0.0.1:{port}", process, log_path)
     try:
-        service.wait_ready()
+        service.wait_ready(ready_timeout_s)
     except Exception:
         service.stop()
         raise

@@ -52,9 +52,9 @@ def alive(pid: int) -> bool:
 def test_a_server_killed_with_sigkill_leaves_no_process_behind(tmp_path):
     root = tmp_path / "model_store"
     fill_store(root)
-    live = start_live(
-        root, tmp_path / "server.log", {"LOGNN_SOLVER_PRESTART": "true", "LOGNN_FINETUNE_MIN_HELD_OUT": "1"}
-    )
+    settings = {"LOGNN_SOLVER_PRESTART": "true", "LOGNN_FINETUNE_MIN_HELD_OUT": "1"}
+    # Four solver processes start and warm up before the server is ready: slow on a busy machine.
+    live = start_live(root, tmp_path / "server.log", settings, ready_timeout_s=240)
     try:
         with live.client() as http:
             cells = [base_cell(tasks=(0.5 + 0.1 * k, 0.7)) for k in range(6)]
@@ -96,7 +96,13 @@ def test_a_version_published_after_a_crash_is_named_by_its_job_record(model_stor
     }
     records = {
         "a1": {**template, "job_id": "a1", "status": "running"},
-        "b2": {**template, "job_id": "b2", "status": "failed", "error": "lost: the service stopped", "finished_at": "t"},
+        "b2": {
+            **template,
+            "job_id": "b2",
+            "status": "failed",
+            "error": "lost: the service stopped",
+            "finished_at": "t",
+        },
         "c3": {**template, "job_id": "c3", "status": "running"},
     }
     for job_id, record in records.items():
