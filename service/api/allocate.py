@@ -23,10 +23,10 @@ from service.serving.runtime import Service
 from service.serving.solve import Solution, UnanswerableCell
 
 from .answers import response_body
-from .bodies import errors, parse_body, read_raw_body
+from .bodies import count_entries_if_large, errors, parse_body, read_raw_body
 from .deps import ServiceDep, require_api_token
 from .errors import ApiError, error_body, invalid, validation_problems
-from .scenarios import ParsedScenario, check_solver, read_scenario
+from .scenarios import ParsedScenario, check_solver, limit_problems, read_scenario
 from .schemas import AllocateRequest, AllocateResponse, BatchResponse
 
 router = APIRouter()
@@ -91,7 +91,13 @@ def json_response(body: dict, model_version: str | None) -> Response:
 
 
 def _prepare(service: Service, raw: bytes) -> ParsedScenario:
-    """Parse and check one body on a solver thread (large bodies stay off the loop)."""
+    """Parse and check one body on a solver thread (large bodies stay off the loop); one over
+    the size limits is refused from a byte count before it is parsed."""
+    counts = count_entries_if_large(raw, service.settings)
+    if counts is not None:
+        problems = limit_problems(counts.users, counts.servers, counts.links, counts.dense, service.settings)
+        if problems:
+            raise invalid(problems, status=413)
     return prepare_cell(service, parse_body(raw, AllocateRequest))
 
 
@@ -215,7 +221,13 @@ def _item_body(service: Service, parsed: ParsedScenario, result: Solution | Exce
 def _prepare_batch(service: Service, raw: bytes) -> tuple[dict[int, ParsedScenario], list]:
     """Every cell parsed and checked: (the good cells by index, the results list with each bad
     cell's error body in place). The envelope is parsed first and each cell on its own, so one
-    malformed cell is that cell's error."""
+    malformed cell is that cell's error. A batch over the size limits is refused from a byte
+    count before it is parsed."""
+    counts = count_entries_if_large(raw, service.settings)
+    if counts is not None:
+        problems = batch_limit_problems(counts.users, counts.servers, counts.links, service.settings)
+        if problems:
+            raise invalid(problems, status=413)
     envelope = parse_body(raw, RawBatch)
     check_batch_limits(envelope.cells, service.settings)
     results: list = [None] * len(envelope.cells)
@@ -261,7 +273,14 @@ def check_batch_limits(raw_cells: list[Any], settings: Settings) -> None:
         else _count(cell.get("links"))
         for cell in cells
     )
-    problems: list[tuple[str | None, str]] = [
+    problems = batch_limit_problems(users, servers, links, settings)
+    if problems:
+        raise invalid(problems, status=413)
+
+
+def batch_limit_problems(users: int, servers: int, links: int, settings: Settings) -> list[tuple[str | None, str]]:
+    """What is over the users, servers and links limits in a whole batch."""
+    return [
         ("cells", f"the batch has {count} {name} in all, the limit is {limit}")
         for name, count, limit in (
             ("users", users, settings.max_users),
@@ -270,5 +289,3 @@ def check_batch_limits(raw_cells: list[Any], settings: Settings) -> None:
         )
         if count > limit
     ]
-    if problems:
-        raise invalid(problems, status=413)

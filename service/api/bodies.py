@@ -2,13 +2,19 @@
 
 Bodies are read by :func:`read_raw_body` and :func:`parse_body` rather than by FastAPI, so the
 content type, the byte limit and strict JSON (no NaN or Infinity literals) are enforced before
-any parsing, and every failure gets the error body of docs/API.md.
+any parsing, and every failure gets the error body of docs/API.md. The users, servers and links
+of a large body are counted from its bytes (:func:`count_entries`) before it is parsed: a
+15 MB body of 400k small objects would otherwise be refused only after pydantic had built
+them all, at 1-4 s and hundreds of MB (docs/RELIABILITY.md, "Nothing left behind").
 """
 
 from __future__ import annotations
 
+import re
+from dataclasses import dataclass
 from typing import TypeVar
 
+import numpy as np
 from fastapi import Request
 from pydantic import BaseModel, ValidationError
 
@@ -71,3 +77,98 @@ def parse_body(raw: bytes, model: type[Body], allow_empty: bool = False) -> Body
         return model.model_validate_json(raw)
     except ValidationError as error:
         raise invalid(validation_problems(error.errors())) from None
+
+
+@dataclass(frozen=True)
+class EntryCounts:
+    """The users, servers and links of every cell of a body together; ``links`` counts the
+    sparse links and the dense ``channel_gains`` entries, ``dense`` says whether any cell is dense."""
+
+    users: int
+    servers: int
+    links: int
+    dense: bool
+
+
+_ARRAY_KEYS = ("users", "servers", "links", "channel_gains")
+# What follows a key whose value is an array.
+_ARRAY_VALUE = re.compile(rb"\s*:\s*\[")
+
+
+def count_entries_if_large(raw: bytes, settings: Settings) -> EntryCounts | None:
+    """:func:`count_entries` of a body that could be over the limits, None for one that cannot
+    (fewer objects and commas in all than any limit: the usual body costs two byte counts)."""
+    objects, commas = raw.count(b"{"), raw.count(b",")
+    # Dense entries number at most the commas plus one per matrix (at most one per object).
+    if objects <= min(settings.max_users, settings.max_servers) and 2 * objects + commas <= settings.max_links:
+        return None
+    return count_entries(raw)
+
+
+def count_entries(raw: bytes) -> EntryCounts:
+    """The users, servers and links of a JSON body, from its bytes alone: exact for a body
+    that parses (the parse still checks everything else); for one that does not, which is
+    refused either way, they may be off. A few vectorised passes over the bytes, with no
+    object built per entry.
+
+    Escaped backslashes and quotes are blanked first, so every quote left opens or closes a
+    string: a byte is outside every string when an even number of quotes precede it, and
+    brackets outside strings give each array's extent and its elements."""
+    text = raw.replace(b"\\\\", b"__").replace(b'\\"', b"__")
+    starts = sorted((end, name) for name in _ARRAY_KEYS for end in _array_keys(text, name))
+    counts = dict.fromkeys(_ARRAY_KEYS, 0)
+    if starts:
+        structure = _Structure(text)
+        limits = [start for start, _ in starts[1:]] + [len(text)]
+        for (start, name), limit in zip(starts, limits, strict=True):
+            end, elements = structure.array(start, limit)
+            if name == "channel_gains":  # rows of numbers: the entries are the commas plus one
+                counts[name] += structure.commas_between(start, end) + 1 if len(elements) else 0
+            else:
+                counts[name] += int(np.count_nonzero(structure.data[elements] == ord("{")))
+    return EntryCounts(
+        counts["users"], counts["servers"], counts["links"] + counts["channel_gains"], counts["channel_gains"] > 0
+    )
+
+
+def _array_keys(text: bytes, name: str) -> list[int]:
+    """Where the arrays of key ``name`` begin (just after their ``[``). In the escape-free
+    text a quoted name is a whole string, so in valid JSON this finds keys, never text."""
+    quoted, found, at = f'"{name}"'.encode(), [], text.find(f'"{name}"'.encode())
+    while at >= 0:
+        value = _ARRAY_VALUE.match(text, at + len(quoted))
+        if value is not None:
+            found.append(value.end())
+        at = text.find(quoted, at + len(quoted))
+    return found
+
+
+class _Structure:
+    """The positions of a text's brackets, braces and commas outside strings."""
+
+    def __init__(self, text: bytes) -> None:
+        self.data = np.frombuffer(text, dtype=np.uint8)
+        self._quotes = np.flatnonzero(self.data == ord('"'))
+        self.opens = self._outside((self.data == ord("{")) | (self.data == ord("[")))
+        self.closes = self._outside((self.data == ord("}")) | (self.data == ord("]")))
+        self.commas = self._outside(self.data == ord(","))
+
+    def _outside(self, mask: np.ndarray) -> np.ndarray:
+        positions = np.flatnonzero(mask)
+        return positions[np.searchsorted(self._quotes, positions) % 2 == 0]
+
+    def commas_between(self, start: int, end: int) -> int:
+        return int(np.searchsorted(self.commas, end) - np.searchsorted(self.commas, start))
+
+    def array(self, start: int, limit: int) -> tuple[int, np.ndarray]:
+        """The end of the array whose first element may begin at ``start`` (at most
+        ``limit``) and the positions of its elements that are arrays or objects."""
+        opens = self.opens[np.searchsorted(self.opens, start) : np.searchsorted(self.opens, limit)]
+        closes = self.closes[np.searchsorted(self.closes, start) : np.searchsorted(self.closes, limit)]
+        # The nesting depth after each closing bracket, 0 being the array's own level.
+        depth_after_close = np.searchsorted(opens, closes) - np.arange(1, len(closes) + 1)
+        closed = np.flatnonzero(depth_after_close < 0)
+        end = int(closes[closed[0]]) if len(closed) else limit
+        opens = opens[opens < end]
+        depth_before_open = np.arange(len(opens)) - np.searchsorted(closes, opens)
+        return end, opens[depth_before_open == 0]

@@ -97,19 +97,28 @@ def read_scenario(body: AllocateRequest, settings: Settings, prefix: str = "") -
 
 def check_limits(body: AllocateRequest, settings: Settings, prefix: str = "") -> None:
     """413 when a cell is over the configured users, servers or links."""
-    link_entries = len(body.users) * len(body.servers) if body.channel_gains is not None else len(body.links or ())
+    dense = body.channel_gains is not None
+    link_entries = len(body.users) * len(body.servers) if dense else len(body.links or ())
+    problems = limit_problems(len(body.users), len(body.servers), link_entries, dense, settings, prefix)
+    if problems:
+        raise invalid(problems, status=413)
+
+
+def limit_problems(
+    users: int, servers: int, links: int, dense: bool, settings: Settings, prefix: str = ""
+) -> list[tuple[str | None, str]]:
+    """What is over the users, servers and links limits in one cell (links: the dense
+    ``channel_gains`` entries when ``dense``, else the sparse ``links``)."""
     limits = [
-        ("users", len(body.users), settings.max_users),
-        ("servers", len(body.servers), settings.max_servers),
-        ("channel_gains" if body.channel_gains is not None else "links", link_entries, settings.max_links),
+        ("users", users, settings.max_users),
+        ("servers", servers, settings.max_servers),
+        ("channel_gains" if dense else "links", links, settings.max_links),
     ]
-    problems: list[tuple[str | None, str]] = [
+    return [
         (f"{prefix}{name}", f"{prefix}{name} has {count} entries, the limit is {limit}")
         for name, count, limit in limits
         if count > limit
     ]
-    if problems:
-        raise invalid(problems, status=413)
 
 
 def _served_scenario(

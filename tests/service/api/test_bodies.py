@@ -1,0 +1,63 @@
+"""The byte count of a body's users, servers and links (service.api.bodies.count_entries), and
+the 413 it gives before any parse."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from service.api.bodies import EntryCounts, count_entries, count_entries_if_large
+from service.infra.settings import Settings
+from tests.service.api.payloads import dense_body, sparse_from_dense
+
+# Ids made of the bytes the count must not take for structure.
+TRICKY_IDS = ["a{[", 'q"]}', "back\\", '\\"', "users", '"servers":[', "x,y", "}{"]
+
+
+def tricky_sparse_cell(users: int, servers: int) -> dict:
+    """A sparse cell whose ids hold brackets, quotes, backslashes and key names (the count reads
+    no ids, so the links keep the old ones)."""
+    body = sparse_from_dense(dense_body(users, servers))
+    for index, user in enumerate(body["users"]):
+        user["id"] = f"{TRICKY_IDS[index % len(TRICKY_IDS)]}{index}"
+    for index, server in enumerate(body["servers"]):
+        server["id"] = f"{TRICKY_IDS[-1 - index % len(TRICKY_IDS)]}{index}"
+    return body
+
+
+@pytest.mark.parametrize(
+    "layout", [{"separators": (",", ":")}, {"indent": 2}, {}], ids=["compact", "indented", "spaced"]
+)
+def test_counts_equal_the_parsed_lengths(layout):
+    sparse, dense = tricky_sparse_cell(9, 4), dense_body(7, 3)
+    for body, expected in [
+        (sparse, EntryCounts(9, 4, len(sparse["links"]), False)),
+        (dense, EntryCounts(7, 3, 21, True)),
+        ({"cells": [sparse, dense]}, EntryCounts(16, 7, len(sparse["links"]) + 21, True)),
+    ]:
+        assert count_entries(json.dumps(body, **layout).encode()) == expected
+
+
+def test_objects_nested_in_an_entry_are_not_entries():
+    body = {"users": [{"id": "a", "x": {"y": [{}]}}, {}], "servers": [], "links": [[{}], {}]}
+    assert count_entries(json.dumps(body).encode()) == EntryCounts(2, 0, 1, False)
+
+
+def test_a_small_body_is_not_scanned():
+    settings = Settings(max_users=20, max_servers=20, max_links=100)
+    assert count_entries_if_large(json.dumps(dense_body(3, 2)).encode(), settings) is None
+    assert count_entries_if_large(json.dumps(dense_body(30, 2)).encode(), settings) == EntryCounts(30, 2, 60, True)
+
+
+def test_a_body_over_the_limits_is_refused_before_it_is_parsed(make_client):
+    """Entries that would not even validate: the parse would answer 422 for every one of them,
+    so a 413 shows the limit was checked from the bytes first."""
+    client = make_client(max_users=4, max_servers=3, max_links=11)
+    single = client.post("/allocate", json={"users": [{}] * 50, "servers": [{}], "links": []})
+    assert single.status_code == 413, single.text
+    assert single.json()["error"]["details"][0]["field"] == "users"
+    batch = client.post("/allocate/batch", json={"cells": [{"users": [{}] * 3, "servers": [{}] * 4, "links": []}] * 2})
+    assert batch.status_code == 413, batch.text
+    assert {detail["field"] for detail in batch.json()["error"]["details"]} == {"cells"}
+    assert "the batch has 8 servers in all" in batch.text
