@@ -47,6 +47,7 @@ def serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from service.api.app import create_app
+    from service.infra.connections import connection_options
     from service.infra.logs import configure_logging
 
     overrides = {
@@ -63,6 +64,7 @@ def serve(args: argparse.Namespace) -> int:
         "access_log": False,
         "log_level": settings.log_level,
         "timeout_graceful_shutdown": settings.shutdown_timeout_s,
+        **connection_options(settings),
     }
     if settings.workers == 1:
         uvicorn.run(create_app(settings), **options)

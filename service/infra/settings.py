@@ -151,6 +151,13 @@ class Settings(BaseSettings):
 
     warmup_sizes: list[tuple[int, int]] = [(6, 2), (30, 10), (90, 30)]
     log_level: str = "info"
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        description="seconds a client has to send a request's headers, from connecting or from its first byte "
+        "on a kept-alive connection, before the connection is closed",
+    )
+    keep_alive_timeout_s: int = Field(5, ge=1, description="seconds an idle kept-alive connection stays open")
     shutdown_timeout_s: int = Field(
         15,
         gt=0,
