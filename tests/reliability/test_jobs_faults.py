@@ -93,8 +93,8 @@ def test_no_accepted_cancel_ever_publishes(model_store_copy, tmp_path):
         new_versions = set(model_store_copy.version_ids()) - before
         if accepted:
             outcomes["accepted"] += 1
-            # A job the gate had already rejected ends rejected: either way nothing is published.
-            assert ended.status in ("cancelled", "rejected"), ended
+            # Even a job the gate had already rejected ends cancelled; nothing is published.
+            assert ended.status == "cancelled", ended
             assert new_versions == set(), (race, ended)
         else:
             outcomes["refused"] += 1
