@@ -156,3 +156,26 @@ def test_a_new_writer_settles_what_a_dead_one_left(model_store_copy):
     again.step()  # a cancelled job that never started ends without running
     assert read_record(root, waiting.job_id).status == "cancelled" and pending(root) == []
     assert model_store_copy.version_ids() == ["1"]
+
+
+def test_a_new_writer_names_the_version_a_dead_one_published(model_store_copy):
+    """The job's child finished its publish after the writer died: the next writer's take-over
+    records the job ``succeeded`` with that version, not ``failed`` beside it."""
+    from service.cluster.queue import StoreJobs, read_record, write_record
+    from tests.service.cluster.test_queue import spec
+
+    root = model_store_copy.root
+    job = StoreJobs(root).submit(spec())
+    write_record(root, read_record(root, job.job_id).model_copy(update={"status": "running"}))
+    version = publish_fresh(
+        model_store_copy,
+        parent="1",
+        training_data={"source": "fine-tune", "job_id": job.job_id},
+        metrics={},
+        activate=False,
+    )
+    Writer(Settings(model_store=root)).take_over()
+    settled = read_record(root, job.job_id)
+    assert (settled.status, settled.model_version) == ("succeeded", version)
+    assert "after the writer stopped" in (settled.error or "")
+    assert pending(root) == []
