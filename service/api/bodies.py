@@ -114,7 +114,7 @@ def count_entries(raw: bytes) -> EntryCounts:
     Escaped backslashes and quotes are blanked first, so every quote left opens or closes a
     string: a byte is outside every string when an even number of quotes precede it, and
     brackets outside strings give each array's extent and its elements."""
-    text = raw.replace(b"\\\\", b"__").replace(b'\\"', b"__")
+    text = raw.replace(b"\\\\", b"__").replace(b'\\"', b"__") if b"\\" in raw else raw
     starts = sorted((end, name) for name in _ARRAY_KEYS for end in _array_keys(text, name))
     counts = dict.fromkeys(_ARRAY_KEYS, 0)
     if starts:
@@ -151,14 +151,16 @@ class _Structure:
         self._quotes = np.flatnonzero(self.data == ord('"'))
         self.opens = self._outside((self.data == ord("{")) | (self.data == ord("[")))
         self.closes = self._outside((self.data == ord("}")) | (self.data == ord("]")))
-        self.commas = self._outside(self.data == ord(","))
+        self._commas: np.ndarray | None = None  # only dense cells need them
 
     def _outside(self, mask: np.ndarray) -> np.ndarray:
         positions = np.flatnonzero(mask)
         return positions[np.searchsorted(self._quotes, positions) % 2 == 0]
 
     def commas_between(self, start: int, end: int) -> int:
-        return int(np.searchsorted(self.commas, end) - np.searchsorted(self.commas, start))
+        if self._commas is None:
+            self._commas = self._outside(self.data == ord(","))
+        return int(np.searchsorted(self._commas, end) - np.searchsorted(self._commas, start))
 
     def array(self, start: int, limit: int) -> tuple[int, np.ndarray]:
         """The end of the array whose first element may begin at ``start`` (at most
