@@ -204,19 +204,29 @@ def decades_below(top: float, decades: tuple[float, float], count: int, generato
 class PaperCell:
     """The paper's draw: d_i, f_j, h_ij ~ U(0, 1) (clamped to >= 1e-6), every pair linked, with
     b = 1, sigma2 = 1e-9, c = 1, p_max = 1. With ``cpu_decades`` the CPUs are
-    10^(-D u_j) instead (see :func:`decades_below`). Device CPUs are U(0, local_cpu_max]."""
+    10^(-D u_j) instead (see :func:`decades_below`); with ``cpu_log_range`` each is drawn
+    log-uniformly from that range. Device CPUs are U(0, local_cpu_max]."""
 
     cpu_decades: tuple[float, float] | None = None
+    cpu_log_range: tuple[float, float] | None = None
     local_cpu_max: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.cpu_decades is not None and self.cpu_log_range is not None:
+            raise ValueError("give cpu_decades or cpu_log_range, not both")
 
     def __call__(self, num_users: int, num_servers: int, generator: torch.Generator) -> Scenario:
         task = sampling.positive_unit(generator, (num_users,))
-        if self.cpu_decades is None:
-            cpu = sampling.positive_unit(generator, (num_servers,))
-        else:
-            cpu = decades_below(1.0, self.cpu_decades, num_servers, generator)
+        cpu = self._cpu(num_servers, generator)
         gain = sampling.positive_unit(generator, (num_users, num_servers))
         return Scenario.from_dense(task, cpu, gain, Params())
+
+    def _cpu(self, count: int, generator: torch.Generator) -> torch.Tensor:
+        if self.cpu_decades is not None:
+            return decades_below(1.0, self.cpu_decades, count, generator)
+        if self.cpu_log_range is not None:
+            return sampling.log_uniform(generator, *self.cpu_log_range, (count,))
+        return sampling.positive_unit(generator, (count,))
 
     def local_cpu(self, count: int, generator: torch.Generator) -> torch.Tensor:
         """[count] device CPUs in (0, local_cpu_max]."""
@@ -288,7 +298,49 @@ class SpatialCell:
         return task, cpu, sampling.scalar(generator, *compute.cycles_per_bit, log=True)
 
 
-CellModel = PaperCell | SpatialCell
+def power_law_gain(
+    distance: torch.Tensor, exponent: float, shadowing_db: float, mean_gain: float, generator: torch.Generator
+) -> torch.Tensor:
+    """[...] distances (any unit, > 0) → [...] gains d^-exponent x 10^(X / 10), X ~ N(0,
+    shadowing_db^2) dB per link, rescaled so their mean is ``mean_gain``: the rescaling
+    cancels the distance unit, so only the cell's geometry and shadowing shape the gains."""
+    shadowing = shadowing_db * torch.randn(distance.shape, generator=generator, dtype=torch.float64)
+    gain = torch.pow(distance, -exponent) * torch.pow(10.0, shadowing / 10)
+    return gain * (mean_gain / gain.mean())
+
+
+@dataclass(frozen=True)
+class GeometricCell:
+    """The paper's units (b = c = p_max = 1, sigma2 = 1e-9; d_i, f_j ~ U(0, 1)) with geometric
+    gains: users and servers uniform in a square of side sqrt(M) (one unit of server spacing),
+    h_ij = d_ij^-exponent with log-normal shadowing of U(shadowing_db) dB, normalised to a mean
+    gain of ``mean_gain`` (:func:`power_law_gain`). Distances are clamped to ``min_distance``
+    spacings so one user on top of a server cannot dwarf every other link."""
+
+    exponent: float = 3.0
+    shadowing_db: tuple[float, float] = (4.0, 10.0)
+    mean_gain: float = 0.5
+    min_distance: float = 0.1
+    local_cpu_max: float = 0.3
+
+    def __call__(self, num_users: int, num_servers: int, generator: torch.Generator) -> Scenario:
+        task = sampling.positive_unit(generator, (num_users,))
+        cpu = sampling.positive_unit(generator, (num_servers,))
+        side = math.sqrt(num_servers)
+        users_xy, servers_xy = UniformLayout().place(num_users, num_servers, side, generator)
+        distance = torch.cdist(users_xy, servers_xy, compute_mode="donot_use_mm_for_euclid_dist")
+        shadowing = sampling.scalar(generator, *self.shadowing_db)
+        gain = power_law_gain(
+            distance.clamp(min=self.min_distance), self.exponent, shadowing, self.mean_gain, generator
+        )
+        return Scenario.from_dense(task, cpu, gain, Params())
+
+    def local_cpu(self, count: int, generator: torch.Generator) -> torch.Tensor:
+        """[count] device CPUs in (0, local_cpu_max]."""
+        return self.local_cpu_max * (1 - torch.rand(count, generator=generator, dtype=torch.float64))
+
+
+CellModel = PaperCell | SpatialCell | GeometricCell
 
 
 @dataclass(frozen=True)
@@ -369,6 +421,9 @@ FAMILIES: Mapping[str, Family] = MappingProxyType(
             Sizes(1, 30, 4.0, 12.0), (PaperCell(), SpatialCell(links=SPARSE_LINKS, sparse_probability=0.5))
         ),
         "large_sparse": Family(Sizes(100, 300, 3.0, 5.0), (SpatialCell(links=LARGE_SPARSE_LINKS),)),
+        "cpu_decades": Family(Sizes(15, 15, 3.0, 3.0), (PaperCell(cpu_log_range=(0.01, 10.0)),)),
+        "pathloss_alpha": Family(Sizes(2, 40, 2.0, 3.0, ratio_choices=(2.0, 3.0)), (GeometricCell(),)),
+        "paper_large": Family(Sizes(60, 100, 2.0, 3.0, ratio_choices=(2.0, 3.0)), (PaperCell(),)),
     }
 )
 
@@ -381,6 +436,10 @@ DEFAULT_WEIGHTS: Mapping[str, float] = MappingProxyType(
         "hetero_cpu": 1.0,
         "overload": 1.0,
         "large_sparse": 1.0,
+        "cpu_decades": 1.0,
+        "pathloss_alpha": 1.0,
+        # Two cells of M = 60-100 already exceed a group's 10^4 links: half weight keeps its cost.
+        "paper_large": 0.5,
     }
 )
 

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from service.core.data import (
+    DEFAULT_WEIGHTS,
     FAMILIES,
     REFERENCE_COUNT,
     HotspotLayout,
@@ -19,6 +20,7 @@ from service.core.data import (
     describe,
     reference_set,
 )
+from service.core.data.families import power_law_gain
 from service.core.data.radio import (
     UMA,
     UMI,
@@ -191,6 +193,91 @@ def test_hetero_cpu_spans_two_to_three_decades_on_both_bases(references):
     for s in stats_of(cells):
         assert 2 - 1e-9 <= s["cpu_decades"] <= 3 + 1e-9
     assert {is_si(cell) for cell in cells} == {True, False}
+
+
+def log10_spread(values: torch.Tensor) -> float:
+    return float(torch.log10(values.max() / values.min()))
+
+
+def test_cpu_decades_draws_paper_cells_with_cpus_over_three_decades(references):
+    cells = references["cpu_decades"]
+    assert {(cell.num_users, cell.num_servers) for cell in cells} == {(45, 15)}
+    cpus = torch.cat([cell.cpu for cell in cells])
+    assert bool((cpus >= 0.01).all() and (cpus <= 10).all())
+    # 15 log-uniform draws over 3 decades: the expected spread is 3 x 14/16 = 2.6 decades.
+    assert statistics.mean(log10_spread(cell.cpu) for cell in cells) > 2.2
+    for cell in cells:
+        assert cell.params == Params() and cell.num_links == cell.num_users * cell.num_servers
+        assert bool((cell.task_size <= 1).all() and (cell.gain <= 1).all())
+
+
+def test_cpu_decades_is_scale_free_each_decade_as_likely():
+    # Log-uniform CPUs look the same at every scale: each decade holds a third of the servers.
+    generator = torch.Generator().manual_seed(9)
+    cpus = torch.cat([FAMILIES["cpu_decades"](generator).cpu for _ in range(200)])
+    decade = torch.floor(torch.log10(cpus)).long() + 2
+    shares = torch.bincount(decade, minlength=3)[:3].double() / cpus.numel()
+    assert shares.tolist() == pytest.approx([1 / 3] * 3, abs=0.03)
+
+
+def test_pathloss_alpha_gains_are_d_cubed_with_a_mean_of_one_half(references):
+    cells = references["pathloss_alpha"]
+    for cell in cells:
+        assert cell.params == Params() and cell.num_links == cell.num_users * cell.num_servers
+        assert float(cell.gain.mean()) == pytest.approx(0.5, rel=1e-9)
+        assert bool((cell.task_size <= 1).all() and (cell.cpu <= 1).all())
+    # d^-3 over a sqrt(M)-wide square: a user hears its servers tens of dB apart, unlike the paper draw.
+    spread = [log10_spread(cell.gain.reshape(cell.num_users, -1)[0]) for cell in cells if cell.num_servers >= 10]
+    assert min(spread) > 2
+    assert {cell.num_users / cell.num_servers for cell in cells} <= {2.0, 3.0}
+
+
+def test_power_law_gain_is_d_to_the_minus_alpha_and_unit_free():
+    distance = torch.tensor([[1.0, 2.0], [4.0, 0.5]], dtype=torch.float64)
+    plain = power_law_gain(distance, 3.0, 0.0, 0.5, torch.Generator().manual_seed(1))
+    expected = distance.pow(-3.0)
+    assert torch.allclose(plain, expected * 0.5 / expected.mean())
+    # The same geometry in metres instead of spacings, with the same shadowing draws: the same gains.
+    shadowed = power_law_gain(distance, 3.0, 8.0, 0.5, torch.Generator().manual_seed(2))
+    in_metres = power_law_gain(1000 * distance, 3.0, 8.0, 0.5, torch.Generator().manual_seed(2))
+    assert torch.allclose(shadowed, in_metres, rtol=1e-12)
+    assert not torch.allclose(shadowed, plain)
+
+
+def test_pathloss_alpha_statistics_do_not_depend_on_the_cell_size():
+    # The square grows as sqrt(M), so the spread a user hears between its two nearest servers
+    # (10 log10 of their gain ratio, shadowing included) has the same distribution at any M.
+    generator = torch.Generator().manual_seed(4)
+
+    def nearest_two_gap_db(servers: int) -> float:
+        gaps = []
+        for _ in range(40):
+            cell = FAMILIES["pathloss_alpha"](generator, num_servers=servers)
+            top = torch.topk(cell.gain.reshape(cell.num_users, servers), 2, dim=1).values
+            gaps.append(10 * torch.log10(top[:, 0] / top[:, 1]))
+        return float(torch.cat(gaps).median())
+
+    small, large = nearest_two_gap_db(6), nearest_two_gap_db(36)
+    assert small == pytest.approx(large, rel=0.2)
+
+
+def test_paper_large_is_the_paper_draw_beyond_the_training_sizes(references):
+    cells = references["paper_large"]
+    assert min(cell.num_servers for cell in cells) == 60
+    trained = max(FAMILIES[name].sizes.max_servers for name in ("paper", "hetero_cpu", "overload"))
+    assert max(cell.num_servers for cell in cells) > trained
+    small = references["paper"]
+    for values in ("task_size", "cpu", "gain"):
+        large_values = torch.cat([getattr(cell, values) for cell in cells])
+        small_values = torch.cat([getattr(cell, values) for cell in small])
+        assert bool((large_values > 0).all() and (large_values <= 1).all())
+        # The same U(0, 1) marginals as the paper family at small M: only the size differs.
+        assert float(large_values.mean()) == pytest.approx(float(small_values.mean()), abs=0.05)
+    assert {cell.num_users / cell.num_servers for cell in cells} == {2.0, 3.0}
+
+
+def test_every_family_is_in_the_training_mixture():
+    assert set(DEFAULT_WEIGHTS) == set(FAMILIES) and all(weight > 0 for weight in DEFAULT_WEIGHTS.values())
 
 
 def test_overload_reaches_eight_users_per_server_and_more(references):
