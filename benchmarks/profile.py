@@ -92,7 +92,7 @@ def moves_row(name: str, scenario: Scenario, model: LOGNN, repeats: int) -> dict
         scores = postprocess.link_scores(model, canonical)
     choice = postprocess.network_choice(canonical, scores)
     power = postprocess.link_power(canonical, scores)
-    rounds = postprocess.rounds_for(canonical, postprocess.IMPROVE_ROUNDS)
+    rounds = postprocess.rounds_for(canonical, postprocess.MOVE_ROUNDS)
     improve(canonical, choice, power, rounds)
     seconds = []
     for _ in range(repeats):

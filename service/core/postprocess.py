@@ -41,14 +41,17 @@ from service.core.problem.compiled_moves import association_totals
 from service.core.problem.segment import segment_max, segment_softmax, segment_sum
 
 PIPELINES = ("paper", "kkt", "associate", "full-power", "improve", "power-control")
-DEFAULT_PIPELINE = "improve"
+DEFAULT_PIPELINE = "power-control"
 ONE_HOT_PIPELINES = ("associate", "full-power", "improve", "power-control")
-# Rounds of simultaneous single-user moves per ROUND_USERS users of the largest scenario (a
-# round moves at most one user per pair of servers, so bigger cells need more rounds).
-IMPROVE_ROUNDS = 3
-POLISH_ROUNDS = 8
+# Rounds of simultaneous single-user moves per ROUND_USERS users of the scenario, at most
+# MAX_ROUNDS (a round moves at most one user per pair of servers, so bigger cells need more
+# rounds; the rounds stop early once nothing improves). The network's association is a start,
+# not an answer: it agrees with local search's on 18-44 % of the users of the paper-scale
+# families, and 3 rounds per 90 users left the paper draw at M = 60-100 at 1.16 x local
+# search and the 0.01-10 CPU draw at 1.06 x; 12 rounds (at most 48) bring both within 1 %.
+MOVE_ROUNDS = 12
 ROUND_USERS = 90
-MAX_ROUNDS = 12
+MAX_ROUNDS = 48
 # Per-server power-control iterations of the power-control pipeline (started from the network's powers).
 POWER_CONTROL_STEPS = 10
 # Names of the candidates an answer can come from (reported as the answer's ``pipeline``).
@@ -128,8 +131,7 @@ def polish_association(
     if pipeline == "full-power":
         return choice, canonical.per_link(canonical.p_max)
     if pipeline in ("improve", "power-control"):
-        rounds = rounds_for(canonical, IMPROVE_ROUNDS if pipeline == "improve" else POLISH_ROUNDS)
-        choice = improve(canonical, choice, power, rounds)
+        choice = improve(canonical, choice, power, rounds_for(canonical, MOVE_ROUNDS))
     filled = fill_server_power(canonical, choice, power)
     if pipeline == "power-control":
         filled = grouped_power(canonical, choice, filled, POWER_CONTROL_STEPS)
@@ -156,9 +158,10 @@ def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_P
       p_max (never worse: :func:`service.core.problem.fill_server_power`); every other link
       is exactly 0, CPU by KKT;
     - ``full-power``: as associate, but at p_max (the reference recipe of the paper's code);
-    - ``improve`` (default): as associate, after ``IMPROVE_ROUNDS`` rounds (per
-      ``ROUND_USERS`` users) of exact improving single-user moves at the network's powers;
-    - ``power-control``: ``POLISH_ROUNDS`` rounds of moves, then per-server power control.
+    - ``improve``: as associate, after ``MOVE_ROUNDS`` rounds (per ``ROUND_USERS`` users)
+      of exact improving single-user moves at the network's powers;
+    - ``power-control`` (default): as improve, then per-server power control, never worse
+      per server than the powers it starts from (:func:`service.core.problem.grouped_power`).
     """
     if pipeline not in PIPELINES:
         raise ValueError(f"unknown pipeline {pipeline!r}; expected one of {PIPELINES}")
