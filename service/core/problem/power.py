@@ -15,6 +15,14 @@ import math
 
 import torch
 
+from .compiled_power import (
+    DENOMINATOR_EPS,
+    FIRST_STEP,
+    MOMENT_DECAY,
+    SECOND_DECAY,
+    STEP_DECAY,
+    compiled_server_power_control,
+)
 from .physics import nats, scaled_bits, transmission_delay
 from .segment import segment_argmax, segment_max, segment_sum
 from .types import LOCAL, Batch
@@ -134,7 +142,7 @@ def server_power_control(
     best_log = log_received
     moment = torch.zeros_like(log_received)
     second = torch.zeros_like(log_received)
-    step_size = 0.5
+    step_size = FIRST_STEP
     for step in range(steps + 1):
         delay, gradient = _group_delay_and_gradient(bits, log_received.exp(), slot_group, slots)
         improved = delay < best_delay
@@ -142,12 +150,12 @@ def server_power_control(
         best_log = torch.where(improved[slot_group], log_received, best_log)
         if step == steps:
             break
-        moment.mul_(0.8).add_(gradient, alpha=0.2)
-        second.mul_(0.95).addcmul_(gradient, gradient, value=0.05)
-        scale = step_size / (1 - 0.8 ** (step + 1))
-        denominator = (second / (1 - 0.95 ** (step + 1))).sqrt_().add_(1e-12)
+        moment.mul_(MOMENT_DECAY).add_(gradient, alpha=1 - MOMENT_DECAY)
+        second.mul_(SECOND_DECAY).addcmul_(gradient, gradient, value=1 - SECOND_DECAY)
+        scale = step_size / (1 - MOMENT_DECAY ** (step + 1))
+        denominator = (second / (1 - SECOND_DECAY ** (step + 1))).sqrt_().add_(DENOMINATOR_EPS)
         log_received = torch.minimum((log_received - scale * moment / denominator).clamp_(min=_LOG_FLOOR), log_cap)
-        step_size *= 0.93
+        step_size *= STEP_DECAY
     delay, best_start = best_delay.reshape(count, num_groups).min(0)
     # Fractions from log differences, so a member held at its cap gets exactly p_max.
     best_log = (best_log - log_cap).reshape(count, -1)
@@ -192,8 +200,15 @@ def grouped_power(batch: Batch, choice: torch.Tensor, initial_power: torch.Tenso
     p_max = batch.p_max[scenario]
     snr = batch.gain[links] * p_max / batch.noise_power[scenario]
     start = initial_power[links] / p_max
-    fraction, _ = server_power_control(
-        batch.task_size[users], snr, servers, batch.num_servers, batch.per_server(batch.bandwidth), steps, start
+    fraction, _ = compiled_server_power_control(
+        batch.task_size[users],
+        snr,
+        servers,
+        batch.num_servers,
+        batch.per_server(batch.bandwidth),
+        steps,
+        start,
+        _LOG_FLOOR,
     )
     tuned = fraction * p_max
     tuned_delay = segment_sum(transmission_delays(batch, links, tuned), servers, batch.num_servers)
