@@ -1,4 +1,4 @@
-"""``lognn bench ...``: quality, adapt, http, batch, scale, profile, paper, solver, start-up, torchrun and replica
+"""``lognn bench ...``: quality, gap, adapt, http, batch, scale, profile, paper, solver, start-up, torchrun and replica
 benchmarks (docs/BENCHMARKS.md). A package beside the service: it calls the service down, and
 the service never imports it (``service.cli`` hands ``lognn bench`` over). Each command prints
 markdown and writes its figures to a result file under ``benchmarks/results/``
@@ -12,9 +12,9 @@ from collections.abc import Sequence
 
 from service.commands.help import HelpfulParser
 
-from . import adapt, batch, http, paper, profile, quality, replicas, scale, solvers, startup, torchrun
+from . import adapt, batch, gap, http, paper, profile, quality, replicas, scale, solvers, startup, torchrun
 
-BENCH_MODULES = (quality, adapt, http, batch, scale, profile, paper, solvers, startup, torchrun, replicas)
+BENCH_MODULES = (quality, gap, adapt, http, batch, scale, profile, paper, solvers, startup, torchrun, replicas)
 
 
 def build_parser() -> argparse.ArgumentParser:
