@@ -60,7 +60,7 @@ def floor_only(scenario: Scenario) -> Allocation:
 
 
 def family_solvers(
-    model: LOGNN, search_budget_s: float, refine_budget_s: float | None
+    model: LOGNN, search_budget_s: float | None, refine_budget_s: float | None
 ) -> dict[str, Callable[[Scenario, int], Allocation]]:
     network = model_allocator(model)
     return {
@@ -72,7 +72,7 @@ def family_solvers(
 
 
 def family_row(
-    model: LOGNN, family: str, count: int, seed: int, search_budget_s: float, refine_budget_s: float | None
+    model: LOGNN, family: str, count: int, seed: int, search_budget_s: float | None, refine_budget_s: float | None
 ) -> dict:
     """One family's figures on its reference cells (see the module docstring)."""
     cells = reference_set(family, count, seed=seed)
@@ -109,7 +109,7 @@ def pipeline_delays(model: LOGNN, scenarios: Sequence[Scenario]) -> dict[str, fl
     return delays
 
 
-def paper_row(model: LOGNN, users: int, servers: int, count: int, seed: int, search_budget_s: float) -> dict:
+def paper_row(model: LOGNN, users: int, servers: int, count: int, seed: int, search_budget_s: float | None) -> dict:
     scenarios = paper_instances(users, servers, count, seed * 1_000_003 + users * 1_000 + servers)
     row: dict = {"users": users, "servers": servers, "instances": count, "paper_lognn": PAPER_LOGNN.get(servers)}
     row.update(pipeline_delays(model, scenarios))
@@ -152,7 +152,7 @@ def _progress(message: str) -> None:
 def run(
     model: LOGNN,
     quick: bool,
-    search_budget_s: float,
+    search_budget_s: float | None,
     seed: int = BENCH_SEED,
     families: Sequence[str] = tuple(FAMILIES),
     progress: Callable[[str], None] = _progress,
@@ -288,9 +288,10 @@ def register(kinds: argparse._SubParsersAction) -> None:
     parser.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES), help="families to run")
     parser.add_argument(
         "--local-search-budget",
-        type=float,
+        type=budget_seconds,
         default=0.3,
-        help="time budget per instance of the local-search reference, in seconds",
+        help="time budget per instance of the local-search reference, in seconds ('none': until a local "
+        "optimum, a reference that does not depend on the machine's load)",
     )
     parser.add_argument(
         "--refine-budget",
@@ -314,6 +315,10 @@ def budget_seconds(text: str) -> float | None:
     return value
 
 
+def _budget(seconds: float | None) -> str:
+    return "none" if seconds is None else f"{seconds} s"
+
+
 def load_model(args: argparse.Namespace) -> tuple[LOGNN, str]:
     """The model a bench command names: a training checkpoint, a store version or the active one."""
     if args.checkpoint is not None:
@@ -334,8 +339,8 @@ def run_quality(args: argparse.Namespace) -> int:
     )
     text = (
         f"## lognn bench quality{' --quick' if args.quick else ''} ({source}, default pipeline "
-        f"{DEFAULT_PIPELINE}, local-search budget {args.local_search_budget} s, lognn-refine budget "
-        f"{'none' if args.refine_budget is None else f'{args.refine_budget} s'})\n\n"
+        f"{DEFAULT_PIPELINE}, local-search budget {_budget(args.local_search_budget)}, lognn-refine budget "
+        f"{_budget(args.refine_budget)})\n\n"
         + markdown(result)
         + f"\nwall time {time.perf_counter() - started:.0f} s; load average at the start {load_before}\n"
     )
