@@ -1,4 +1,4 @@
-"""``lognn bench ...``: quality, adapt, http, batch, scale, profile, paper, solver, start-up, torchrun and replica
+"""``lognn bench ...``: quality, gap, adapt, http, batch, scale, profile, paper, solver, start-up, torchrun and replica
 benchmarks (docs/BENCHMARKS.md). A package beside the service: it calls the service down, and
 the service never imports it (``service.cli`` hands ``lognn bench`` over). Each command prints
 markdown and writes its figures to a result file under ``benchmarks/results/``
@@ -17,6 +17,7 @@ from service.commands.help import HelpfulParser
 # (benchmarks.floor) import this package and must not pay for torch.
 BENCH_MODULES = (
     "quality",
+    "gap",
     "adapt",
     "http",
     "batch",
