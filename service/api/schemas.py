@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from typing_extensions import TypedDict
 
 from service.core.problem import Params
+from service.core.training import DEFAULT_RECIPE
 
 Identifier = Annotated[str, Field(min_length=1, max_length=128)]
 Positive = Annotated[float, Field(gt=0)]
@@ -214,8 +215,8 @@ class FinetuneRequest(RequestModel):
     use_recent_traffic: bool = Field(
         True, description="also use the last LOGNN_RECENT_TRAFFIC cells that /allocate answered"
     )
-    steps: int = Field(200, ge=1, description="optimiser steps (at most LOGNN_FINETUNE_MAX_STEPS)")
-    learning_rate: Positive = Field(1e-4, description="Adam's learning rate")
+    steps: int = Field(DEFAULT_RECIPE.steps, ge=1, description="optimiser steps (at most LOGNN_FINETUNE_MAX_STEPS)")
+    learning_rate: Positive = Field(DEFAULT_RECIPE.learning_rate, description="Adam's learning rate")
     # Bounded to what torch's generators and an int64 take.
     seed: int = Field(0, ge=0, le=2**63 - 1, description="seed of the held-out split and of training")
 

@@ -9,6 +9,7 @@ finds the job committed is refused, so a job whose cancel was accepted never pub
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pickle
 import subprocess
@@ -26,7 +27,15 @@ import torch.distributed as dist
 
 from service.core.model import LOGNN
 from service.core.problem import Scenario
-from service.core.training import Callback, FineTuneOutcome, PublishGate, fine_tune, fine_tune_config
+from service.core.training import (
+    DEFAULT_RECIPE,
+    Callback,
+    FineTuneOutcome,
+    PublishGate,
+    fine_tune,
+    fine_tune_config,
+    trained_families,
+)
 from service.core.training.distributed import ProcessGroup, World
 from service.infra.storage import open_store, publish_model, reference_set
 
@@ -143,11 +152,11 @@ def _train(spec: JobSpec, callbacks: list[Callback], group: ProcessGroup | None)
     if not isinstance(base.model, LOGNN):
         raise TypeError(f"model version {spec.base_version} is not a LOGNN")
     config = fine_tune_config(
-        steps=spec.steps,
-        learning_rate=spec.learning_rate,
         seed=spec.seed,
         threads=spec.threads,
         train_count=len(spec.train),
+        recipe=dataclasses.replace(DEFAULT_RECIPE, steps=spec.steps, learning_rate=spec.learning_rate),
+        replay_families=trained_families(base.manifest.get("training_data") or {}),
     )
     return fine_tune(
         base.model,
@@ -240,6 +249,8 @@ def _publish(spec: JobSpec, outcome: FineTuneOutcome) -> str:
         "steps": spec.steps,
         "learning_rate": spec.learning_rate,
         "seed": spec.seed,
+        # What this version knows, so a fine-tune of it replays the same mix.
+        "families": dict(outcome.families),
     }
     metrics = {
         "parent_held_out_mean_delay": outcome.report.active,

@@ -5,14 +5,15 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 from service.core.problem import Scenario
-from service.core.training import PublishGate, split_held_out
+from service.core.training import PublishGate, held_out_count, scenarios_needed, split_held_out
 from service.infra.settings import Settings
 
 from .child import JobSpec
 
 
 class TooFewScenarios(ValueError):
-    """Fewer than two scenarios in all: nothing both to train on and to hold out."""
+    """Too few scenarios: fewer than two in all (nothing both to train on and to hold out), or a
+    held-out part under the publish gate's minimum (the job could only be rejected)."""
 
 
 def publish_gate(settings: Settings) -> PublishGate:
@@ -42,6 +43,7 @@ def finetune_spec(
             f"fine-tuning needs at least 2 scenarios, got {len(scenarios)} "
             f"({len(from_body)} in the body, {len(from_traffic)} from recent traffic)"
         )
+    _check_held_out(settings, len(scenarios), len(from_body), len(from_traffic))
     train, held_out = split_held_out(scenarios, settings.finetune_holdout_fraction, seed)
     data = {
         "from_body": len(from_body),
@@ -63,4 +65,24 @@ def finetune_spec(
         niceness=settings.finetune_niceness,
         gate=publish_gate(settings),
         processes=settings.finetune_processes,
+    )
+
+
+def _check_held_out(settings: Settings, total: int, from_body: int, from_traffic: int) -> None:
+    """Refuse a job whose held-out part would be under the gate's minimum, naming both counts
+    and the scenarios that would do."""
+    minimum, fraction = settings.finetune_min_held_out, settings.finetune_holdout_fraction
+    held = held_out_count(total, fraction)
+    if held >= minimum:
+        return
+    needed = scenarios_needed(minimum, fraction, settings.finetune_max_scenarios)
+    advice = (
+        f"send at least {needed} scenarios"
+        if needed is not None
+        else f"no request of at most {settings.finetune_max_scenarios} scenarios can (LOGNN_FINETUNE_MAX_SCENARIOS)"
+    )
+    raise TooFewScenarios(
+        f"the publish gate needs at least {minimum} held-out scenarios (LOGNN_FINETUNE_MIN_HELD_OUT), "
+        f"this job would hold out {held} of {total} ({from_body} in the body, {from_traffic} from recent "
+        f"traffic; LOGNN_FINETUNE_HOLDOUT_FRACTION {fraction:g}): {advice}"
     )

@@ -26,9 +26,14 @@ class TrainConfig:
     Pretraining draws its batches from the scenario families' :class:`Mixture`: each step is
     one group of cells of one family and one size, about ``target_links`` links in all
     (between 2 and ``batch_size`` cells). ``families`` weights the families; ``held_out``
-    cells of every family with a positive weight form the validation set. A fine-tune with
-    ``replay_links`` > 0 adds a group of about that many links of the mixture to every batch
-    of its traffic (:class:`service.core.training.finetune.ReplaySampler`).
+    cells of every family with a positive weight form the validation set.
+
+    A fine-tune's guards against forgetting (:mod:`.finetune`): ``replay_ratio`` > 0 adds a
+    group of the mixture to every batch of its traffic, with that share of the step's loss
+    (:class:`service.core.training.finetune.ReplaySampler`); ``anchor_weight`` > 0 adds
+    ``anchor_weight`` times the squared distance of the weights to those training started
+    from (L2-SP); ``patience`` > 0 stops after that many evaluations without a better
+    validation score (the best model is kept either way).
     ``data_parallel_batch`` matters only under torchrun (docs/OPERATIONS.md).
     """
 
@@ -47,7 +52,9 @@ class TrainConfig:
     families: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
     target_links: int = 10_000
     held_out: int = 4
-    replay_links: int = 0
+    replay_ratio: float = 0.0
+    anchor_weight: float = 0.0
+    patience: int = 0
     model: dict = field(default_factory=dict)
     # Under K data-parallel processes (:mod:`.distributed`): "split" keeps each step's global
     # batch and divides it between the ranks; "per-rank" has every rank draw a whole batch, so
@@ -57,6 +64,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.data_parallel_batch not in DATA_PARALLEL_BATCHES:
             raise ValueError(f"data_parallel_batch must be one of {DATA_PARALLEL_BATCHES}")
+        if not 0 <= self.replay_ratio < 1 or self.anchor_weight < 0 or self.patience < 0:
+            raise ValueError("need 0 <= replay_ratio < 1, anchor_weight >= 0 and patience >= 0")
         unknown = sorted(set(self.families) - set(FAMILIES))
         if unknown:
             raise ValueError(f"unknown families {unknown}; known: {sorted(FAMILIES)}")

@@ -81,7 +81,7 @@ def rank_seed(seed: int, world: World) -> int:
 
 def rank_config(config: TrainConfig, world: World) -> TrainConfig:
     """The config one rank draws its part of each step with. With ``data_parallel_batch``
-    "split": the per-step cells, links and replayed links divided by the world size (rounded
+    "split": the per-step cells and links divided by the world size (rounded
     up, so the global batch is at least the single-process one); with "per-rank": the config
     itself (each rank a whole batch). Steps, learning rate and schedule stay: they are global."""
     if not world.distributed or config.data_parallel_batch == "per-rank":
@@ -94,7 +94,6 @@ def rank_config(config: TrainConfig, world: World) -> TrainConfig:
         config,
         batch_size=part(config.batch_size),
         target_links=part(config.target_links),
-        replay_links=part(config.replay_links),
     )
 
 

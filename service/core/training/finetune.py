@@ -8,6 +8,7 @@ fine-tune jobs run this recipe in a child process and publish when it accepts.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import statistics
 from collections.abc import Mapping, Sequence
@@ -23,45 +24,60 @@ from service.core.problem import Scenario
 
 from .config import TrainConfig
 from .distributed import ProcessGroup, World, rank_config, shard
-from .loop import Callback, fit
+from .loop import Callback, WeightedCells, fit
 
 
 def split_held_out(scenarios: Sequence[Scenario], fraction: float, seed: int) -> tuple[list[Scenario], list[Scenario]]:
     """A seeded shuffle into (train, held out), with at least one scenario in each."""
     order = torch.randperm(len(scenarios), generator=torch.Generator().manual_seed(seed)).tolist()
-    held = min(max(1, round(fraction * len(scenarios))), len(scenarios) - 1)
+    held = held_out_count(len(scenarios), fraction)
     return [scenarios[i] for i in order[held:]], [scenarios[i] for i in order[:held]]
 
 
-# Links of pretraining-mixture cells replayed beside the traffic in every fine-tune step: a
-# fine-tune on one family's traffic alone forgets the others (docs/BENCHMARKS.md, "Adaptation").
-REPLAY_LINKS = 8000
+@dataclass(frozen=True)
+class FineTuneRecipe:
+    """A fine-tune's knobs, and in their defaults the ones that work: the defaults of ``POST
+    /finetune`` (docs/BENCHMARKS.md, "Adaptation", measures them). Each step trains on a batch
+    of traffic plus a group of the base's own training mixture with ``replay_ratio`` of the
+    loss; ``anchor_weight`` pulls the weights toward the base's (L2-SP); the held-out traffic
+    is scored ``evaluations`` times and training stops after ``patience`` scores without a
+    better one, keeping the best."""
+
+    steps: int = 300
+    learning_rate: float = 1e-3
+    replay_ratio: float = 0.5
+    anchor_weight: float = 0.1
+    evaluations: int = 10
+    patience: int = 4
+
+
+DEFAULT_RECIPE = FineTuneRecipe()
 
 
 def fine_tune_config(
     *,
-    steps: int,
-    learning_rate: float,
     seed: int,
     threads: int,
     train_count: int,
+    recipe: FineTuneRecipe = DEFAULT_RECIPE,
     replay_families: Mapping[str, float] | None = None,
-    replay_links: int = REPLAY_LINKS,
 ) -> TrainConfig:
-    """The training config of a fine-tune of ``steps`` steps on ``train_count`` scenarios.
+    """The training config of a fine-tune by ``recipe`` on ``train_count`` scenarios.
 
     ``replay_families`` should be the family weights the base model was trained on (its
     manifest records them, see :func:`trained_families`): replaying its own training mix
     keeps what it knew; None replays the pretraining mixture."""
     config = TrainConfig(
-        steps=steps,
-        learning_rate=learning_rate,
+        steps=recipe.steps,
+        learning_rate=recipe.learning_rate,
         batch_size=min(32, train_count),
         seed=seed,
-        eval_every=max(1, steps // 5),
+        eval_every=max(1, recipe.steps // max(1, recipe.evaluations)),
         threads=threads,
         eval_pipeline=DEFAULT_PIPELINE,
-        replay_links=replay_links,
+        replay_ratio=recipe.replay_ratio,
+        anchor_weight=recipe.anchor_weight,
+        patience=recipe.patience,
     )
     if replay_families:
         config.families = dict(replay_families)
@@ -78,16 +94,23 @@ def trained_families(training_data: Mapping) -> dict[str, float] | None:
 
 @dataclass(frozen=True)
 class ReplaySampler:
-    """A fine-tune's batches: ``batch_size`` cells drawn from the traffic, plus one small group
-    of the pretraining family mixture (``replay``), so the model keeps what it knew."""
+    """A fine-tune's batches: ``batch_size`` cells drawn from the traffic, plus one group of
+    the base's training mixture (``replay``) of about as many links, weighted so the replayed
+    cells carry ``replay_ratio`` of the step's loss: the model keeps what it knew."""
 
     traffic: Sequence[Scenario]
     batch_size: int
     replay: Mixture
+    replay_ratio: float
 
-    def __call__(self, generator: torch.Generator) -> list[Scenario]:
+    def __call__(self, generator: torch.Generator) -> WeightedCells:
         picks = torch.randint(len(self.traffic), (min(self.batch_size, len(self.traffic)),), generator=generator)
-        return [self.traffic[int(i)] for i in picks] + self.replay(generator)
+        traffic = [self.traffic[int(i)] for i in picks]
+        links = sum(cell.num_links for cell in traffic)
+        replayed = dataclasses.replace(self.replay, target_links=max(1, links))(generator)
+        weights = [(1 - self.replay_ratio) / len(traffic)] * len(traffic)
+        weights += [self.replay_ratio / len(replayed)] * len(replayed)
+        return WeightedCells(traffic + replayed, weights)
 
 
 def training_batches(
@@ -95,12 +118,22 @@ def training_batches(
 ) -> Sequence[Scenario] | ReplaySampler:
     """What ``fit`` draws a fine-tune's batches from: the traffic alone (``fit`` deals a list
     out by rank itself), or with replay: this rank's share of the traffic and of each step's
-    cells and replayed links (:func:`.distributed.rank_config`)."""
-    if config.replay_links <= 0:
+    cells (:func:`.distributed.rank_config`), and a replayed group as large as its traffic."""
+    if config.replay_ratio <= 0:
         return train
     share = rank_config(config, world)
-    replay = Mixture(weights=config.families, target_links=share.replay_links, min_cells=1, max_cells=8)
-    return ReplaySampler(shard(train, world), share.batch_size, replay)
+    replay = Mixture(weights=config.families, target_links=1, min_cells=1, max_cells=share.batch_size)
+    return ReplaySampler(shard(train, world), share.batch_size, replay, config.replay_ratio)
+
+
+def held_out_count(total: int, fraction: float) -> int:
+    """How many of ``total`` scenarios :func:`split_held_out` holds out."""
+    return min(max(1, round(fraction * total)), total - 1)
+
+
+def scenarios_needed(min_held_out: int, fraction: float, limit: int) -> int | None:
+    """The fewest scenarios whose held-out part has ``min_held_out``; None above ``limit``."""
+    return next((total for total in range(2, limit + 1) if held_out_count(total, fraction) >= min_held_out), None)
 
 
 @dataclass(frozen=True)
@@ -217,11 +250,13 @@ def gate_decision(change: float, reference: dict[str, dict[str, float]], gate: P
 
 @dataclass(frozen=True)
 class FineTuneOutcome:
-    """The trained candidate, the gate's report and the best step of training."""
+    """The trained candidate, the gate's report, the best step of training and the family
+    weights it replayed (those the base was trained on)."""
 
     candidate: LOGNN
     report: GateReport
     best_step: int | None
+    families: Mapping[str, float]
 
     @property
     def accepted(self) -> bool:
@@ -248,10 +283,10 @@ def fine_tune(
     if len(held_out) < gate.min_held_out:
         reason = f"{len(held_out)} held-out scenarios, the gate needs at least {gate.min_held_out}"
         report = GateReport(len(held_out), math.nan, math.nan, math.nan, {}, False, reason)
-        return FineTuneOutcome(candidate, report, None)
+        return FineTuneOutcome(candidate, report, None, config.families)
     world = group.world if group is not None else World()
     batches = training_batches(train, config, world)
     result = fit(candidate, batches, config, validation=held_out, callbacks=callbacks, group=group)
     candidate.load_state_dict(result.best_state)
     report = judge(base, candidate, held_out, reference or {}, gate)
-    return FineTuneOutcome(candidate, report, result.best_metrics.get("step"))
+    return FineTuneOutcome(candidate, report, result.best_metrics.get("step"), config.families)

@@ -118,12 +118,20 @@ def validation_metrics(model: LOGNN, scenarios: Sequence[Scenario], config: Trai
     return {"loss": sum(losses) / len(losses), "mean_delay": figures.mean_delay, "score": figures.score}
 
 
-Sampler = Callable[[torch.Generator], list[Scenario]]
+@dataclass(frozen=True)
+class WeightedCells:
+    """One step's cells with each one's share of the step's loss (the shares sum to 1)."""
+
+    cells: list[Scenario]
+    weights: list[float]
+
+
+Sampler = Callable[[torch.Generator], list[Scenario] | WeightedCells]
 
 
 def fit(
     model: LOGNN,
-    train: Sequence[Scenario] | Callable[[torch.Generator], list[Scenario]],
+    train: Sequence[Scenario] | Sampler,
     config: TrainConfig,
     validation: Sequence[Scenario] = (),
     callbacks: Sequence[Callback] = (),
@@ -133,9 +141,11 @@ def fit(
     """Train ``model`` in place by minimising the delay objective; keep the best validation model.
 
     ``train`` is a fixed list of scenarios (batches of ``batch_size`` are sampled from it)
-    or a sampler called with the run's generator, each call returning one batch.
-    Without validation scenarios the last model counts as the best. ``resume`` is a
-    checkpoint written by :class:`Checkpointing`.
+    or a sampler called with the run's generator, each call returning one batch (its cells
+    weigh alike, or as a :class:`WeightedCells` says). Without validation scenarios the last
+    model counts as the best. ``resume`` is a checkpoint written by :class:`Checkpointing`.
+    ``config.anchor_weight`` pulls the weights toward those ``model`` has when ``fit`` is
+    called; ``config.patience`` stops a run whose validation score has stopped improving.
 
     With a ``group`` of several processes (:mod:`.distributed`) the run is data-parallel and
     every rank calls ``fit`` alike: the model is wrapped in DistributedDataParallel, a list
@@ -153,6 +163,7 @@ def fit(
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _cosine(config))
     state = TrainingState(model, optimizer, scheduler, generator)
+    anchor = [p.detach().clone() for p in model.parameters()] if config.anchor_weight > 0 else None
     if resume is not None:
         state.restore(resume, world)
     for callback in callbacks:
@@ -163,8 +174,9 @@ def fit(
     stopped = False
     resumed_at, started = state.elapsed_s, time.monotonic()
     while state.step < config.steps and not stopped:
-        batch = collate(_draw(part, cells_per_draw, generator))
-        loss = group.mean(_optimise(network, optimizer, batch, config, always_backward=world.distributed))
+        cells, weights = _draw(part, cells_per_draw, generator)
+        step = Step(collate(cells), weights, anchor)
+        loss = group.mean(_optimise(network, optimizer, step, config, always_backward=world.distributed))
         scheduler.step()
         state.step += 1
         for callback in callbacks:
@@ -173,6 +185,7 @@ def fit(
         state.elapsed_s = resumed_at + time.monotonic() - started
         if state.step % config.eval_every == 0 or state.step == config.steps or stopped:
             _evaluate(state, validation, config, callbacks, train_loss=loss, group=group)
+            stopped = stopped or group.any(_out_of_patience(state, config))
     if not state.best_state:
         state.best_state = copy.deepcopy(model.state_dict())
     for callback in callbacks:
@@ -190,30 +203,62 @@ def _cosine(config: TrainConfig) -> Callable[[int], float]:
     return factor
 
 
-def _draw(train: Sequence[Scenario] | Sampler, count: int, generator: torch.Generator) -> list[Scenario]:
+def _out_of_patience(state: TrainingState, config: TrainConfig) -> bool:
+    """``config.patience`` evaluations have passed since the best one."""
+    if config.patience <= 0 or not state.best_metrics:
+        return False
+    since_best = sum(entry["step"] > state.best_metrics["step"] for entry in state.history)
+    return since_best >= config.patience
+
+
+def _draw(
+    train: Sequence[Scenario] | Sampler, count: int, generator: torch.Generator
+) -> tuple[list[Scenario], torch.Tensor | None]:
+    """One step's cells and their loss weights (None: alike)."""
     if callable(train):
-        return train(generator)
+        drawn = train(generator)
+        if isinstance(drawn, WeightedCells):
+            return drawn.cells, torch.tensor(drawn.weights, dtype=torch.float64)
+        return drawn, None
     if not train:
         raise ValueError("no training scenarios")
     picks = torch.randint(len(train), (min(count, len(train)),), generator=generator)
-    return [train[int(i)] for i in picks]
+    return [train[int(i)] for i in picks], None
+
+
+@dataclass(frozen=True)
+class Step:
+    """What one optimiser step trains on: the batch, its cells' loss weights (None: alike) and
+    the weights to pull toward (None: no pull)."""
+
+    batch: Batch
+    weights: torch.Tensor | None
+    anchor: list[torch.Tensor] | None
+
+
+def _anchor_penalty(model: torch.nn.Module, anchor: list[torch.Tensor]) -> torch.Tensor:
+    """Squared distance of the weights to ``anchor`` (L2-SP)."""
+    return sum(((p - a) ** 2).sum() for p, a in zip(model.parameters(), anchor, strict=True))  # type: ignore[return-value]
 
 
 def _optimise(
-    model: LOGNN, optimizer: torch.optim.Optimizer, batch: Batch, config: TrainConfig, always_backward: bool = False
+    model: LOGNN, optimizer: torch.optim.Optimizer, step: Step, config: TrainConfig, always_backward: bool = False
 ) -> float:
-    """One optimiser step on ``batch``; the batch's loss (NaN when it is not finite).
+    """One optimiser step; the batch's loss, without the anchor's pull (NaN when not finite).
 
     ``always_backward`` (data parallelism): every rank must join the gradient all-reduce of
     every step, so a non-finite loss still goes backward; its non-finite gradients, averaged
     into every rank's, then make all ranks skip the step together.
     """
     optimizer.zero_grad(set_to_none=True)
-    loss = training_loss(model, batch, config)
+    loss = training_loss(model, step.batch, config, step.weights)
     if not torch.isfinite(loss) and not always_backward:
         # A non-finite loss carries no usable direction; skip the step rather than poison Adam.
         return float("nan")
-    loss.backward()
+    objective = loss
+    if step.anchor is not None:
+        objective = loss + config.anchor_weight * _anchor_penalty(model, step.anchor)
+    objective.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip, error_if_nonfinite=False)
     if all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters()):
         optimizer.step()

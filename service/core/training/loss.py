@@ -25,8 +25,9 @@ from service.core.problem.segment import segment_softmax, segment_sum
 from .config import TrainConfig
 
 
-def training_loss(model: LOGNN, batch: Batch, config: TrainConfig) -> torch.Tensor:
-    """Scalar loss of a raw-unit batch: mean over scenarios of log(relaxed delay / lower bound).
+def training_loss(model: LOGNN, batch: Batch, config: TrainConfig, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Scalar loss of a raw-unit batch: mean over scenarios of log(relaxed delay / lower bound),
+    or their sum weighted by ``weights`` [B] (a fine-tune's share of traffic and replay).
 
     The network runs in float32; its scores are cast to float64 before the objective, so a
     rate near 0 gives a large but finite delay instead of an overflow. A second, small term
@@ -38,15 +39,18 @@ def training_loss(model: LOGNN, batch: Batch, config: TrainConfig) -> torch.Tens
     offload, local = soft_offload(canonical, scores)
     power = link_power(canonical, scores)
     delays = relaxed_user_delays(canonical, offload, local, power, config.rate_floor, config.sqrt_eps)
-    loss = log_ratio_to_bound(delays.mean(), canonical).mean()
+    per_scenario = log_ratio_to_bound(delays.mean(), canonical)
     if config.cpu_head_weight > 0:
-        loss = loss + config.cpu_head_weight * cpu_head_loss(canonical, scores, offload.detach(), config.rate_floor)
-    return loss
+        cpu_term = cpu_head_loss(canonical, scores, offload.detach(), config.rate_floor)
+        per_scenario = per_scenario + config.cpu_head_weight * cpu_term
+    if weights is None:
+        return per_scenario.mean()
+    return (per_scenario * weights.to(per_scenario.dtype)).sum()
 
 
 def cpu_head_loss(canonical: Batch, scores: LinkOutputs, offload: torch.Tensor, floor: float) -> torch.Tensor:
-    """Scalar: log(mean computing delay / lower bound) of the paper's softmax CPU split for
-    a fixed offload [E], CPU shares clamped to ``floor`` from below (transmission is left out)."""
+    """[B] log(mean computing delay / lower bound) of the paper's softmax CPU split for a fixed
+    offload [E], CPU shares clamped to ``floor`` from below (transmission is left out)."""
     share = segment_softmax(scores.cpu, canonical.link_server, canonical.num_servers)
     cpu = (share * canonical.cpu[canonical.link_server]).clamp(min=floor)
     bits = canonical.task_size[canonical.link_user] * offload
@@ -54,7 +58,7 @@ def cpu_head_loss(canonical: Batch, scores: LinkOutputs, offload: torch.Tensor, 
     per_user = segment_sum(computing, canonical.link_user, canonical.num_users)
     scenario_total = segment_sum(per_user, canonical.user_scenario, canonical.num_scenarios)
     users = (canonical.user_offsets[1:] - canonical.user_offsets[:-1]).clamp(min=1).to(per_user.dtype)
-    return torch.log(scenario_total / users / computing_lower_bound(canonical)).mean()
+    return torch.log(scenario_total / users / computing_lower_bound(canonical))
 
 
 def log_ratio_to_bound(mean_delay: torch.Tensor, canonical: Batch) -> torch.Tensor:

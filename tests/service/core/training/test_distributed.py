@@ -7,7 +7,15 @@ import torch.multiprocessing as mp
 
 from service.core.data import paper_scenario
 from service.core.model import LOGNN, LOGNNConfig
-from service.core.training import PublishGate, TrainConfig, fine_tune, fine_tune_config, fit, split_held_out
+from service.core.training import (
+    FineTuneRecipe,
+    PublishGate,
+    TrainConfig,
+    fine_tune,
+    fine_tune_config,
+    fit,
+    split_held_out,
+)
 from service.core.training.distributed import (
     ProcessGroup,
     World,
@@ -46,7 +54,7 @@ def test_rank_shards_are_disjoint_and_cover_every_item(items, size):
 
 
 def test_world_size_one_is_a_no_op():
-    config = TrainConfig(batch_size=32, target_links=10_000, replay_links=8000)
+    config = TrainConfig(batch_size=32, target_links=10_000, replay_ratio=0.5)
     world = World()
     assert rank_config(config, world) is config
     assert shard(["a", "b", "c"], world) == ["a", "b", "c"]
@@ -61,12 +69,11 @@ def test_world_size_one_is_a_no_op():
 
 
 def test_a_rank_draws_its_part_of_the_global_batch_with_the_same_schedule():
-    config = TrainConfig(steps=500, learning_rate=3e-4, batch_size=33, target_links=10_001, replay_links=0)
+    config = TrainConfig(steps=500, learning_rate=3e-4, batch_size=33, target_links=10_001, replay_ratio=0.5)
     part = rank_config(config, World(rank=1, size=2))
-    assert (part.batch_size, part.target_links, part.replay_links) == (17, 5001, 0)
+    assert (part.batch_size, part.target_links, part.replay_ratio) == (17, 5001, 0.5)
     assert (part.steps, part.learning_rate, part.final_lr_fraction) == (500, 3e-4, config.final_lr_fraction)
-    assert rank_config(TrainConfig(batch_size=2, replay_links=10), World(0, 4)).batch_size == 1
-    assert rank_config(TrainConfig(replay_links=10), World(0, 4)).replay_links == 3
+    assert rank_config(TrainConfig(batch_size=2), World(0, 4)).batch_size == 1
 
 
 def test_per_rank_batches_keep_the_whole_batch_on_every_rank():
@@ -159,10 +166,10 @@ def _fine_tune_one_rank(rank: int, size: int, init_file: str, out: str) -> None:
         generator = torch.Generator().manual_seed(3)
         traffic = [paper_scenario(6, 2, generator) for _ in range(12)]
         train, held_out = split_held_out(traffic, 0.5, seed=0)
+        recipe = FineTuneRecipe(steps=4, learning_rate=1e-3, evaluations=2)
         config = fine_tune_config(
-            steps=4, learning_rate=1e-3, seed=0, threads=1, train_count=len(train), replay_links=60
+            seed=0, threads=1, train_count=len(train), recipe=recipe, replay_families={"paper": 1.0}
         )
-        config.families = {"paper": 1.0}
         torch.manual_seed(0)
         base = LOGNN(LOGNNConfig(hidden=8))
         outcome = fine_tune(
@@ -187,8 +194,8 @@ def test_a_data_parallel_fine_tune_gives_every_rank_the_same_candidate_and_decis
 
 def test_a_ranks_fine_tune_batches_are_its_share_of_the_traffic_and_the_replay():
     traffic = [paper_scenario(4, 2, torch.Generator().manual_seed(seed)) for seed in range(6)]
-    config = TrainConfig(batch_size=4, replay_links=8000)
+    config = TrainConfig(batch_size=4, replay_ratio=0.5)
     sampler = training_batches(traffic, config, World(1, 2))
     assert list(sampler.traffic) == traffic[1::2] and sampler.batch_size == 2
-    assert sampler.replay.target_links == 4000
-    assert training_batches(traffic, TrainConfig(replay_links=0), World(1, 2)) is traffic  # fit shards lists
+    assert sampler.replay.max_cells == 2 and sampler.replay_ratio == 0.5
+    assert training_batches(traffic, TrainConfig(replay_ratio=0), World(1, 2)) is traffic  # fit shards lists
