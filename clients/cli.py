@@ -248,8 +248,8 @@ def _register_finetune(subparsers: argparse._SubParsersAction, parent: argparse.
         help="fine-tune the active model and follow the job",
         description="POST /finetune, then follow the job with a progress bar.",
     )
-    command.add_argument("--steps", type=_positive_int(1_000_000), help="training steps (default: the service's, 200)")
-    command.add_argument("--learning-rate", type=float, help="Adam's learning rate (default: the service's, 1e-4)")
+    command.add_argument("--steps", type=_positive_int(1_000_000), help="training steps (default: the service's, 300)")
+    command.add_argument("--learning-rate", type=float, help="Adam's learning rate (default: the service's, 1e-3)")
     command.add_argument("--scenarios", type=Path, help="JSON file: a list of /allocate bodies")
     command.add_argument("--no-recent-traffic", action="store_true", help="train on --scenarios only")
     command.add_argument("--poll-interval", type=float, default=0.5, help="seconds between job polls")
@@ -314,11 +314,13 @@ def job_summary(job: Job) -> str:
             f"held-out mean delay: active {_format(validation.active)}, "
             f"candidate {_format(validation.candidate)} ({change:+.2%})"
         )
+    if validation.reason:
+        lines.append(f"publish gate: {validation.decision}: {validation.reason}")
     if job.status == "succeeded":
         lines.append(f"published and activated version {job.model_version}")
     elif job.status == "rejected":
-        lines.append("candidate was worse on the held-out scenarios; the active version is unchanged")
-    if job.error:
+        lines.append("the active version is unchanged")
+    if job.error and job.error != validation.reason:
         lines.append(f"error: {job.error}")
     return "\n".join(lines)
 
@@ -471,7 +473,7 @@ def _register_simulate(subparsers: argparse._SubParsersAction, parent: argparse.
     add("--gap-window", type=_positive_int(1000), default=defaults.gap_window, help="compared slots averaged")
     add("--finetune-every", type=int, default=defaults.finetune_every, help="also fine-tune every S slots (0: off)")
     add("--finetune-steps", type=_positive_int(100_000), default=defaults.finetune_steps, help="steps per job")
-    add("--finetune-learning-rate", type=float, help="learning rate of each job (default: the service's, 1e-4)")
+    add("--finetune-learning-rate", type=float, help="learning rate of each job (default: the service's, 1e-3)")
     add(
         "--finetune-cells", type=_positive_int(2048), default=defaults.finetune_cells, help="last cells a job trains on"
     )

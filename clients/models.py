@@ -180,6 +180,8 @@ class JobProgress(_Response):
 class JobValidation(_Response):
     active: float | None = None
     candidate: float | None = None
+    decision: str | None = None  # the publish gate's: accepted or rejected
+    reason: str | None = None
 
 
 class Job(_Response):

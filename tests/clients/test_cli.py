@@ -27,13 +27,23 @@ ANSWER = {
 }
 
 
+GATE_DECISIONS = {"succeeded": "accepted", "rejected": "rejected"}
+
+
 def job(status: str, step: int) -> dict:
     return {
         "job_id": "j7",
         "status": status,
         "progress": {"step": step, "total": 3},
         "loss": [0.9, 0.8][:step],
-        "validation": {"active": 2.0, "candidate": 1.5} if step == 3 else {},
+        "validation": {
+            "active": 2.0,
+            "candidate": 1.5,
+            "decision": GATE_DECISIONS.get(status),
+            "reason": "held-out x0.75",
+        }
+        if step == 3
+        else {},
         "model_version": "2" if status == "succeeded" else None,
     }
 
@@ -238,6 +248,8 @@ def test_finetune_follows_the_job_and_shows_validation(service, capsys, outcome,
     captured = capsys.readouterr()
     assert f"job j7: {outcome}" in captured.out
     assert "held-out mean delay: active 2, candidate 1.5 (-25.00%)" in captured.out
+    if outcome in GATE_DECISIONS:
+        assert f"publish gate: {GATE_DECISIONS[outcome]}: held-out x0.75" in captured.out
     assert "3/3" in captured.err  # the tqdm bar reached the job's total
 
 

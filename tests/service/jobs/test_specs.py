@@ -25,7 +25,7 @@ def test_the_gate_and_the_job_budget_come_from_the_settings(tmp_path):
         finetune_niceness=5,
     )
     assert publish_gate(settings) == PublishGate(min_held_out=3, margin=0.05, tolerance=0.1)
-    spec = finetune_spec(settings, "4", cells(4, 0), steps=7, learning_rate=0.01, seed=2)
+    spec = finetune_spec(settings, "4", cells(12, 0), steps=7, learning_rate=0.01, seed=2)
     assert (spec.store_root, spec.base_version, spec.steps, spec.learning_rate, spec.seed) == (
         str(tmp_path),
         "4",
@@ -37,7 +37,9 @@ def test_the_gate_and_the_job_budget_come_from_the_settings(tmp_path):
 
 
 def test_body_cells_come_before_traffic_and_the_total_is_capped(tmp_path):
-    settings = Settings(model_store=tmp_path, finetune_max_scenarios=5, finetune_holdout_fraction=0.4)
+    settings = Settings(
+        model_store=tmp_path, finetune_max_scenarios=5, finetune_holdout_fraction=0.4, finetune_min_held_out=2
+    )
     body, traffic = cells(3, 0), cells(4, 1)
     spec = finetune_spec(
         settings, "1", body, traffic, {"traffic_replicas": {"a": 4}}, steps=1, learning_rate=0.1, seed=0
@@ -57,3 +59,20 @@ def test_body_cells_come_before_traffic_and_the_total_is_capped(tmp_path):
 def test_fewer_than_two_cells_in_all_make_no_job(tmp_path):
     with pytest.raises(TooFewScenarios, match=r"at least 2 scenarios, got 1 \(0 in the body, 1 from recent traffic\)"):
         finetune_spec(Settings(model_store=tmp_path), "1", [], cells(1, 0), steps=1, learning_rate=0.1, seed=0)
+
+
+def test_a_held_out_part_under_the_gates_minimum_makes_no_job_and_says_what_would(tmp_path):
+    settings = Settings(model_store=tmp_path, finetune_min_held_out=8, finetune_holdout_fraction=0.25)
+    with pytest.raises(TooFewScenarios) as refused:
+        finetune_spec(settings, "1", cells(6, 0), cells(10, 1), steps=1, learning_rate=0.1, seed=0)
+    message = str(refused.value)
+    assert "needs at least 8 held-out scenarios" in message and "would hold out 4 of 16" in message
+    assert "(6 in the body, 10 from recent traffic" in message and "send at least 30 scenarios" in message
+    spec = finetune_spec(settings, "1", cells(30, 0), steps=1, learning_rate=0.1, seed=0)
+    assert len(spec.held_out) == 8
+
+
+def test_a_minimum_no_request_can_reach_is_said_so(tmp_path):
+    settings = Settings(model_store=tmp_path, finetune_min_held_out=8, finetune_max_scenarios=20)
+    with pytest.raises(TooFewScenarios, match="no request of at most 20 scenarios can"):
+        finetune_spec(settings, "1", cells(20, 0), steps=1, learning_rate=0.1, seed=0)
