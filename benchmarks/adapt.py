@@ -1,12 +1,13 @@
-"""``lognn bench adapt``: does a fine-tune on recent traffic close the gap on a family the model is weak on?
+"""``lognn bench adapt``: does one default fine-tune on recent traffic close the gap on a family?
 
-The run follows what a fine-tune job does, without HTTP: a base model trained on the paper's
-draw alone (a checkpoint, or one trained here for ``--base-steps``) is fine-tuned on
-``--requests`` cells of one family (``--family``, path loss by default) through the service's
-own recipe: a seeded held-out split, ``fine_tune`` for ``--steps`` steps and the publish gate
-against the store's reference set. It reports the gate's decision with its figures, and the
-ratio to ``local-search`` on fresh cells of that family before and after, as markdown and in
-the result file (``benchmarks/results/adapt.json`` by default).
+Per family, as a user would: a real server on 127.0.0.1 over a private copy of the store,
+serving the base (the shipped active version, or ``--base``: a version of the shipped store or a
+checkpoint file); ``--requests`` cells of that family sent to ``/allocate``; then one ``POST
+/finetune`` with every default, followed to its end. Reported per family: the gap of ``lognn``
+to ``local-search`` on fresh cells of the family before and after (the version the job
+published, or the base when it did not), the share of the gap closed, the job's outcome with
+the publish gate's reason, the worst reference family's change and the job's wall time. Markdown
+on stdout, the rows in ``benchmarks/results/adapt.json``.
 """
 
 from __future__ import annotations
@@ -17,155 +18,173 @@ import sys
 import time
 from pathlib import Path
 
+import httpx
 import torch
 
+from benchmarks import servers
+from benchmarks.cells import request_body
 from benchmarks.harness import add_results_option, run_entry, write_results
-from model_store import SHIPPED_ROOT
 from service.core.data import FAMILIES, reference_set
 from service.core.evaluation import model_allocator
 from service.core.model import LOGNN
-from service.core.training import (
-    PublishGate,
-    TrainConfig,
-    fine_tune,
-    fine_tune_config,
-    fit,
-    split_held_out,
-    trained_families,
-)
-from service.infra.storage import load_checkpoint, model_from_checkpoint
-from service.infra.storage import reference_set as store_reference_set
+from service.core.problem import Scenario
+from service.infra.storage import load_checkpoint, model_from_checkpoint, open_store, publish_model
 from service.solvers.local_search import local_search
 
 TRAFFIC_SEED = 8080
 TEST_SEED = 9090
+# Bounds of the run: the job's wall time, and the seconds between polls of it.
+JOB_TIMEOUT_S = 1800.0
+POLL_S = 1.0
 
 
-def paper_only_base(steps: int, seed: int) -> LOGNN:
-    """A LOGNN trained on the paper's draw alone, for ``steps`` steps."""
-    config = TrainConfig(
-        steps=steps, learning_rate=1e-3, eval_every=steps, held_out=2, families={"paper": 1.0}, seed=seed
-    )
-    model = LOGNN()
-    result = fit(model, config.mixture(), config, config.validation_set())
-    model.load_state_dict(result.best_state)
-    return model.eval()
-
-
-def ratio_to_local_search(model: LOGNN, cells: list, budget_s: float) -> dict:
-    """Mean and worst ratio of the model's ``lognn`` answer to local-search's on ``cells``."""
+def ratio_to_local_search(model: LOGNN, cells: list[Scenario], reference_delays: list[float]) -> dict:
+    """Mean and worst ratio of the model's ``lognn`` answer to the reference delays on ``cells``."""
     network = model_allocator(model)
     ours = run_entry(lambda cell, _: network(cell), cells)
-    theirs = run_entry(lambda cell, _: local_search(cell, time_budget_s=budget_s, seed=0), cells)
-    ratios = ours.ratios_to(theirs)
+    ratios = [mine / theirs for mine, theirs in zip(ours.delays, reference_delays, strict=True)]
     return {"mean_ratio": statistics.fmean(ratios), "worst_ratio": max(ratios)}
 
 
-def run(
-    base: LOGNN,
-    family: str,
-    requests: int,
-    steps: int,
-    learning_rate: float,
-    test_cells: int,
-    store: Path,
-    budget_s: float,
-    replay_families: dict[str, float] | None,
-) -> dict:
-    generator = torch.Generator().manual_seed(TRAFFIC_SEED)
-    traffic = [FAMILIES[family](generator) for _ in range(requests)]
-    train, held_out = split_held_out(traffic, 0.25, seed=0)
-    config = fine_tune_config(
-        steps=steps,
-        learning_rate=learning_rate,
-        seed=0,
-        threads=1,
-        train_count=len(train),
-        replay_families=replay_families,
+def share_closed(before: float, after: float) -> float | None:
+    """The share of the gap to local search (ratio - 1) the fine-tune closed; None without a gap."""
+    return (before - after) / (before - 1) if before > 1 else None
+
+
+def base_store(base: str | None) -> Path:
+    """A private store copy serving the base: the shipped active version, another version of
+    it, or a checkpoint file published into the copy as a new version."""
+    root = servers.store_copy(None)
+    store = open_store(root)
+    if base is None:
+        return root
+    if base in store.version_ids():
+        store.activate(base)
+        return root
+    path = Path(base)
+    if not path.is_file():
+        raise SystemExit(f"--base {base}: neither a version of the shipped store nor a checkpoint file")
+    checkpoint = load_checkpoint(path)
+    training_data = {"source": f"checkpoint {path}", "train_config": checkpoint.get("train_config") or {}}
+    cells = reference_set("paper", 4)
+    publish_model(
+        store, model_from_checkpoint(path), parent=None, held_out=cells, training_data=training_data, activate=True
     )
-    test = reference_set(family, test_cells, seed=TEST_SEED)
-    before = ratio_to_local_search(base, test, budget_s)
-    started = time.perf_counter()
-    outcome = fine_tune(base, train, held_out, config, reference=store_reference_set(store), gate=PublishGate())
-    seconds = time.perf_counter() - started
-    after = ratio_to_local_search(outcome.candidate, test, budget_s)
+    return root
+
+
+def served_model(root: Path, version: str) -> LOGNN:
+    model = open_store(root).load(version).model
+    if not isinstance(model, LOGNN):
+        raise TypeError(f"model version {version} is not a LOGNN")
+    return model.eval()
+
+
+def send_traffic(client: httpx.Client, family: str, count: int) -> None:
+    """``count`` cells of ``family`` to ``/allocate`` (one request each, bounded by ``count``)."""
+    generator = torch.Generator().manual_seed(TRAFFIC_SEED)
+    for _ in range(count):
+        client.post("/allocate", json=request_body(FAMILIES[family](generator), dense=False)).raise_for_status()
+
+
+def follow_default_fine_tune(client: httpx.Client) -> tuple[dict, float]:
+    """``POST /finetune {}`` and the job's final record, with the seconds it took."""
+    started = time.monotonic()
+    accepted = client.post("/finetune", json={})
+    accepted.raise_for_status()
+    url = accepted.json()["status_url"]
+    while time.monotonic() - started < JOB_TIMEOUT_S:
+        job = client.get(url).json()
+        if job["status"] not in ("queued", "running"):
+            return job, time.monotonic() - started
+        time.sleep(POLL_S)
+    raise TimeoutError(f"fine-tune {url} still running after {JOB_TIMEOUT_S:g} s")
+
+
+def adapt_one(family: str, args: argparse.Namespace) -> dict:
+    """One family's row: serve the base, send the traffic, fine-tune by default, compare."""
+    test = reference_set(family, args.test_cells, seed=TEST_SEED)
+    reference = run_entry(lambda cell, _: local_search(cell, time_budget_s=args.local_search_budget, seed=0), test)
+    root = base_store(args.base)
+    try:
+        base_version = open_store(root).active_version()
+        assert base_version is not None
+        with servers.service(root) as url, httpx.Client(base_url=url, timeout=120) as client:
+            send_traffic(client, family, args.requests)
+            job, seconds = follow_default_fine_tune(client)
+        before = ratio_to_local_search(served_model(root, base_version), test, reference.delays)
+        published = job["status"] == "succeeded"
+        after_model = served_model(root, job["model_version"] if published else base_version)
+        after = ratio_to_local_search(after_model, test, reference.delays)
+    finally:
+        servers.remove_store(root)
+    validation = job.get("validation") or {}
+    changes = {name: figures["change"] for name, figures in (validation.get("reference") or {}).items()}
+    worst = max(changes, key=lambda name: changes[name] or 0.0) if changes else None
     return {
         "family": family,
-        "requests": requests,
-        "train": len(train),
-        "held_out": len(held_out),
-        "steps": steps,
-        "learning_rate": learning_rate,
-        "fine_tune_s": round(seconds, 1),
+        "base_version": base_version,
+        "requests": args.requests,
+        "data": job.get("data"),
         "before": before,
         "after": after,
-        "gate": outcome.report.as_record(),
+        "gap_closed": share_closed(before["mean_ratio"], after["mean_ratio"]),
+        "status": job["status"],
+        "published": published,
+        "reason": validation.get("reason") or job.get("error"),
+        "held_out_change": validation.get("change"),
+        "worst_reference": {"family": worst, "change": changes[worst]} if worst else None,
+        "steps_run": len(job.get("loss") or []),
+        "job_s": round(seconds, 1),
     }
 
 
-def markdown(result: dict) -> str:
-    gate = result["gate"]
+def markdown(rows: list[dict], base: str) -> str:
     lines = [
-        f"### Adaptation: {result['requests']} {result['family']} requests ({result['train']} trained on, "
-        f"{result['held_out']} held out), {result['steps']} steps at lr {result['learning_rate']}, "
-        f"{result['fine_tune_s']} s",
+        f"## lognn bench adapt (base: {base})",
         "",
-        "| model | mean ratio to local-search | worst cell |",
-        "|---|---|---|",
-        f"| base (paper draw only) | {result['before']['mean_ratio']:.3f} | {result['before']['worst_ratio']:.3f} |",
-        f"| fine-tuned candidate | {result['after']['mean_ratio']:.3f} | {result['after']['worst_ratio']:.3f} |",
-        "",
-        f"Gate: **{gate['decision']}**: {gate['reason']}",
-        "",
-        "| reference family | active mean delay | candidate mean delay | change |",
-        "|---|---|---|---|",
+        "| family | lognn / local-search before | after | gap closed | job | worst reference change | steps | job s |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for family, figures in gate["reference"].items():
-        lines.append(f"| {family} | {figures['active']:.4g} | {figures['candidate']:.4g} | {figures['change']:.4f} |")
+    for row in rows:
+        closed = "-" if row["gap_closed"] is None else f"{row['gap_closed']:.0%}"
+        worst = row["worst_reference"]
+        worst_text = f"{worst['family']} x{worst['change']:.4f}" if worst and worst["change"] is not None else "-"
+        lines.append(
+            f"| {row['family']} | {row['before']['mean_ratio']:.3f} / {row['before']['worst_ratio']:.3f} "
+            f"| {row['after']['mean_ratio']:.3f} / {row['after']['worst_ratio']:.3f} | {closed} "
+            f"| {row['status']} | {worst_text} | {row['steps_run']} | {row['job_s']} |"
+        )
+    lines += ["", *(f"- {row['family']}: {row['reason']}" for row in rows)]
     return "\n".join(lines) + "\n"
 
 
 def register(kinds: argparse._SubParsersAction) -> None:
     parser = kinds.add_parser(
         "adapt",
-        help="fine-tune a paper-only model on one family's traffic, through the gate",
+        help="per family: serve the base, send its traffic, one default fine-tune, the gap before and after",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument("--base", type=Path, help="checkpoint of the base model (default: train a paper-only one)")
-    parser.add_argument("--base-steps", type=int, default=3000, help="steps of the paper-only base trained here")
-    parser.add_argument("--family", default="pathloss", choices=list(FAMILIES), help="the traffic's family")
-    parser.add_argument("--requests", type=int, default=200, help="cells of recent traffic")
-    parser.add_argument("--steps", type=int, default=300, help="fine-tune steps")
-    parser.add_argument("--lr", type=float, default=5e-4, dest="learning_rate", help="fine-tune learning rate")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--family", action="append", choices=list(FAMILIES), help="a family (repeatable)")
+    which.add_argument("--all", action="store_true", help="every scenario family")
+    parser.add_argument(
+        "--base", help="version of the shipped store or checkpoint file to start from (default: active)"
+    )
+    parser.add_argument("--requests", type=int, default=200, help="cells of the family sent to /allocate")
     parser.add_argument("--test-cells", type=int, default=12, help="fresh cells of the family to score on")
-    parser.add_argument("--model-store", type=Path, default=SHIPPED_ROOT, help="store whose reference set gates")
-    parser.add_argument("--local-search-budget", type=float, default=0.3, help="seconds per local-search cell")
+    parser.add_argument("--local-search-budget", type=float, default=1.0, help="seconds per local-search cell")
     add_results_option(parser, "adapt")
     parser.set_defaults(handler=run_adapt)
 
 
 def run_adapt(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
-    if args.base is not None:
-        base, source = model_from_checkpoint(args.base).eval(), f"checkpoint {args.base}"
-        families = trained_families(load_checkpoint(args.base).get("train_config") or {})
-    else:
-        print(f"training a paper-only base for {args.base_steps} steps", file=sys.stderr, flush=True)
-        base, source = paper_only_base(args.base_steps, seed=0), f"paper-only base trained for {args.base_steps} steps"
-        families = {"paper": 1.0}
-    # The fine-tune replays what the base was trained on, as the service's jobs do.
-    result = run(
-        base,
-        args.family,
-        args.requests,
-        args.steps,
-        args.learning_rate,
-        args.test_cells,
-        args.model_store,
-        args.local_search_budget,
-        families,
-    )
-    result["base"] = source
-    print(f"## lognn bench adapt ({source})\n\n" + markdown(result))
-    write_results(args, result)
+    families = list(FAMILIES) if args.all else args.family
+    rows = []
+    for family in families:
+        print(f"adapt: {family}", file=sys.stderr, flush=True)
+        rows.append(adapt_one(family, args))
+    print(markdown(rows, args.base or "the shipped active version"))
+    write_results(args, {"base": args.base or "shipped active", "rows": rows})
     return 0

@@ -48,9 +48,10 @@ def running(command: list[str], port: int, env: dict[str, str], ready_path: str)
 
 
 def store_copy(source: Path | None) -> Path:
-    """A temporary store holding the versions of ``source`` (default: the shipped store)."""
+    """A temporary store holding the versions of ``source`` (default: the shipped store) and
+    its reference set, so a fine-tune there is gated on the same cells."""
     from model_store import SHIPPED_ROOT
-    from service.infra.storage import open_store
+    from service.infra.storage import REFERENCE_FILE, open_store
 
     shipped = open_store(source or SHIPPED_ROOT)
     if not shipped.version_ids():
@@ -58,6 +59,8 @@ def store_copy(source: Path | None) -> Path:
     root = Path(tempfile.mkdtemp(prefix="lognn-bench-"))
     shutil.copytree(shipped.versions_dir, root / "versions", ignore=shutil.ignore_patterns(".tmp-*"))
     (root / "ACTIVE").write_text(f"{shipped.active_version() or shipped.version_ids()[-1]}\n")
+    if (shipped.root / REFERENCE_FILE).is_file():
+        shutil.copy2(shipped.root / REFERENCE_FILE, root / REFERENCE_FILE)
     return root
 
 
