@@ -472,7 +472,7 @@ def _register_simulate(subparsers: argparse._SubParsersAction, parent: argparse.
     )
     add("--gap-window", type=_positive_int(1000), default=defaults.gap_window, help="compared slots averaged")
     add("--finetune-every", type=int, default=defaults.finetune_every, help="also fine-tune every S slots (0: off)")
-    add("--finetune-steps", type=_positive_int(100_000), default=defaults.finetune_steps, help="steps per job")
+    add("--finetune-steps", type=_positive_int(100_000), help="steps per job (default: the service's, 300)")
     add("--finetune-learning-rate", type=float, help="learning rate of each job (default: the service's, 1e-3)")
     add(
         "--finetune-cells", type=_positive_int(2048), default=defaults.finetune_cells, help="last cells a job trains on"
@@ -571,6 +571,8 @@ def _simulate(args: argparse.Namespace, client: LognnClient) -> int:
     summary = result.summary()
     for version, gap in summary["mean_gap_by_version"].items():  # type: ignore[attr-defined]
         print(f"# mean gap of model version {version}: {gap:+.2%}")
+    for phase, gap in summary["mean_gap_by_phase"].items():  # type: ignore[attr-defined]
+        print(f"# mean gap {phase}: {gap:+.2%}")
     warm: Any = summary["warm_start"]
     if warm:
         print(

@@ -44,7 +44,7 @@ class ControllerConfig:
     gap_threshold: float = 0.10
     gap_window: int = 3
     finetune_every: int = 0
-    finetune_steps: int = 50
+    finetune_steps: int | None = None  # None: the service's default
     finetune_learning_rate: float | None = None  # None: the service's default
     max_finetunes: int = 3
     cooldown: int = 5
@@ -123,6 +123,35 @@ class SimulationResult:
     finetunes: list[FinetuneEvent] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     final_model_version: str | None = None
+    shift_at: int = 0
+
+    def first_publish_slot(self) -> int | None:
+        """The slot on which the first fine-tune that published ended."""
+        return next((e.end_slot for e in self.finetunes if e.status == "succeeded" and e.finished), None)
+
+    def phases(self) -> list[tuple[str, int, int]]:
+        """(name, first slot, end slot) of the run's phases, cut where the regime shifts and
+        after the slot on which the first publish ended: "before the shift", "after the shift",
+        "after the publish" (in the order they happened; "the run" when neither did)."""
+        end = len(self.records)
+        cuts = []
+        if 0 < self.shift_at < end:
+            cuts.append((self.shift_at, "after the shift"))
+        published = self.first_publish_slot()
+        if published is not None and published + 1 < end:
+            cuts.append((published + 1, "after the publish"))
+        cuts.sort()
+        first = "the run" if not cuts else "before the shift" if self.shift_at else "before the publish"
+        starts = [(0, first), *cuts]
+        stops = [start for start, _ in cuts] + [end]
+        return [(name, start, stop) for (start, name), stop in zip(starts, stops, strict=True) if stop > start]
+
+    def gap_by_phase(self) -> dict[str, float]:
+        """The mean gap to the reference solver over the compared slots of each phase."""
+        figures = {}
+        for name, start, stop in self.phases():
+            figures[name] = _nan_mean([r.gap for r in self.records[start:stop]])
+        return figures
 
     def gap_by_version(self) -> dict[str, float]:
         """The mean gap to the reference solver of the slots each model version answered."""
@@ -157,6 +186,7 @@ class SimulationResult:
             "median_inference_ms": float(np.median([r.inference_ms for r in self.records])) if delays else math.nan,
             "mean_gap": float(np.mean(gaps)) if gaps else math.nan,
             "mean_gap_by_version": self.gap_by_version(),
+            "mean_gap_by_phase": self.gap_by_phase(),
             "unserved_user_slots": sum(r.unserved for r in self.records),
             "warm_start": self.warm_start_figures(),
             "finetunes": [f"{e.job_id}:{e.status}" for e in self.finetunes],
@@ -177,7 +207,7 @@ class EdgeController:
     ) -> None:
         self.client, self.cell, self.config = client, cell, config
         self.on_slot, self.on_note = on_slot, on_note
-        self.result = SimulationResult()
+        self.result = SimulationResult(shift_at=config.shift_at)
         self._gaps: list[float] = []
         self._job: FinetuneEvent | None = None
         self._last_job_end = -math.inf
@@ -383,9 +413,31 @@ def _mark_finetunes(axis: Any, result: SimulationResult, label: bool) -> None:
             )
 
 
+PHASE_COLOURS = {"after the shift": "tab:red", "after the publish": "tab:green"}
+
+
+def _mark_phases(axis: Any, result: SimulationResult) -> None:
+    """Each phase's mean gap as a level over its slots, and the regime shift as a line."""
+    if result.shift_at:
+        axis.axvline(result.shift_at, color="tab:red", linestyle=":", linewidth=1.5)
+    gaps = result.gap_by_phase()
+    for name, start, stop in result.phases():
+        if not math.isnan(gaps[name]):
+            axis.hlines(
+                100 * gaps[name],
+                start,
+                stop - 1,
+                colors=PHASE_COLOURS.get(name, "tab:grey"),
+                linewidth=3,
+                alpha=0.6,
+                label=f"{name}: mean {gaps[name]:+.1%}",
+            )
+
+
 def plot(result: SimulationResult, path: Path) -> None:
     """Delay over time (with reference-solver samples), the gap to the reference per model
-    version, and inference latency with the fleet size; fine-tunes marked on every panel."""
+    version and per phase (before the shift, after it, after the publish; the shift dotted),
+    and inference latency with the fleet size; fine-tunes marked on every panel."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -417,6 +469,7 @@ def plot(result: SimulationResult, path: Path) -> None:
         )
     gap_axis.axhline(0, color="black", linewidth=0.5)
     _mark_finetunes(gap_axis, result, label=False)
+    _mark_phases(gap_axis, result)
     gap_axis.set_ylabel("gap to local-search (%)")
     if sampled:
         gap_axis.legend(loc="upper right", fontsize="small")

@@ -224,6 +224,19 @@ def test_controller_fine_tunes_when_the_gap_grows_and_picks_up_the_new_version()
     assert result.summary()["mean_gap_by_version"] == result.gap_by_version()
 
 
+def test_the_gap_is_reported_before_the_shift_after_it_and_after_the_publish():
+    result, _ = run_controller(FakeService(), shift_at=1)
+    assert result.phases() == [("before the shift", 0, 1), ("after the shift", 1, 4), ("after the publish", 4, 12)]
+    assert result.gap_by_phase() == {
+        "before the shift": pytest.approx(0.30),
+        "after the shift": pytest.approx(0.30),
+        "after the publish": pytest.approx(0.02),
+    }
+    assert result.summary()["mean_gap_by_phase"] == result.gap_by_phase()
+    nothing_published, _ = run_controller(FakeService(outcome="rejected"), shift_at=6)
+    assert [name for name, _, _ in nothing_published.phases()] == ["before the shift", "after the shift"]
+
+
 def test_by_default_the_controller_waits_for_its_fine_tune_and_keeps_going():
     service = FakeService(job_polls_to_finish=3)
     result, _ = run_controller(service, wait_for_finetune=True)
