@@ -15,6 +15,7 @@ import pytest
 
 from clients import AsyncLognnClient
 from clients.mec_cell import uniform_scenario
+from tests.conftest import fill_store
 
 pytestmark = pytest.mark.live  # a real server and CLI runs against it
 
@@ -22,12 +23,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.slow  # a live end-to-end run of 12-33 s: make test-all and CI run it
-# Both tests share one server (live_service): each holds whatever the other left, such as a
-# version a fine-tune promoted.
+# The simulation runs on a server of its own, the integration example on the module's
+# (live_service), at the default publish gate.
 
 
-def test_simulate_runs_slots_and_one_finetune_against_a_live_server(live_service, tmp_path):
-    service = live_service
+def test_simulate_runs_slots_and_one_finetune_against_a_live_server(start_service, tmp_path):
+    # Its own server, whose gate judges on one held-out cell: the loop is under test here, and a
+    # 4-slot run holds out too few cells for the default gate (which would refuse the job at once).
+    service = start_service(fill_store(tmp_path / "model_store").root, LOGNN_FINETUNE_MIN_HELD_OUT="1")
     live_server = service.url
     with service.client() as http:
         serving = http.get("/readyz").json()["model_version"]
@@ -100,7 +103,8 @@ def test_the_integration_example_and_the_async_client_work(live_service):
     assert finished.returncode == 0, finished.stdout + finished.stderr
     lines = finished.stdout.splitlines()
     assert sum(line.startswith("slot ") for line in lines) == 5
-    assert re.match(r"(succeeded|rejected) held-out delay:", lines[-1]), finished.stdout
+    assert re.match(r"(succeeded|rejected) held-out delay:", lines[-2]), finished.stdout
+    assert re.match(r"publish gate: (accepted|rejected) - \S", lines[-1]), finished.stdout
 
     async def talk():
         async with AsyncLognnClient(base_url=live_server) as client:
