@@ -9,13 +9,14 @@ import pytest
 
 from service.cluster.lease import read_heartbeat
 from service.cluster.local import LocalCluster
-from tests.service.cluster.live import JOB, SETTINGS, final_record, version_of, wait_for
+from tests.service.cluster.live import GATE, JOB, SETTINGS, final_record, version_of, wait_for
 
 
 @pytest.mark.live  # trainers and replicas
 @pytest.mark.slow  # a live end-to-end run of 12-33 s: make test-all and CI run it
 def test_replicas_follow_one_writer_and_share_job_records(model_store_copy, random_second, tmp_path):
-    with LocalCluster(model_store_copy.root, SETTINGS, log_dir=tmp_path / "logs") as cluster:
+    # GATE: JOB's six cells would hold out fewer than the default gate's minimum (a 422 up front).
+    with LocalCluster(model_store_copy.root, {**SETTINGS, **GATE}, log_dir=tmp_path / "logs") as cluster:
         first = cluster.start_trainer("trainer-a")
         assert wait_for(lambda: read_heartbeat(model_store_copy.root) is not None, 60)
         cluster.start_trainer("trainer-b")  # a standby: the lease is taken

@@ -4,6 +4,7 @@ import dataclasses
 
 import pytest
 
+from service.core.training import DEFAULT_RECIPE
 from service.jobs import JobRunner
 
 from .test_runner import spec_for
@@ -23,7 +24,9 @@ def test_a_two_process_fine_tune_job_trains_judges_and_publishes_at_most_once(mo
     record = runner.submit(spec)
     ended = runner.wait(record.job_id, timeout=240)
     assert ended.status in ("succeeded", "rejected"), ended.error
-    assert ended.progress.step == 6 and ended.progress.total == 6
+    # Scored after every step (6 < the recipe's evaluations): early stopping may end the job
+    # once ``patience`` scores have passed without a better one, not before.
+    assert ended.progress.total == 6 and DEFAULT_RECIPE.patience + 1 <= ended.progress.step <= 6
     assert ended.validation.decision in ("accepted", "rejected")
     assert finished == [ended.status]
     assert model_store_copy.version_ids() == ["1", *published]  # rank 0 alone publishes
