@@ -92,7 +92,8 @@ def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_serv
         promoted, answers = follow_job(client, url)
         assert promoted["status"] == "succeeded", (promoted["error"], promoted["validation"])
         assert promoted["model_version"] == "3" and promoted["base_version"] == "2"
-        assert promoted["progress"] == {"step": 60, "total": 60} and len(promoted["loss"]) == 60
+        # Early stopping may end it before the last step; every step run has its loss.
+        assert promoted["progress"]["total"] == 60 and len(promoted["loss"]) == promoted["progress"]["step"] <= 60
         assert promoted["validation"]["candidate"] <= promoted["validation"]["active"]
         assert promoted["data"] == {"from_body": 6, "from_recent_traffic": 4, "train": 8, "held_out": 2}
         assert all(a.status_code == 200 for a in answers)
