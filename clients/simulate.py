@@ -53,7 +53,7 @@ class ControllerConfig:
     finetune_cells: int = 64
     min_finetune_cells: int = 32
     wait_for_finetune: bool = True
-    final_wait_s: float = 120.0
+    final_wait_s: float = 600.0  # a default job (300 steps) takes minutes on a busy 2-core machine
     poll_interval_s: float = 0.5
     slot_interval_s: float = 0.0
     warm_start: bool = True
