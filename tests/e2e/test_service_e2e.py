@@ -34,8 +34,9 @@ TRAFFIC = dense_body(12, 4, seed=50)
 SCENARIOS = [dense_body(12, 4, seed=100 + k) for k in range(6)]
 
 
-def follow_job(client, url: str, timeout: float = 60) -> tuple[dict, list]:
-    """Poll the job, calling /allocate between polls; returns the final record and the answers."""
+def follow_job(client, url: str, timeout: float = 240) -> tuple[dict, list]:
+    """Poll the job, calling /allocate between polls; returns the final record and the answers.
+    The bound is generous: on a loaded 2-core machine a 3-step job and its gate took over 60 s."""
     answers, deadline = [], time.monotonic() + timeout
     while time.monotonic() < deadline:
         record = client.get(url, headers=ADMIN).json()
