@@ -87,10 +87,10 @@ def send_traffic(client: httpx.Client, family: str, count: int) -> None:
         client.post("/allocate", json=request_body(FAMILIES[family](generator), dense=False)).raise_for_status()
 
 
-def follow_default_fine_tune(client: httpx.Client) -> tuple[dict, float]:
-    """``POST /finetune {}`` and the job's final record, with the seconds it took."""
+def follow_fine_tune(client: httpx.Client, body: dict) -> tuple[dict, float]:
+    """``POST /finetune`` with ``body`` and the job's final record, with the seconds it took."""
     started = time.monotonic()
-    accepted = client.post("/finetune", json={})
+    accepted = client.post("/finetune", json=body)
     accepted.raise_for_status()
     url = accepted.json()["status_url"]
     while time.monotonic() - started < JOB_TIMEOUT_S:
@@ -102,7 +102,7 @@ def follow_default_fine_tune(client: httpx.Client) -> tuple[dict, float]:
 
 
 def adapt_one(family: str, args: argparse.Namespace) -> dict:
-    """One family's row: serve the base, send the traffic, fine-tune by default, compare."""
+    """One family's row: serve the base, send the traffic, fine-tune (by default), compare."""
     test = reference_set(family, args.test_cells, seed=TEST_SEED)
     reference = run_entry(lambda cell, _: local_search(cell, time_budget_s=args.local_search_budget, seed=0), test)
     root = base_store(args.base)
@@ -111,7 +111,7 @@ def adapt_one(family: str, args: argparse.Namespace) -> dict:
         assert base_version is not None
         with servers.service(root) as url, httpx.Client(base_url=url, timeout=120) as client:
             send_traffic(client, family, args.requests)
-            job, seconds = follow_default_fine_tune(client)
+            job, seconds = follow_fine_tune(client, {"steps": args.finetune_steps} if args.finetune_steps else {})
         before = ratio_to_local_search(served_model(root, base_version), test, reference.delays)
         published = job["status"] == "succeeded"
         after_model = served_model(root, job["model_version"] if published else base_version)
@@ -174,6 +174,7 @@ def register(kinds: argparse._SubParsersAction) -> None:
     parser.add_argument("--requests", type=int, default=200, help="cells of the family sent to /allocate")
     parser.add_argument("--test-cells", type=int, default=12, help="fresh cells of the family to score on")
     parser.add_argument("--local-search-budget", type=float, default=1.0, help="seconds per local-search cell")
+    parser.add_argument("--finetune-steps", type=int, help="steps of the job (default: the service's; for quick runs)")
     add_results_option(parser, "adapt")
     parser.set_defaults(handler=run_adapt)
 
