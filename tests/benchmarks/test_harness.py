@@ -23,7 +23,7 @@ def test_the_result_file_defaults_to_the_benchmarks_results_folder():
     "argv",
     [
         ["quality"],
-        ["adapt"],
+        ["adapt", "--all"],
         ["http"],
         ["batch"],
         ["scale"],
