@@ -86,7 +86,7 @@ def test_error_access_lines_carry_the_code(client):
 
 @pytest.mark.live  # a fine-tune job's process
 def test_job_lines_carry_the_request_id_that_started_the_job(client):
-    cells = [dense_body(4, 2, seed=k) for k in range(4)]
+    cells = [dense_body(4, 2, seed=k) for k in range(32)]  # the gate's held-out minimum: 8 of 32
     with json_lines() as records:
         started = client.post(
             "/finetune",

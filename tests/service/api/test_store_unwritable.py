@@ -22,7 +22,7 @@ def test_finetune_and_activate_on_a_read_only_store_are_503s(make_client, monkey
                 "servers": [{"id": "s", "cpu": 1.0}],
                 "channel_gains": [[0.5]],
             }
-            for k in range(4)
+            for k in range(32)  # enough for the gate's held-out minimum, so the store is reached
         ]
         response = client.post("/finetune", json={"scenarios": scenarios, "steps": 5})
         assert response.status_code == 503, response.text
