@@ -34,8 +34,9 @@ TRAFFIC = dense_body(12, 4, seed=50)
 SCENARIOS = [dense_body(12, 4, seed=100 + k) for k in range(6)]
 
 
-def follow_job(client, url: str, timeout: float = 60) -> tuple[dict, list]:
-    """Poll the job, calling /allocate between polls; returns the final record and the answers."""
+def follow_job(client, url: str, timeout: float = 240) -> tuple[dict, list]:
+    """Poll the job, calling /allocate between polls; returns the final record and the answers.
+    The bound is generous: on a loaded 2-core machine a 3-step job and its gate took over 60 s."""
     answers, deadline = [], time.monotonic() + timeout
     while time.monotonic() < deadline:
         record = client.get(url, headers=ADMIN).json()
@@ -92,7 +93,8 @@ def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_serv
         promoted, answers = follow_job(client, url)
         assert promoted["status"] == "succeeded", (promoted["error"], promoted["validation"])
         assert promoted["model_version"] == "3" and promoted["base_version"] == "2"
-        assert promoted["progress"] == {"step": 60, "total": 60} and len(promoted["loss"]) == 60
+        # Early stopping may end it before the last step; every step run has its loss.
+        assert promoted["progress"]["total"] == 60 and len(promoted["loss"]) == promoted["progress"]["step"] <= 60
         assert promoted["validation"]["candidate"] <= promoted["validation"]["active"]
         assert promoted["data"] == {"from_body": 6, "from_recent_traffic": 4, "train": 8, "held_out": 2}
         assert all(a.status_code == 200 for a in answers)
