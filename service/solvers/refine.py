@@ -1,10 +1,13 @@
-"""``lognn-refine``: the LOGNN answer, improved by a time-bounded local search.
+"""``lognn-refine``: the LOGNN answer, improved by the moves that make ``local-search`` win.
 
 The network's association (each user's largest-offload link under the default
-post-processing pipeline) is the start of :func:`service.solvers.local_search.local_search`,
-which runs for whatever is left of the time budget. Both answers are scored with the exact
-objective (problem.evaluate) and the better one is returned, so the result is never
-worse than the network alone.
+post-processing pipeline) is the start of the compiled association search of
+:mod:`.compiled_search`: single moves, pair swaps, displacements to the device and whole-group
+exchanges (emptying a server onto an empty one among them), priced with per-server power
+control, until a local optimum or the end of the time budget. The answers (the network's, the
+search's, and a warm start's when one is given) are checked exactly
+(:func:`service.core.evaluation.check`) and the best feasible one is returned, so the result is
+never worse than the network alone, nor than the warm start.
 
 **Budgets shorter than the network pass.** The pass costs the same whatever the budget (about
 8 ms at 30 x 8 and 250-330 ms at 400 x 100 on one CPU thread). :data:`PACE` remembers how long
@@ -16,19 +19,35 @@ network's. The first request of a size class always runs the pass (there is noth
 
 from __future__ import annotations
 
+import math
 import threading
 import time
+from collections.abc import Callable
 
 import torch
 
+from service.core.evaluation import check
 from service.core.model import LOGNN
 from service.core.postprocess import allocate
-from service.core.problem import Allocation, Scenario, allocation_from_choice, evaluate
+from service.core.problem import (
+    LOCAL,
+    Allocation,
+    Batch,
+    Scale,
+    Scenario,
+    allocation_from_choice,
+    best_snr_choice,
+    normalise,
+)
 
 from .base import SolverAnswer, SolveRequest, SolverSpec, require_model
+from .compiled_search import AssociationSearch
 from .local_search import choice_from_servers, choice_of, local_search
 
-DEFAULT_TIME_BUDGET_S = 0.02
+DEFAULT_TIME_BUDGET_S = 0.05
+# The search stops this long before the deadline, in units of the time its set-up took: the
+# polish, the KKT split and the exact checks that follow are O(links) work of the same kind.
+FINISH_RESERVE = 3.0
 # Weight of the newest pass in each size class's moving average.
 PACE_SMOOTHING = 0.3
 
@@ -66,6 +85,7 @@ def refine(
     time_budget_s: float | None = DEFAULT_TIME_BUDGET_S,
     seed: int = 0,
     warm_start: torch.Tensor | None = None,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> Allocation:
     """Exactly feasible allocation of ``scenario`` (its own units), never worse than
     ``allocate(model, ...)`` alone, nor than a given ``warm_start``.
@@ -73,26 +93,51 @@ def refine(
     The search starts from the warm start when one is given (server per user, see
     :func:`choice_from_servers`), else from the network's association; the network's answer
     is always a candidate of the final exact comparison. ``time_budget_s`` covers the
-    network pass and the search (None: search until a local optimum). ``seed`` is handed to
-    the search, which draws nothing from it from a given start: the answer depends only on
-    the input (and, when the budget runs out, on the machine's speed).
+    network pass and the search (None: search until a local optimum), read on ``clock``.
+    ``seed`` is accepted for the solver interface; the search draws nothing: the answer
+    depends only on the input (and, when the budget runs out, on the machine's speed).
     """
-    started = time.perf_counter()
+    del seed
+    started = clock()
     batch = scenario.as_batch()
     with torch.no_grad():
         network = allocate(model, batch).scenario(batch, 0)
-    PACE.record(scenario.num_links, time.perf_counter() - started)
+    PACE.record(scenario.num_links, clock() - started)
     candidates = [network]
     start = choice_of(scenario, network)
     if warm_start is not None:
-        # The search starts from the warm start itself: its answer then includes the warm
-        # association with the whole power polish, so it is never worse than the polished
-        # answer of the slot the warm start came from; the network stays a candidate.
         start = choice_from_servers(scenario, warm_start)
         candidates.append(allocation_from_choice(batch, start))
-    remaining = None if time_budget_s is None else max(0.0, time_budget_s - (time.perf_counter() - started))
-    refined = local_search(scenario, time_budget_s=remaining, seed=seed, initial_choice=start)
-    return min([*candidates, refined], key=lambda allocation: evaluate(scenario, allocation).mean)
+    set_up = clock()
+    canonical, scale = normalise(batch)
+    search = AssociationSearch(canonical, canonical_choice(canonical, scale, start))
+    deadline = None if time_budget_s is None else started + time_budget_s
+    search.run(deadline, reserve_s=FINISH_RESERVE * (clock() - set_up), clock=clock)
+    candidates.append(search.allocation(scale))
+    return best_checked(scenario, candidates)
+
+
+def canonical_choice(canonical: Batch, scale: Scale, choice: torch.Tensor) -> torch.Tensor:
+    """[N] ``choice`` (links of the scenario, or LOCAL) in the canonical cell's links; a user
+    whose link the canonical cell dropped (too weak for float64) takes its best-SNR option."""
+    # One -1 past the last link, where LOCAL choices read, so a cell without links works too.
+    to_canonical = torch.full((scale.num_links + 1,), -1, dtype=torch.int64)
+    to_canonical[scale.link_index] = torch.arange(canonical.num_links)
+    on_link = choice != LOCAL
+    mapped = torch.where(on_link, to_canonical[torch.where(on_link, choice, scale.num_links)], LOCAL)
+    dropped = on_link & (mapped < 0)
+    return torch.where(dropped, best_snr_choice(canonical), mapped)
+
+
+def best_checked(scenario: Scenario, candidates: list[Allocation]) -> Allocation:
+    """The feasible candidate with the least exact mean delay (the first among equals; the
+    first candidate when none is feasible)."""
+    best, best_delay = candidates[0], math.inf
+    for candidate in candidates:
+        measurement = check(scenario, candidate)
+        if measurement.servable and measurement.mean_delay < best_delay:
+            best, best_delay = candidate, measurement.mean_delay
+    return best
 
 
 def _solve(request: SolveRequest, model: LOGNN | None = None) -> SolverAnswer:
@@ -112,5 +157,6 @@ SPEC = SolverSpec(
     needs_model=True,
     iterative=True,
     normalises=True,
-    description="LOGNN output as the start of a time-bounded association local search; never worse than lognn",
+    description="LOGNN output as the start of a compiled association search (moves, swaps, displacements, group "
+    "exchanges) with per-server power control; never worse than lognn",
 )
