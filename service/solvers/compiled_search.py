@@ -276,21 +276,25 @@ def _join_change(cell, state, link, inserted):
 
 
 @_kernel
-def _disjoint(change, first, second, threshold, num_servers):
+def _disjoint(change, first, second, third, threshold, num_servers):
     """Indices of the candidates with ``change`` < -``threshold``, best first, none sharing a
-    server (-1: no server) with one taken before."""
+    server (``first``, ``second``, ``third``; -1: none) with one taken before, so that their
+    changes add up."""
     busy = np.zeros(num_servers, np.bool_)
     picked = []
     for index in np.argsort(change, kind="mergesort"):
         if not change[index] < -threshold:
             break
-        a, b = first[index], second[index]
-        if (a >= 0 and busy[a]) or (b >= 0 and busy[b]):
+        servers = (first[index], second[index], third[index])
+        free = True
+        for server in servers:
+            if server >= 0 and busy[server]:
+                free = False
+        if not free:
             continue
-        if a >= 0:
-            busy[a] = True
-        if b >= 0:
-            busy[b] = True
+        for server in servers:
+            if server >= 0:
+                busy[server] = True
         picked.append(index)
     return picked
 
@@ -392,7 +396,7 @@ def _apply_moves(cell, state, threshold):
     for user in range(users):
         home_of[user] = _home(choice, link_server, user)
         goal[user] = link_server[target[user]] if target[user] >= 0 else -1
-    picked = _disjoint(change, home_of, goal, threshold, num_servers)
+    picked = _disjoint(change, home_of, goal, np.full(users, -1), threshold, num_servers)
     for user in picked:
         home = home_of[user]
         if home >= 0:
@@ -471,7 +475,7 @@ def _apply_swaps(cell, state, threshold):
         )
         change[index] = delays[index, 0] - transmission[here] + delays[index, 1] - transmission[there] + computing
         first_server[index], second_server[index] = here, there
-    picked = _disjoint(change, first_server, second_server, threshold, cpu.shape[0])
+    picked = _disjoint(change, first_server, second_server, np.full(SWAP_CANDIDATES, -1), threshold, cpu.shape[0])
     for index in picked:
         first, second, link, back = rows[index, 0], rows[index, 1], rows[index, 2], rows[index, 3]
         here, there = first_server[index], second_server[index]
@@ -483,66 +487,115 @@ def _apply_swaps(cell, state, threshold):
 
 
 @_kernel
-def _apply_displacements(cell, state, threshold):
-    """The best improving displacements (a user on a real server goes local, another user
-    takes its server); how many."""
+def _best_other_options(cell, state, leave):
+    """Per user on a real server, its best move elsewhere by the caches (exact entries, else
+    guesses): (change [N], target link [N], -1 for its own CPU, -2 for none)."""
+    local_cost, user_start, link_server = cell[2], cell[6], cell[5]
+    choice = state[0]
+    users = choice.shape[0]
+    change = np.full(users, math.inf)
+    target = np.full(users, -2)
+    for user in range(users):
+        home = _home(choice, link_server, user)
+        if home < 0:
+            continue
+        for link in range(user_start[user], user_start[user + 1]):
+            if link_server[link] == home:
+                continue
+            delta = leave[user] + _join_change(cell, state, link, _insertion_guess(cell, state, link))
+            if delta < change[user]:
+                change[user], target[user] = delta, link
+        if math.isfinite(local_cost[user]):
+            delta = leave[user] + local_cost[user]
+            if delta < change[user]:
+                change[user], target[user] = delta, -1
+    return change, target
+
+
+@_kernel
+def _apply_chains(cell, state, threshold):
+    """The best improving displacement chains, applied; (how many, power controls spent).
+
+    User i on a real server j makes way for user k (on another server, or local), which takes
+    j, while i goes to its own best other option (its own CPU, or a server other than k's: that
+    case is a swap). local_search's displacements are the chains that send i to its CPU; the
+    others let a local user come back to a server whose user had a better place, which no
+    single move finds (each step alone makes things worse)."""
     root, local_cost, snr_of_link, link_user, link_server = cell[1], cell[2], cell[3], cell[4], cell[5]
     cpu, server_start, server_link = cell[7], cell[8], cell[9]
-    choice, transmission, root_sum, removal = state[0], state[3], state[4], state[5]
+    choice, transmission, root_sum, removal, insertion, insertion_ok = (
+        state[0],
+        state[3],
+        state[4],
+        state[5],
+        state[7],
+        state[8],
+    )
     leave = _leave_changes(cell, state)
+    option_change, option = _best_other_options(cell, state, leave)
     estimates = np.full(SWAP_CANDIDATES, math.inf)
     rows = np.full((SWAP_CANDIDATES, 4), -1)
     for first in range(choice.shape[0]):
         here = _home(choice, link_server, first)
-        if here < 0 or not math.isfinite(local_cost[first]):
+        if here < 0 or option[first] == -2:
             continue
-        to_local = leave[first] + local_cost[first]
+        goal = link_server[option[first]] if option[first] >= 0 else -1
         for slot in range(server_start[here], server_start[here + 1]):
             link = server_link[slot]
             second = link_user[link]
-            if second == first or _home(choice, link_server, second) == here:
+            there = _home(choice, link_server, second)
+            if second == first or there == here or (goal >= 0 and there == goal):
                 continue
             pair = 2.0 * root[first] * root[second] / cpu[here]
             estimate = (
-                to_local + leave[second] + _join_change(cell, state, link, _insertion_guess(cell, state, link)) - pair
+                option_change[first]
+                + leave[second]
+                + _join_change(cell, state, link, _insertion_guess(cell, state, link))
+                - pair
             )
-            _keep_best(estimates, rows, estimate, first, second, link, 0)
+            _keep_best(estimates, rows, estimate, first, second, link, option[first])
     change = np.full(SWAP_CANDIDATES, math.inf)
-    first_server = np.full(SWAP_CANDIDATES, -1)
-    second_server = np.full(SWAP_CANDIDATES, -1)
+    servers = np.full((3, SWAP_CANDIDATES), -1)
     delays = np.zeros(SWAP_CANDIDATES)
+    work = 0
     for index in range(SWAP_CANDIDATES):
         if not math.isfinite(estimates[index]):
             break
-        first, second, link = rows[index, 0], rows[index, 1], rows[index, 2]
+        first, second, link, target = rows[index, 0], rows[index, 1], rows[index, 2], rows[index, 3]
         here, there = link_server[link], _home(choice, link_server, second)
         delays[index] = _price(cell, state, here, first, second, snr_of_link[link])
+        work += 1
         change[index] = (
-            delays[index]
-            - transmission[here]
-            + _computing_change(root_sum, cpu, here, root[first], root[second])
-            + local_cost[first]
+            delays[index] - transmission[here] + _computing_change(root_sum, cpu, here, root[first], root[second])
         )
+        if target >= 0:
+            if not insertion_ok[target]:
+                _price_insertion(cell, state, target)
+                work += 1
+            goal = link_server[target]
+            change[index] += _join_change(cell, state, target, insertion[target])
+            servers[2, index] = goal
+        else:
+            change[index] += local_cost[first]
         if there >= 0:
             change[index] += (
                 removal[second] - transmission[there] + _computing_change(root_sum, cpu, there, root[second], 0.0)
             )
         else:
             change[index] -= local_cost[second]
-        first_server[index], second_server[index] = here, there
-    picked = _disjoint(change, first_server, second_server, threshold, cpu.shape[0])
+        servers[0, index], servers[1, index] = here, there
+    picked = _disjoint(change, servers[0], servers[1], servers[2], threshold, cpu.shape[0])
     for index in picked:
-        first, second, link = rows[index, 0], rows[index, 1], rows[index, 2]
-        here, there = first_server[index], second_server[index]
-        transmission[here] = delays[index]
+        first, second, link, target = rows[index, 0], rows[index, 1], rows[index, 2], rows[index, 3]
+        here, there, goal = servers[0, index], servers[1, index], servers[2, index]
         if there >= 0:
             transmission[there] = removal[second]
-        _relocate(cell, state, first, -1, 0.0)
+        _relocate(cell, state, first, target, insertion[target] if target >= 0 else 0.0)
         _relocate(cell, state, second, link, delays[index])
-        _touch(cell, state, here)
-        if there >= 0:
-            _touch(cell, state, there)
-    return len(picked)
+        for server in (here, there, goal):
+            if server >= 0:
+                _touch(cell, state, server)
+    return len(picked), work
 
 
 @_kernel
@@ -609,7 +662,7 @@ def _apply_exchanges(cell, state, threshold):
         )
         change[index] = delays[index, 0] + delays[index, 1] - transmission[first] - transmission[second] + computing
         first_server[index], second_server[index] = first, second
-    picked = _disjoint(change, first_server, second_server, threshold, servers)
+    picked = _disjoint(change, first_server, second_server, np.full(SWAP_CANDIDATES, -1), threshold, servers)
     for index in picked:
         first, second = first_server[index], second_server[index]
         leaving = members[server_start[first] : server_start[first] + count[first]].copy()
@@ -638,7 +691,8 @@ def _search(cell, state, work_limit):
             continue
         applied = _apply_swaps(cell, state, threshold)
         if applied == 0:
-            applied = _apply_displacements(cell, state, threshold)
+            applied, priced = _apply_chains(cell, state, threshold)
+            work += priced
         if applied == 0:
             applied = _apply_exchanges(cell, state, threshold)
         if applied == 0:
