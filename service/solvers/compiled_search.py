@@ -1,26 +1,28 @@
 """The association search of ``lognn-refine``, compiled (numba): the moves that make
 :mod:`.local_search` win, priced with per-server power control, from a given start.
 
-It searches the same neighbourhoods as :func:`.local_search.search_association`, in the same
+It searches the neighbourhoods of :func:`.local_search.search_association`, in the same
 order, on one canonical cell (``problem.normalise``: b, c, p_max and noise all 1), where the
 objective splits per server,
 
     sum_j [T_j(S_j) + (sum_{i in S_j} sqrt(d_i))^2 / f_j] + sum_{i local} d_i / f_i^loc,
 
-T_j the transmission delay of server j's users S_j under power control
-(:func:`service.core.problem.compiled_power.group_power`, SEARCH_STEPS iterations, the
-search's own pricing):
+T_j the transmission delay of server j's users S_j under power control (:func:`group_power`,
+SEARCH_STEPS iterations, the search's own pricing):
 
-- single moves: a user to another of its servers or to its own CPU; every user's T without
-  it and every link's T with its user added are cached, and only the entries of the servers a
-  round touched are priced again; the best improving moves on pairwise disjoint servers are
-  applied together;
+- single moves: a user to another of its servers or to its own CPU. Every user's T without it
+  is cached exactly; every link's T with its user added is cached exactly or as a bound (T plus
+  the user's lone delay) until a candidate needs it: the candidates whose bound beats the best
+  exact move are priced, most promising first, until an improving move is exact or none is
+  left; only the entries of the servers a round touched go stale. The best improving moves on
+  pairwise disjoint servers are applied together;
 - when no move improves, pair swaps (two users on real servers trade servers); then
-  displacements (a user goes local, another takes its server); then group exchanges (two
-  real servers trade their whole user groups, an empty server included, which empties the
-  other): each pair's change is estimated from the move caches with the exact computing
-  change, the SWAP_CANDIDATES most promising are priced exactly, the improving ones on
-  disjoint servers applied;
+  displacement chains (a user makes way for another user, local or on another server, and
+  goes to its own best other option: its CPU, as local_search's displacements, or a server);
+  then group exchanges (two real servers trade their whole user groups; with an empty server
+  that empties the other): each candidate's change is estimated from the move caches with the
+  exact computing change, the SWAP_CANDIDATES most promising are priced exactly, the
+  improving ones on disjoint servers applied;
 - it stops at a local optimum of all four.
 
 State lives in numpy arrays between kernel calls, and a call returns after about
@@ -44,8 +46,9 @@ import torch
 
 from service.core.problem import Allocation, Batch, Scale, denormalise, kkt_cpu_split, one_hot
 from service.core.problem.compiled_moves import _kernel, _scaled_delay
-from service.core.problem.compiled_power import group_power
+from service.core.problem.compiled_power import _control
 from service.core.problem.physics import scaled_bits, scaled_delay
+from service.core.problem.power import _LOG_FLOOR
 
 from .association_search import SEARCH_STEPS, SWAP_CANDIDATES
 from .local_search import MIN_RELATIVE_IMPROVEMENT, POLISH_STEPS
@@ -57,6 +60,26 @@ MOVE_CANDIDATES = 64
 # Call status.
 LOCAL_OPTIMUM = 0
 MORE_WORK = 1
+
+
+@_kernel
+def group_power(bits, snr, steps, fraction):
+    """T of one group sharing a band (canonical units: noise and p_max 1) under
+    :func:`service.core.problem.power.server_power_control` with ``steps`` steps and no initial
+    power, run by its compiled kernel; each member's power as a fraction of p_max is written
+    to ``fraction`` [K]. ``bits`` [K] are the members' scaled bits, ``snr`` [K] their
+    full-power SNRs; an empty group's T is 0."""
+    count = bits.shape[0]
+    if count == 0:
+        return 0.0
+    starts = np.empty((2, count))
+    starts[0, :] = snr.min()
+    starts[1, :] = snr
+    log_cap = np.log(np.maximum(snr, 1e-300))
+    best_log, delay = _control(bits, log_cap, starts, np.array([0, count]), np.arange(count), steps, _LOG_FLOOR)
+    # Fractions from log differences, so a member held at its cap gets exactly p_max.
+    fraction[:] = np.minimum(np.exp(best_log - log_cap), 1.0)
+    return delay[0]
 
 
 @_kernel
@@ -107,7 +130,7 @@ def _price(cell, state, server, skip, added, added_snr):
     if size == 1:
         # A lone member sends at full power (what the power control keeps, without its steps).
         return _scaled_delay(group_bits[0], group_snr[0])
-    return group_power(group_bits, group_snr, cell[11][0], np.empty(0), np.empty(size))
+    return group_power(group_bits, group_snr, cell[11][0], np.empty(size))
 
 
 @_kernel
@@ -122,7 +145,7 @@ def _price_moved_group(cell, state, source, target):
         user = members[server_start[source] + position]
         group_bits[position] = bits[user]
         group_snr[position] = snr_of_link[_find_link(user_start, link_server, user, target)]
-    return group_power(group_bits, group_snr, cell[11][0], np.empty(0), np.empty(size))
+    return group_power(group_bits, group_snr, cell[11][0], np.empty(size))
 
 
 @_kernel
@@ -753,7 +776,7 @@ def _polished_power(cell, state, steps):
             group_bits[position] = bits[group[position]]
             group_snr[position] = snr_of_link[choice[group[position]]]
         fraction = np.empty(size)
-        group_power(group_bits, group_snr, steps, np.empty(0), fraction)
+        group_power(group_bits, group_snr, steps, fraction)
         for position in range(size):
             power[group[position]] = fraction[position]
     return power

@@ -1,147 +1,147 @@
-"""The power control of one server's members (:func:`.power.server_power_control`), compiled
-(numba) for the CPU.
+"""Per-server power control of :func:`.power.server_power_control`, compiled (numba) for the CPU.
 
-A search that prices thousands of candidate groups (:mod:`service.solvers.compiled_search`)
-cannot afford a dozen tensor operations per step of each: this kernel runs the same iteration
-for ONE group in a single compiled loop, with the same starts (every member at the weakest
-member's full-power level, full power, and an optional initial power), the same Adam-style
-normalised steps on the same analytic gradient, the same step schedule and the same
-best-iterate rule, so its fractions and delay equal the torch version's up to float noise
-(tests/service/core/problem/test_compiled_power.py). Delays are power.py's, in its float order
-(:func:`.physics.scaled_delay`, its nats kept for the gradient). The first call compiles
-(about 1 s, cached on disk in ``__pycache__`` when writable).
+The torch version runs a few dozen tensor operations per step over all groups at once; at the
+sizes the ``power-control`` pipeline serves (tens to thousands of members), that per-operation
+overhead, not the arithmetic, is its cost (0.3 ms a step at 90 x 30, 1 ms at 3000 x 1000).
+This kernel runs the same iteration group by group in one compiled pass: the same starts,
+the same Adam-style steps on the same analytic gradient in log space, the same step schedule,
+the best iterate of any start kept. Groups are independent and every step of a group reads
+only its own members, so looping over groups changes nothing but the order of the sums
+(float noise). The torch version stays the reference its tests compare this one with, and the
+solver of the local search.
 """
 
 from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
+import torch
 
-from .compiled_moves import _kernel
-from .power import _LOG_FLOOR
+from .physics import scaled_bits
 
-# Adam's moment decays and the weights of the new gradient (written out: 1 - 0.8 is not 0.2
-# in floats), its denominator's epsilon, the first step and its decay per step: the constants
-# of power.server_power_control.
-_MOMENT_DECAY = 0.8
-_MOMENT_WEIGHT = 0.2
-_SECOND_DECAY = 0.95
-_SECOND_WEIGHT = 0.05
-_EPSILON = 1e-12
-_FIRST_STEP = 0.5
-_STEP_DECAY = 0.93
+_kernel = numba.njit(cache=True, error_model="numpy", nogil=True)
+
+# The schedule of :func:`.power.server_power_control`: first step, its decay, Adam's betas.
+FIRST_STEP = 0.5
+STEP_DECAY = 0.93
+MOMENT_DECAY = 0.8
+SECOND_DECAY = 0.95
+DENOMINATOR_EPS = 1e-12
 
 
 @_kernel
-def _delay_and_gradient(bits, received, gradient, others, weight):
-    """Transmission delay of the group at received SNRs ``received`` [K] (noise 1); writes its
-    gradient in log ``received`` to ``gradient`` [K] (non-finite entries 0), as
-    power._group_delay_and_gradient. ``others`` and ``weight`` [K] are scratch."""
-    count = received.shape[0]
-    top = 0
-    total = 0.0
-    for k in range(count):
+def _group_delay_and_gradient(bits, received, members, gradient):
+    """The transmission delay of one group at received SNRs ``received`` (noise 1), and its
+    gradient in log received written to ``gradient``: :func:`.power._group_delay_and_gradient`
+    for the members ``members``, interference by :func:`.power.exclusive_sum` (the loudest
+    member split off, so no loud member is ever subtracted from a total)."""
+    top, total = -1, 0.0
+    for k in members:
         total += received[k]
-        if received[k] > received[top]:
+        if top < 0 or received[k] > received[top]:
             top = k
     rest = 0.0
-    for k in range(count):
+    for k in members:
         if k != top:
             rest += received[k]
-    delay = 0.0
-    shared = 0.0
-    for k in range(count):
-        # power.exclusive_sum: the loudest member split off, so no loud member is subtracted.
-        interference = rest if k == top else received[top] + max(rest - received[k], 0.0)
-        others[k] = interference + 1.0
-        member_nats = math.log1p(received[k] / others[k])
-        # physics.scaled_delay, its nats kept for the gradient (as in power.py).
+    delay, shared = 0.0, 0.0
+    for k in members:
+        others = (rest if k == top else received[top] + max(rest - received[k], 0.0)) + 1.0
+        member_nats = math.log1p(received[k] / others)
         per_member = bits[k] / member_nats
-        weight[k] = per_member / member_nats
-        shared += weight[k] * received[k] / others[k]
         delay += per_member
+        weight = per_member / member_nats
+        shared += weight * received[k] / others
+        gradient[k] = weight / others
     shared /= 1.0 + total
-    for k in range(count):
-        value = received[k] * (shared - weight[k] / others[k])
+    for k in members:
+        value = received[k] * (shared - gradient[k])
         gradient[k] = value if math.isfinite(value) else 0.0
     return delay
 
 
 @_kernel
-def _controlled_start(bits, log_cap, log_received, steps, best_log, scratch):
-    """Run the steps from one start (``log_received`` [K], overwritten); the best iterate's
-    delay, its log received SNRs written to ``best_log`` [K]. ``scratch`` is [6, K]."""
-    received, gradient, others, weight, moment, second = (
-        scratch[0],
-        scratch[1],
-        scratch[2],
-        scratch[3],
-        scratch[4],
-        scratch[5],
+def _control(bits, log_cap, starts, group_start, order, steps, log_floor):
+    """(best log received [K], best delay [C]) over the rows of ``starts`` [S, K] (received
+    SNRs), members ``order`` grouped by ``group_start`` (CSR), ``steps`` steps each; a group
+    without members has delay 0, as a segment sum over nobody."""
+    count, size = starts.shape
+    groups = group_start.shape[0] - 1
+    best_log = np.empty(size, np.float64)
+    best_delay = np.full(groups, math.inf)
+    log_received = np.empty(size, np.float64)
+    candidate = np.empty(size, np.float64)
+    received = np.empty(size, np.float64)
+    gradient = np.empty(size, np.float64)
+    moment = np.empty(size, np.float64)
+    second = np.empty(size, np.float64)
+    for group in range(groups):
+        members = order[group_start[group] : group_start[group + 1]]
+        for start in range(count):
+            start_delay = math.inf
+            for k in members:
+                initial = math.log(max(starts[start, k], 1e-300))
+                log_received[k] = min(max(initial, log_floor), log_cap[k])
+                candidate[k] = log_received[k]
+                moment[k], second[k] = 0.0, 0.0
+            step_size = FIRST_STEP
+            for step in range(steps + 1):
+                for k in members:
+                    received[k] = math.exp(log_received[k])
+                delay = _group_delay_and_gradient(bits, received, members, gradient)
+                if delay < start_delay:
+                    start_delay = delay
+                    for k in members:
+                        candidate[k] = log_received[k]
+                if step == steps:
+                    break
+                scale = step_size / (1 - MOMENT_DECAY ** (step + 1))
+                for k in members:
+                    moment[k] = MOMENT_DECAY * moment[k] + (1 - MOMENT_DECAY) * gradient[k]
+                    second[k] = SECOND_DECAY * second[k] + (1 - SECOND_DECAY) * gradient[k] * gradient[k]
+                    denominator = math.sqrt(second[k] / (1 - SECOND_DECAY ** (step + 1))) + DENOMINATOR_EPS
+                    log_received[k] = min(max(log_received[k] - scale * moment[k] / denominator, log_floor), log_cap[k])
+                step_size *= STEP_DECAY
+            # The first start wins ties, as torch's min over the starts.
+            if start_delay < best_delay[group] or start == 0:
+                best_delay[group] = start_delay
+                for k in members:
+                    best_log[k] = candidate[k]
+    return best_log, best_delay
+
+
+def compiled_server_power_control(
+    task_size: torch.Tensor,
+    snr: torch.Tensor,
+    group: torch.Tensor,
+    num_groups: int,
+    bandwidth: torch.Tensor | float,
+    steps: int,
+    initial: torch.Tensor | None,
+    log_floor: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(fraction of p_max [K], delay [C]): :func:`.power.server_power_control` with the same
+    arguments (``log_floor`` its floor on log received SNRs), computed by the kernel."""
+    weakest = torch.full((num_groups,), math.inf, dtype=snr.dtype).scatter_reduce(0, group, snr, "amin")
+    starts = [weakest[group], snr]
+    if initial is not None:
+        starts.append(torch.nan_to_num(initial, nan=0.0).clamp(min=0.0, max=1.0) * snr)
+    band = torch.as_tensor(bandwidth, dtype=snr.dtype).expand(num_groups)[group]
+    log_cap = snr.clamp(min=1e-300).log()
+    order = torch.argsort(group, stable=True)
+    group_start = torch.zeros(num_groups + 1, dtype=torch.int64)
+    group_start[1:] = torch.cumsum(torch.bincount(group, minlength=num_groups), 0)
+    best_log, delay = _control(
+        np.ascontiguousarray(scaled_bits(task_size, band).numpy()),
+        np.ascontiguousarray(log_cap.numpy()),
+        np.ascontiguousarray(torch.stack(starts).numpy()),
+        group_start.numpy(),
+        order.numpy(),
+        steps,
+        log_floor,
     )
-    count = bits.shape[0]
-    moment[:] = 0.0
-    second[:] = 0.0
-    best_delay = math.inf
-    best_log[:] = log_received
-    step_size = _FIRST_STEP
-    for step in range(steps + 1):
-        for k in range(count):
-            received[k] = math.exp(log_received[k])
-        delay = _delay_and_gradient(bits, received, gradient, others, weight)
-        if delay < best_delay:
-            best_delay = delay
-            best_log[:] = log_received
-        if step == steps:
-            break
-        scale = step_size / (1.0 - _MOMENT_DECAY ** (step + 1))
-        correction = 1.0 - _SECOND_DECAY ** (step + 1)
-        for k in range(count):
-            moment[k] = moment[k] * _MOMENT_DECAY + _MOMENT_WEIGHT * gradient[k]
-            second[k] = second[k] * _SECOND_DECAY + _SECOND_WEIGHT * gradient[k] * gradient[k]
-            denominator = math.sqrt(second[k] / correction) + _EPSILON
-            stepped = max(log_received[k] - scale * moment[k] / denominator, _LOG_FLOOR)
-            log_received[k] = min(stepped, log_cap[k])
-        step_size *= _STEP_DECAY
-    return best_delay
-
-
-@_kernel
-def group_power(bits, snr, steps, initial, fraction):
-    """Transmission delay of one group sharing a band (canonical units: noise 1, p_max 1)
-    under power control; each member's power as a fraction of p_max is written to
-    ``fraction`` [K].
-
-    ``bits`` [K] are the members' scaled bits (:func:`.physics.scaled_bits`), ``snr`` [K] their
-    full-power SNRs, ``initial`` [K] fractions of p_max for a third start (an empty array: none).
-    An empty group's delay is 0."""
-    count = bits.shape[0]
-    if count == 0:
-        return 0.0
-    # One allocation for every work array: a search prices thousands of small groups.
-    scratch = np.empty((9, count))
-    log_cap, start_log, best_log = scratch[6], scratch[7], scratch[8]
-    weakest = math.inf
-    for k in range(count):
-        log_cap[k] = math.log(max(snr[k], 1e-300))
-        weakest = min(weakest, snr[k])
-    starts = 3 if initial.shape[0] == count else 2
-    best_delay = math.inf
-    for start in range(starts):
-        for k in range(count):
-            if start == 0:
-                level = weakest
-            elif start == 1:
-                level = snr[k]
-            else:
-                share = 0.0 if math.isnan(initial[k]) else min(max(initial[k], 0.0), 1.0)
-                level = share * snr[k]
-            start_log[k] = min(max(math.log(max(level, 1e-300)), _LOG_FLOOR), log_cap[k])
-        delay = _controlled_start(bits, log_cap, start_log, steps, best_log, scratch[:6])
-        # The first start among equals, as torch's min over the starts.
-        if start == 0 or delay < best_delay:
-            best_delay = delay
-            for k in range(count):
-                fraction[k] = min(math.exp(best_log[k] - log_cap[k]), 1.0)
-    return best_delay
+    # Fractions from log differences, so a member held at its cap gets exactly p_max.
+    fraction = (torch.from_numpy(best_log) - log_cap).exp().clamp(max=1.0)
+    return fraction, torch.from_numpy(delay)
