@@ -2,7 +2,7 @@
 
 Part 1, by family. For every scenario family (docs/MODEL.md, "Scenario families") it solves
 the family's fixed reference cells with ``lognn`` (the default pipeline and the safety
-floor), ``lognn-refine`` (at its 20 ms default budget, or ``--refine-budget``), the floor
+floor), ``lognn-refine`` (at its 50 ms default budget, or ``--refine-budget``), the floor
 alone and ``local-search``, and reports per family:
 the mean and the worst-cell ratio of each solver's mean delay to local-search's, the mean
 delay itself, each solver's median time, and the time ratio to local-search.
@@ -210,8 +210,8 @@ def family_markdown(rows: list[dict]) -> str:
         + " | ".join(f"{name} ratio" for name in SOLVERS[:-1])
         + " | local-search mean delay | "
         + " | ".join(f"{name} ms" for name in SOLVERS)
-        + " | lognn time / local-search |",
-        "|" + "---|" * (4 + 2 * len(SOLVERS)),
+        + " | lognn time / local-search | lognn-refine time / local-search |",
+        "|" + "---|" * (5 + 2 * len(SOLVERS)),
     ]
     for row in rows:
         ratios = [f"{row[name]['mean_ratio']:.3f} / {_number(row[name]['worst_ratio'])}" for name in SOLVERS[:-1]]
@@ -221,7 +221,7 @@ def family_markdown(rows: list[dict]) -> str:
             + " | ".join(ratios)
             + f" | {_number(row['local-search']['mean_delay'])} | "
             + " | ".join(times)
-            + f" | {row['lognn']['time_ratio']:.3f} |"
+            + f" | {row['lognn']['time_ratio']:.3f} | {row['lognn-refine']['time_ratio']:.3f} |"
         )
     worst = max(row["lognn"]["worst_ratio"] for row in rows)
     means = [row["lognn"]["mean_ratio"] for row in rows]

@@ -123,7 +123,7 @@ class Settings(BaseSettings):
     solver_time_budgets: dict[str, float] = Field(
         {"ga": 10.0},
         description="wall-time budget in seconds per solver name; a solver not listed uses its own "
-        "default (local-search 0.3 s, lognn-refine 0.02 s; the GA would otherwise run all 500 generations)",
+        "default (local-search 0.3 s, lognn-refine 0.05 s; the GA would otherwise run all 500 generations)",
     )
 
     # Replicas and the writer (docs/OPERATIONS.md, "Replicas and the writer").
