@@ -157,8 +157,10 @@ def run(
     families: Sequence[str] = tuple(FAMILIES),
     progress: Callable[[str], None] = _progress,
     refine_budget_s: float | None = REFINE_BUDGET_S,
+    paper: bool = True,
 ) -> dict:
-    """Every table of the bench as data (see the module docstring)."""
+    """Every table of the bench as data (see the module docstring); ``paper=False`` leaves out
+    part 2, the paper's draw."""
     model.eval()
     count = 4 if quick else 12
     family_rows = []
@@ -166,7 +168,7 @@ def run(
         family_rows.append(family_row(model, family, count, FAMILY_SEED + seed, search_budget_s, refine_budget_s))
         progress(f"  family {family} done")
     tables = {}
-    for ratio in (3, 2):
+    for ratio in (3, 2) if paper else ():
         rows = []
         for servers in QUICK_SERVERS if quick else FULL_SERVERS:
             rows.append(paper_row(model, ratio * servers, servers, 5 if quick else 30, seed, search_budget_s))
@@ -299,6 +301,7 @@ def register(kinds: argparse._SubParsersAction) -> None:
         help="time budget per cell of lognn-refine, in seconds ('none': search until a local optimum)",
     )
     parser.add_argument("--seed", type=int, default=BENCH_SEED, help="instance seed")
+    parser.add_argument("--skip-paper", action="store_true", help="leave out part 2, the paper's draw by M")
     parser.add_argument("--out", type=Path, help="also write the markdown tables to this file")
     add_results_option(parser, "quality")
     parser.set_defaults(handler=run_quality)
@@ -330,7 +333,13 @@ def run_quality(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     load_before = " ".join(f"{value:.2f}" for value in os.getloadavg())
     result = run(
-        model, args.quick, args.local_search_budget, args.seed, args.families, refine_budget_s=args.refine_budget
+        model,
+        args.quick,
+        args.local_search_budget,
+        args.seed,
+        args.families,
+        refine_budget_s=args.refine_budget,
+        paper=not args.skip_paper,
     )
     text = (
         f"## lognn bench quality{' --quick' if args.quick else ''} ({source}, default pipeline "
