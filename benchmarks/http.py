@@ -175,15 +175,18 @@ def _answers_per_s(url: str, body: bytes, clients: int, seconds: float) -> float
     failures: list[str] = []
     start, stop = threading.Barrier(clients + 1), threading.Event()
 
+    def answer(connection: httpx.Client) -> None:
+        response = connection.post("/allocate", content=body, headers=headers)
+        if response.status_code != 200:
+            raise RuntimeError(f"/allocate answered {response.status_code}: {response.text[:300]}")
+
     def client(index: int) -> None:
         try:
             with httpx.Client(base_url=url, timeout=60) as connection:
-                connection.post("/allocate", content=body, headers=headers)  # opens the connection
+                answer(connection)  # opens the connection, and fails before the timed phase
                 start.wait()
                 while not stop.is_set():
-                    response = connection.post("/allocate", content=body, headers=headers)
-                    if response.status_code != 200:
-                        raise RuntimeError(f"/allocate answered {response.status_code}: {response.text[:300]}")
+                    answer(connection)
                     answered[index] += 1
         except Exception as error:
             failures.append(str(error))

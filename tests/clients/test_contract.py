@@ -103,9 +103,10 @@ def test_models_list_and_roll_forward_and_back(app_client):
 
 @pytest.mark.live  # the fine-tune job's process
 def test_second_finetune_conflicts_and_cancel_ends_the_first(app_client):
-    for seed in range(3):
-        app_client.allocate(uniform_scenario(6, 2, seed=seed))
-    accepted = app_client.finetune({"use_recent_traffic": True, "steps": 5000})
+    app_client.allocate(uniform_scenario(6, 2))
+    # Enough cells that the held-out share meets the gate's minimum; a smaller job is a 422.
+    cells = [uniform_scenario(6, 2, seed=seed).body() for seed in range(32)]
+    accepted = app_client.finetune({"scenarios": cells, "use_recent_traffic": True, "steps": 5000})
     try:
         with pytest.raises(Conflict):
             app_client.finetune({"steps": 1})
