@@ -120,7 +120,6 @@ def register(kinds: argparse._SubParsersAction) -> None:
     parser = kinds.add_parser(
         "gap",
         help="where lognn's gap to local search comes from: association moves, power control",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES), help="families to run")
     parser.add_argument("--cells", type=int, default=8, help="cells per family (bench quality's, from its seed)")

@@ -87,7 +87,13 @@ def check_allocate_answer(body: dict, status: int, answer: dict, prefix: str = "
     fields = [detail.get("field") for detail in error.get("details", [])]
     if not error.get("message") or None in fields:
         return f"a 422 without a message, or with a detail naming no field: {answer}"
+    # In a batch a cell that is not an object at all is named as itself (``cells[2]``).
+    cell = prefix.removesuffix(".")
     unknown = [
-        field for field in fields if not (field.startswith(prefix) and field_exists(body, field.removeprefix(prefix)))
+        field
+        for field in fields
+        if not (
+            (prefix and field == cell) or (field.startswith(prefix) and field_exists(body, field.removeprefix(prefix)))
+        )
     ]
     return f"a 422 naming fields not in the body: {unknown}" if unknown else None
