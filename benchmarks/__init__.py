@@ -11,7 +11,7 @@ import importlib
 import shlex
 from collections.abc import Sequence
 
-from service.commands.help import HelpfulParser
+from clients.help import HelpfulParser
 
 # Imported when the parser is built, not with the package: the floor servers
 # (benchmarks.floor) import this package and must not pay for torch.

@@ -22,6 +22,7 @@ from typing import Any
 
 from clients.client import DEFAULT_BASE_URL, LognnClient
 from clients.errors import ApiError, InvalidRequest, LognnError
+from clients.help import HelpfulParser
 from clients.models import (
     AllocateRequest,
     AllocateResponse,
@@ -602,15 +603,6 @@ def _simulate(args: argparse.Namespace, client: LognnClient) -> int:
 # --- the lognn-client console script ----------------------------------------------------
 
 
-class ClientParser(argparse.ArgumentParser):
-    """A parser whose help lists each flag's default; its subparsers are ClientParsers too
-    (``add_subparsers`` builds them with the parent's class)."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
-        super().__init__(*args, **kwargs)
-
-
 def version_text() -> str:
     try:
         version = metadata.version(DISTRIBUTION)
@@ -620,7 +612,7 @@ def version_text() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = ClientParser(prog="lognn", description="client commands of the LOGNN allocation service")
+    parser = HelpfulParser(prog="lognn", description="client commands of the LOGNN allocation service")
     parser.add_argument("--version", action="version", version=version_text(), help="print the version and exit")
     register(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
     return parser

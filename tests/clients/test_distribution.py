@@ -4,6 +4,7 @@ it shares with the service load torch or the benchmarks."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import shutil
 import socket
@@ -16,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from clients import cli as client_cli
+from clients.help import DefaultOnceFormatter
 from tests.conftest import REPO_ROOT
 
 CLIENT_PROJECT = tomllib.loads((REPO_ROOT / "clients" / "pyproject.toml").read_text())["project"]
@@ -46,7 +48,9 @@ def test_the_client_console_script_has_the_client_commands_and_shows_defaults():
     parser = client_cli.build_parser()
     [commands] = [action for action in parser._actions if action.dest == "command"]
     assert set(commands.choices) == {"allocate", "finetune", "models", "health", "simulate"}
-    assert all(child.formatter_class.__name__ == "ArgumentDefaultsHelpFormatter" for child in commands.choices.values())
+    # The same formatter as the service's commands: each default shown, once.
+    assert all(child.formatter_class is DefaultOnceFormatter for child in commands.choices.values())
+    assert issubclass(DefaultOnceFormatter, argparse.ArgumentDefaultsHelpFormatter)
 
 
 def closed_port() -> int:

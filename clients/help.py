@@ -1,4 +1,5 @@
-"""The parser every ``lognn`` command is built with, so each help states each flag's default once."""
+"""The parser every ``lognn`` command is built with, the client's and the service's, so each
+help states each flag's default once (standard library only: the client distribution has it)."""
 
 from __future__ import annotations
 
