@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, fields
@@ -28,6 +30,8 @@ from service.core.training.distributed import (
 from service.infra.storage import Checkpointing, load_checkpoint, model_from_checkpoint, open_store, publish_model
 
 # A run of seconds for smoke tests: small groups of three small families, one held-out cell each.
+# What --publish can publish: the best held-out evaluation's weights or the last step's.
+PUBLISHED_WEIGHTS = ("best", "final")
 QUICK = {
     "steps": 30,
     "batch_size": 8,
@@ -90,7 +94,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--init", type=Path, help="start from this checkpoint's model, architecture included (fine-tuning)"
     )
     parser.add_argument(
-        "--publish", type=Path, metavar="STORE_DIR", help="publish the best model into this model store"
+        "--publish", type=Path, metavar="STORE_DIR", help="publish the run's model into this model store"
+    )
+    parser.add_argument(
+        "--publish-weights",
+        choices=PUBLISHED_WEIGHTS,
+        default="best",
+        help="what --publish publishes: the best held-out evaluation's weights, or the last step's "
+        "(for a long run whose held-out scores differ by less than their noise)",
     )
     parser.set_defaults(handler=run_train)
 
@@ -161,8 +172,9 @@ def train_in(group: ProcessGroup, args: argparse.Namespace) -> int:
     summary = {"best": result.best_metrics, "wall_s": round(wall, 1), "out": str(args.out), "processes": world.size}
     print(json.dumps(summary))
     if args.publish is not None:
-        model.load_state_dict(result.best_state)
-        version = publish(model, args.publish, config, result, validation)
+        if args.publish_weights == "best":
+            model.load_state_dict(result.best_state)
+        version = publish(model, args.publish, config, result, validation, args)
         print(f"published version {version} into {args.publish}")
     return 0
 
@@ -190,17 +202,23 @@ def publish(
     config: TrainConfig,
     result: FitResult,
     validation: Sequence[Scenario],
+    args: argparse.Namespace,
 ) -> str:
-    """Publish ``model`` (the best one of ``result``) as a new active version of the store."""
+    """Publish ``model`` (``result``'s best or last weights, as --publish-weights chose) as a
+    new active version of the store, its manifest naming the command line that made it."""
     last = result.history[-1] if result.history else {}
+    chosen = result.best_metrics if args.publish_weights == "best" else last
     metrics: dict = {
-        "held_out_loss": result.best_metrics.get("loss"),
-        "best_step": result.best_metrics.get("step"),
+        "held_out_loss": chosen.get("loss"),
+        "published_step": chosen.get("step"),
+        "published_weights": args.publish_weights,
         "selection_pipeline": config.eval_pipeline,
     }
     training_data = {
+        "command": shlex.join(["lognn", *sys.argv[1:]]),
         "distribution": "scenario family mixture",
         "families": config.families,
+        "initial_weights": str(args.init) if args.init is not None else None,
         "target_links": config.target_links,
         "steps_run": last.get("step", 0),
         "wall_s": last.get("elapsed_s"),

@@ -1,5 +1,6 @@
 import argparse
 import json
+import sys
 
 import pytest
 import torch
@@ -146,6 +147,24 @@ def test_train_command_writes_a_loadable_best_checkpoint_and_publishes(tmp_path)
     loaded = store.active()
     assert loaded.manifest["metrics"]["held_out_mean_delay"] == pytest.approx(best["metrics"]["mean_delay"])
     assert loaded.manifest["training_data"]["steps_run"] == 6
+
+
+def test_a_finished_run_resumed_publishes_its_last_weights_with_its_command(tmp_path, monkeypatch):
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    run = ["train", "--quick", "--steps", "6", "--eval-every", "3", "--out", str(tmp_path / "run")]
+    assert parser.parse_args(run).handler(parser.parse_args(run)) == 0
+    last = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    publish = [*run, "--resume", "--publish", str(tmp_path / "store"), "--publish-weights", "final"]
+    monkeypatch.setattr(sys, "argv", ["/venv/bin/lognn", *publish])
+    args = parser.parse_args(publish)
+    assert args.handler(args) == 0
+    loaded = open_store(tmp_path / "store").active()
+    for name, tensor in last["state_dict"].items():
+        assert torch.equal(loaded.model.state_dict()[name], tensor), name
+    assert loaded.manifest["metrics"]["published_weights"] == "final"
+    assert loaded.manifest["metrics"]["published_step"] == 6
+    assert loaded.manifest["training_data"]["command"].startswith("lognn train --quick")
 
 
 def test_mixture_groups_are_valid_training_batches():
