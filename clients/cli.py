@@ -477,6 +477,12 @@ def _register_simulate(subparsers: argparse._SubParsersAction, parent: argparse.
     add("--seed", type=int, default=0, help="seed of the cell")
     add("--solver", default=defaults.solver, help="solver answering every slot")
     add("--reference-solver", default=defaults.reference_solver, help="solver the gap is measured against")
+    add(
+        "--reference-budget-ms",
+        type=float,
+        default=defaults.reference_budget_ms,
+        help="time budget of each reference answer (it stops earlier at its local optimum)",
+    )
     add("--compare-every", type=int, default=defaults.compare_every, help="compare every K slots (0: never)")
     add(
         "--gap-threshold",
@@ -546,6 +552,7 @@ def _simulate(args: argparse.Namespace, client: LognnClient) -> int:
             steps=args.steps,
             solver=args.solver,
             reference_solver=args.reference_solver,
+            reference_budget_ms=args.reference_budget_ms,
             compare_every=args.compare_every,
             gap_threshold=args.gap_threshold,
             gap_window=args.gap_window,

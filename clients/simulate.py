@@ -41,6 +41,10 @@ class ControllerConfig:
     steps: int = 80
     solver: str = "lognn"
     reference_solver: str = "local-search"
+    # The reference's time budget (ms): local search stops at its local optimum well before
+    # this, so the gap does not depend on the machine's load (the service's own 0.3 s default
+    # cut it short on a busy machine, and the gap swung by 10%).
+    reference_budget_ms: float = 5000.0
     compare_every: int = 5
     gap_threshold: float = 0.10
     gap_window: int = 3
@@ -68,6 +72,8 @@ class ControllerConfig:
             raise ValueError(f"steps must be within 1..{MAX_STEPS}")
         if min(self.compare_every, self.finetune_every, self.max_finetunes, self.cooldown) < 0 or self.gap_window < 1:
             raise ValueError("compare_every, finetune_every, max_finetunes, cooldown must be >= 0, gap_window >= 1")
+        if not 0 < self.reference_budget_ms <= 600_000:
+            raise ValueError("reference_budget_ms must be within (0, 600000]")
         if not 2 <= self.min_finetune_cells <= self.finetune_cells:
             raise ValueError("min_finetune_cells must be within 2..finetune_cells")
 
@@ -274,7 +280,9 @@ class EdgeController:
 
     def _compare_with_reference(self, request: AllocateRequest, record: SlotRecord) -> None:
         try:
-            reference = self.client.allocate(request, solver=self.config.reference_solver)
+            reference = self.client.allocate(
+                request, solver=self.config.reference_solver, time_budget_ms=self.config.reference_budget_ms
+            )
         except InvalidRequest as error:
             self._compare = False
             self._note(f"comparison off: the service refused solver {self.config.reference_solver!r} ({error.message})")

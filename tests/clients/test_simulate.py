@@ -225,6 +225,18 @@ def test_controller_fine_tunes_when_the_gap_grows_and_picks_up_the_new_version()
     assert result.summary()["mean_gap_by_version"] == result.gap_by_version()
 
 
+def test_the_reference_is_asked_with_its_own_budget_and_lognn_with_none():
+    service = FakeService()
+    run_controller(service, steps=2, reference_budget_ms=1234.0, compare_refine=False)
+    budgets = {cell["solver"]: cell.get("time_budget_ms") for cell in service.bodies}
+    assert budgets == {"lognn": None, "local-search": 1234.0}
+
+
+def test_a_reference_budget_out_of_the_service_range_is_refused():
+    with pytest.raises(ValueError, match="reference_budget_ms"):
+        ControllerConfig(reference_budget_ms=0.0)
+
+
 def test_the_gap_is_reported_before_the_shift_after_it_and_after_the_publish():
     result, _ = run_controller(FakeService(), shift_at=1)
     assert result.phases() == [("before the shift", 0, 1), ("after the shift", 1, 4), ("after the publish", 4, 12)]
