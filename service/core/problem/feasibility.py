@@ -17,6 +17,7 @@ from collections.abc import Callable
 import torch
 
 from ..wording import counted
+from .compiled_check import passing_delays
 from .objective import DelayReport, evaluate, kkt_cpu_split, others_at_server, transmission_rates, user_delays
 from .physics import rate
 from .segment import segment_argmax, segment_max, segment_sum
@@ -66,12 +67,27 @@ def checked_report(
     Checked: shapes ([E] per link, [N] local); finite and non-negative values; per user
     |sum_j x_ij + x_i0 - 1| <= tol; sum_j p_ij <= p_max (1 + tol); per server
     sum_i f_ij <= f_j (1 + tol); no local share on a device without a CPU; finite delay.
-    The report is None only when the shapes do not match the scenario's.
+    The report is None only when the shapes do not match the scenario's. An answer that
+    passes is scored by the compiled kernels (:mod:`.compiled_check`, the same bits); any
+    other is checked by the tensor code below, which names what it breaks.
     """
     problems = _shape_problems(scenario, allocation)
     if problems:
         return None, problems
     allocation = allocation.to(torch.float64)
+    passed = passing_delays(scenario, allocation, tol)
+    if passed is not None:  # the compiled check's bits, for an answer that breaks nothing
+        return DelayReport(*passed), problems
+    return tensor_checked_report(scenario, allocation, tol)
+
+
+def tensor_checked_report(
+    scenario: Scenario, allocation: Allocation, tol: float = 1e-9
+) -> tuple[DelayReport, list[str]]:
+    """:func:`checked_report` in tensor operations, for a float64 ``allocation`` whose shapes
+    fit: the reference the compiled check is tested against, and the check that names what
+    an answer breaks."""
+    problems: list[str] = []
     for name in ("offload", "power", "cpu_share", "local_offload"):
         tensor = getattr(allocation, name)
         if not bool(torch.isfinite(tensor).all()):
