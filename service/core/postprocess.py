@@ -26,10 +26,7 @@ from service.core.problem import (
     LOCAL,
     Allocation,
     Batch,
-    best_snr_choice,
     denormalise,
-    fill_server_power,
-    grouped_power,
     improve,
     kkt_cpu_split,
     make_feasible,
@@ -38,6 +35,13 @@ from service.core.problem import (
     user_delays,
 )
 from service.core.problem.compiled_moves import association_totals
+from service.core.problem.compiled_post import (
+    compiled_best_snr_choice,
+    compiled_fill_server_power,
+    compiled_grouped_power,
+    compiled_one_hot_allocation,
+    network_association_start,
+)
 from service.core.problem.segment import segment_max, segment_softmax, segment_sum
 
 PIPELINES = ("paper", "kkt", "associate", "full-power", "improve", "power-control")
@@ -117,7 +121,13 @@ def rounds_for(canonical: Batch, base: int) -> torch.Tensor:
 
 
 def one_hot_allocation(canonical: Batch, choice: torch.Tensor, power: torch.Tensor) -> Allocation:
-    """The allocation of an association with per-link powers: whole tasks, KKT CPU."""
+    """The allocation of an association with per-link powers: whole tasks, KKT CPU (the
+    compiled :func:`tensor_one_hot_allocation`, the same bits)."""
+    return compiled_one_hot_allocation(canonical, choice, power)
+
+
+def tensor_one_hot_allocation(canonical: Batch, choice: torch.Tensor, power: torch.Tensor) -> Allocation:
+    """:func:`one_hot_allocation` in tensor operations (the reference of its kernel)."""
     offload, local = one_hot(canonical, choice)
     return Allocation(offload, torch.where(offload > 0, power, 0.0), kkt_cpu_split(canonical, offload), local)
 
@@ -127,14 +137,17 @@ def polish_association(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(association [U], per-link powers [E]) after the one-hot post-processing of an
     association ``choice`` [U] with candidate powers ``power`` [E] (the power each link would
-    use) by ``pipeline`` (see :func:`postprocess`); only the chosen links' powers matter."""
+    use) by ``pipeline`` (see :func:`postprocess`); only the chosen links' powers matter.
+    The power fill and control run compiled (:mod:`service.core.problem.compiled_post`):
+    the bits of :func:`service.core.problem.fill_server_power` and
+    :func:`service.core.problem.grouped_power`."""
     if pipeline == "full-power":
         return choice, canonical.per_link(canonical.p_max)
     if pipeline in ("improve", "power-control"):
         choice = improve(canonical, choice, power, rounds_for(canonical, MOVE_ROUNDS))
-    filled = fill_server_power(canonical, choice, power)
+    filled = compiled_fill_server_power(canonical, choice, power)
     if pipeline == "power-control":
-        filled = grouped_power(canonical, choice, filled, POWER_CONTROL_STEPS)
+        filled = compiled_grouped_power(canonical, choice, filled, POWER_CONTROL_STEPS)
     return choice, filled
 
 
@@ -144,8 +157,11 @@ def polish(canonical: Batch, choice: torch.Tensor, power: torch.Tensor, pipeline
 
 
 def network_association(canonical: Batch, scores: LinkOutputs, pipeline: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """(association [U], powers [E]) of a one-hot ``pipeline`` from the network's ``scores``."""
-    return polish_association(canonical, network_choice(canonical, scores), link_power(canonical, scores), pipeline)
+    """(association [U], powers [E]) of a one-hot ``pipeline`` from the network's ``scores``:
+    :func:`network_choice` at :func:`link_power`, computed in one compiled pass
+    (:func:`service.core.problem.compiled_post.network_association_start`, the same bits)."""
+    choice, power = network_association_start(canonical, scores.offload, scores.local, scores.power)
+    return polish_association(canonical, choice, power, pipeline)
 
 
 def postprocess(canonical: Batch, scores: LinkOutputs, pipeline: str = DEFAULT_PIPELINE) -> Allocation:
@@ -186,8 +202,9 @@ def floor_association(canonical: Batch) -> tuple[torch.Tensor, torch.Tensor]:
     (:func:`service.core.problem.best_snr_choice`) at full power. Cheap, deterministic, and
     never starving a user that has a usable option: a lone user on a server is at full power,
     and no choice depends on the model. (Filling each server's power to p_max, the
-    ``associate`` step, leaves full powers as they are.)"""
-    return best_snr_choice(canonical), canonical.per_link(canonical.p_max)
+    ``associate`` step, leaves full powers as they are.) The choice is computed compiled
+    (:func:`service.core.problem.compiled_post.compiled_best_snr_choice`, the same bits)."""
+    return compiled_best_snr_choice(canonical), canonical.per_link(canonical.p_max)
 
 
 def floor_allocation(canonical: Batch) -> Allocation:
