@@ -52,6 +52,7 @@ from typing import NoReturn
 
 import torch
 
+from .compiled_units import fast_canonical_values, raw_units
 from .feasibility import DELAY_LIMIT, worst_case_delays
 from .objective import DelayReport
 from .objective import scaled as _times
@@ -305,8 +306,22 @@ def _fast_normalise(batch: Batch) -> tuple[Batch, Scale] | None:
     least SAFE_LOW sqrt(SAFE_LOW) / (2e9 sqrt(SAFE_HIGH)) > 1e-130 of the CPU, so computing
     takes under 1e190 too; local computing under 1e120; every server's gains sum to under
     1e70. All far below DELAY_LIMIT, so the robust path (:func:`_robust_normalise`, tested
-    equal) would return exactly this; skipping its checks saves most of the cost.
+    equal) would return exactly this; skipping its checks saves most of the cost. On the CPU
+    the canonical values come from one compiled pass (:mod:`.compiled_units`, the bits of
+    :func:`_tensor_fast_normalise`).
     """
+    if batch.task_size.device.type != "cpu":
+        return _tensor_fast_normalise(batch)
+    values = fast_canonical_values(batch, TINY, SAFE_LOW, SAFE_HIGH)
+    if values is None:
+        return None
+    task, peak, mean_ratio, cpu, local, gain = values
+    return _fast_batch(batch, task, peak, mean_ratio, cpu, local, gain)
+
+
+def _tensor_fast_normalise(batch: Batch) -> tuple[Batch, Scale] | None:
+    """:func:`_fast_normalise` in tensor operations: the reference of its compiled kernel
+    (:mod:`.compiled_units`, the same bits), and the path of a batch on another device."""
     params = torch.cat([batch.bandwidth, batch.cycles_per_bit, batch.p_max, batch.noise_power])
     if not bool(_representable(params).all()) or not bool((batch.task_size > 0).all()):
         return None
@@ -317,6 +332,19 @@ def _fast_normalise(batch: Batch) -> tuple[Batch, Scale] | None:
     values = torch.cat([task, cpu, gain, torch.where(batch.local_cpu == 0, 1.0, local)])
     if not bool(((values >= SAFE_LOW) & (values <= SAFE_HIGH)).all()):
         return None
+    return _fast_batch(batch, task, peak, mean_ratio, cpu, local, gain)
+
+
+def _fast_batch(
+    batch: Batch,
+    task: torch.Tensor,
+    peak: torch.Tensor,
+    mean_ratio: torch.Tensor,
+    cpu: torch.Tensor,
+    local: torch.Tensor,
+    gain: torch.Tensor,
+) -> tuple[Batch, Scale]:
+    """The canonical batch and scale of the fast path, from its canonical values."""
     ones = torch.ones(batch.num_scenarios, dtype=torch.float64)
     canonical = Batch(
         task,
@@ -441,12 +469,22 @@ def denormalise(allocation: Allocation, scale: Scale) -> Allocation:
     """
     scenario = scale.link_scenario
     offload = allocation.offload.detach().to(torch.float64)
-    power = _times(allocation.power.detach().to(torch.float64), (scale.p_max[scenario],))
-    cpu = _times(
-        allocation.cpu_share.detach().to(torch.float64), (scale.cycles_per_bit[scenario], scale.bandwidth[scenario])
-    )
-    for name, canonical, value in (("power", allocation.power, power), ("cpu", allocation.cpu_share, cpu)):
-        lost = _first((canonical > 0) & ~((value > 0) & torch.isfinite(value)))
+    canonical_power = allocation.power.detach().to(torch.float64)
+    canonical_cpu = allocation.cpu_share.detach().to(torch.float64)
+    if canonical_power.device.type == "cpu":  # one compiled pass, the same bits
+        power, cpu, lost_power, lost_cpu = raw_units(
+            canonical_power, canonical_cpu, scenario, scale.p_max, scale.cycles_per_bit, scale.bandwidth
+        )
+    else:
+        power, cpu = _tensor_raw_units(canonical_power, canonical_cpu, scale)
+        lost_power, lost_cpu = (
+            _first((canonical > 0) & ~((value > 0) & torch.isfinite(value)))
+            for canonical, value in ((canonical_power, power), (canonical_cpu, cpu))
+        )
+    for name, canonical, value, lost in (
+        ("power", allocation.power, power, lost_power),
+        ("cpu", allocation.cpu_share, cpu, lost_cpu),
+    ):
         if lost is not None:
             owner = int(scenario[lost])
             index = int(scale.link_index[lost] - scale.link_offsets[owner])
@@ -468,6 +506,16 @@ def denormalise(allocation: Allocation, scale: Scale) -> Allocation:
         return out
 
     return Allocation(spread(offload), spread(power), spread(cpu), allocation.local_offload.detach().to(torch.float64))
+
+
+def _tensor_raw_units(power: torch.Tensor, cpu: torch.Tensor, scale: Scale) -> tuple[torch.Tensor, torch.Tensor]:
+    """Canonical powers and CPU shares [E'] in raw units, in tensor operations: the reference
+    of :func:`.compiled_units.raw_units` (the same bits), and the path off the CPU."""
+    scenario = scale.link_scenario
+    return (
+        _times(power, (scale.p_max[scenario],)),
+        _times(cpu, (scale.cycles_per_bit[scenario], scale.bandwidth[scenario])),
+    )
 
 
 def delay_range_error(report: DelayReport) -> NumericalRangeError | None:
