@@ -47,10 +47,30 @@ def _ldexp(mantissa, exponent):
     return math.ldexp(math.ldexp(mantissa, half), exponent - half)
 
 
+# The smallest normal float64. A product or quotient whose every intermediate is a normal
+# float64 rounds exactly as its mantissas' product does (rounding commutes with scaling by
+# powers of two there), so :func:`.objective.scaled`'s result is then the plain arithmetic's.
+_NORMAL = 2.2250738585072014e-308
+
+
+@_kernel
+def _normal(value):
+    return math.isfinite(value) and abs(value) >= _NORMAL
+
+
 @_kernel
 def _scaled(value, factor_a, factor_b, divisor_a, divisor_b):
     """value x factor_a x factor_b / (divisor_a x divisor_b) as :func:`.objective.scaled`
-    forms it: mantissas multiplied and divided in this order, exponents summed."""
+    forms it: mantissas multiplied and divided in this order, exponents summed (the plain
+    products and quotients where every intermediate is normal: the same bits, faster)."""
+    first = value * factor_a
+    second = first * factor_b
+    third = second / divisor_a
+    plain = third / divisor_b
+    if _normal(first) and _normal(second) and _normal(third) and _normal(plain):
+        return plain
+    if value == 0 and _normal(factor_a) and _normal(factor_b) and _normal(divisor_a) and _normal(divisor_b):
+        return 0.0
     mantissa, exponent = math.frexp(value)
     m, e = math.frexp(factor_a)
     mantissa, exponent = mantissa * m, exponent + e
@@ -65,7 +85,14 @@ def _scaled(value, factor_a, factor_b, divisor_a, divisor_b):
 
 @_kernel
 def _scaled_one(value, factor, divisor):
-    """value x factor / divisor as :func:`.objective.scaled` forms it with one of each."""
+    """value x factor / divisor as :func:`.objective.scaled` forms it with one of each (the
+    plain arithmetic where every intermediate is normal, as :func:`_scaled`)."""
+    first = value * factor
+    plain = first / divisor
+    if _normal(first) and _normal(plain):
+        return plain
+    if value == 0 and _normal(factor) and _normal(divisor):
+        return 0.0
     mantissa, exponent = math.frexp(value)
     m, e = math.frexp(factor)
     mantissa, exponent = mantissa * m, exponent + e
@@ -76,7 +103,15 @@ def _scaled_one(value, factor, divisor):
 
 @_kernel
 def _scaled_cpu(share, cycles_per_bit, task, speed):
-    """share x c x d / speed as :func:`.objective.scaled` forms it (two factors, one divisor)."""
+    """share x c x d / speed as :func:`.objective.scaled` forms it (two factors, one divisor;
+    the plain arithmetic where every intermediate is normal, as :func:`_scaled`)."""
+    first = share * cycles_per_bit
+    second = first * task
+    plain = second / speed
+    if _normal(first) and _normal(second) and _normal(plain):
+        return plain
+    if share == 0 and _normal(cycles_per_bit) and _normal(task) and _normal(speed):
+        return 0.0
     mantissa, exponent = math.frexp(share)
     m, e = math.frexp(cycles_per_bit)
     mantissa, exponent = mantissa * m, exponent + e
@@ -170,6 +205,10 @@ def _user_delays(link_user, task, local_cpu, bandwidth, cycles_per_bit, offload,
     computing = np.zeros(users, np.float64)
     for link in range(links):
         user, share = link_user[link], offload[link]
+        if not share > 0:
+            transmission[user] += 0.0  # no share, no delay (the sums keep torch's order)
+            computing[user] += 0.0
+            continue
         own = task[user]
         sent = _scaled(share, own, LN2, bandwidth, log_term[link])
         transmission[user] += _share_delay(share, sent, log_term[link])

@@ -19,7 +19,7 @@ import numba
 import numpy as np
 import torch
 
-from .compiled_check import _ldexp
+from .compiled_check import _ldexp, _normal
 from .types import Batch
 
 _kernel = numba.njit(cache=True, error_model="numpy", nogil=True)
@@ -27,7 +27,14 @@ _kernel = numba.njit(cache=True, error_model="numpy", nogil=True)
 
 @_kernel
 def _divided_twice(value, first, second):
-    """value / (first x second) as :func:`.objective.scaled` forms it with two divisors."""
+    """value / (first x second) as :func:`.objective.scaled` forms it with two divisors (the
+    plain quotients where every intermediate is normal: the same bits, see :mod:`.compiled_check`)."""
+    once = value / first
+    plain = once / second
+    if _normal(once) and _normal(plain):
+        return plain
+    if value == 0 and _normal(first) and _normal(second):
+        return 0.0
     mantissa, exponent = math.frexp(value)
     m, e = math.frexp(first)
     mantissa, exponent = mantissa / m, exponent - e
@@ -38,7 +45,14 @@ def _divided_twice(value, first, second):
 
 @_kernel
 def _times_over(value, factor, divisor):
-    """value x factor / divisor as :func:`.objective.scaled` forms it."""
+    """value x factor / divisor as :func:`.objective.scaled` forms it (plain where every
+    intermediate is normal)."""
+    once = value * factor
+    plain = once / divisor
+    if _normal(once) and _normal(plain):
+        return plain
+    if value == 0 and _normal(factor) and _normal(divisor):
+        return 0.0
     mantissa, exponent = math.frexp(value)
     m, e = math.frexp(factor)
     mantissa, exponent = mantissa * m, exponent + e
@@ -49,7 +63,12 @@ def _times_over(value, factor, divisor):
 
 @_kernel
 def _times_once(value, factor):
-    """value x factor as :func:`.objective.scaled` forms it."""
+    """value x factor as :func:`.objective.scaled` forms it (plain where the product is normal)."""
+    plain = value * factor
+    if _normal(plain):
+        return plain
+    if value == 0 and _normal(factor):
+        return 0.0
     mantissa, exponent = math.frexp(value)
     m, e = math.frexp(factor)
     return _ldexp(mantissa * m, exponent + e)
@@ -57,7 +76,14 @@ def _times_once(value, factor):
 
 @_kernel
 def _times_twice(value, first, second):
-    """value x first x second as :func:`.objective.scaled` forms it."""
+    """value x first x second as :func:`.objective.scaled` forms it (plain where every
+    intermediate is normal)."""
+    once = value * first
+    plain = once * second
+    if _normal(once) and _normal(plain):
+        return plain
+    if value == 0 and _normal(first) and _normal(second):
+        return 0.0
     mantissa, exponent = math.frexp(value)
     m, e = math.frexp(first)
     mantissa, exponent = mantissa * m, exponent + e

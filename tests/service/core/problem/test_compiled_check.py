@@ -132,3 +132,31 @@ def test_extreme_units_keep_the_bits():
         assert fast is None
     else:
         assert fast is not None and torch.equal(fast[0], report.transmission) and torch.equal(fast[1], report.computing)
+
+
+def test_the_scaled_helpers_give_scaleds_bits_across_float64s_range():
+    # Plain arithmetic where every intermediate is normal, mantissas and exponents elsewhere:
+    # both must be objective.scaled's bits, subnormal and overflowing results included.
+    from service.core.problem.compiled_check import _scaled, _scaled_cpu, _scaled_one
+    from service.core.problem.compiled_units import _divided_twice, _times_once, _times_over, _times_twice
+    from service.core.problem.objective import scaled
+
+    generator = torch.Generator().manual_seed(3)
+    size = 4000
+    exponents = torch.randint(-330, 330, (5, size), generator=generator).to(torch.float64)
+    values = torch.rand(5, size, generator=generator, dtype=torch.float64) * 10.0**exponents
+    values[0, ::9] = 0.0
+    v, a, b, c, d = values
+    helpers = [
+        (_scaled, (v, a, b, c, d), scaled(v, (a, b), (c, d))),
+        (_scaled_one, (v, a, b), scaled(v, (a,), (b,))),
+        (_scaled_cpu, (v, a, b, c), scaled(v, (a, b), (c,))),
+        (_divided_twice, (v, a, b), scaled(v, (), (a, b))),
+        (_times_over, (v, a, b), scaled(v, (a,), (b,))),
+        (_times_once, (v, a), scaled(v, (a,))),
+        (_times_twice, (v, a, b), scaled(v, (a, b))),
+    ]
+    for helper, operands, expected in helpers:
+        got = torch.tensor([helper(*(float(x[i]) for x in operands)) for i in range(size)], dtype=torch.float64)
+        nan = expected.isnan()  # 0 x inf, inf / inf: NaN in both
+        assert torch.equal(got.isnan(), nan) and torch.equal(got[~nan], expected[~nan]), helper
