@@ -314,6 +314,8 @@ class Allocation:
 
     def scenario(self, batch: Batch, index: int) -> Allocation:
         """The part of a batch allocation that belongs to scenario ``index``."""
+        if batch.num_scenarios == 1 and index == 0:  # the whole of it (what four slices would view)
+            return self
         u0, u1 = int(batch.user_offsets[index]), int(batch.user_offsets[index + 1])
         e0, e1 = int(batch.link_offsets[index]), int(batch.link_offsets[index + 1])
         return Allocation(self.offload[e0:e1], self.power[e0:e1], self.cpu_share[e0:e1], self.local_offload[u0:u1])

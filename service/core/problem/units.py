@@ -531,6 +531,12 @@ def delay_range_error(report: DelayReport) -> NumericalRangeError | None:
     delay = report.per_user
     if delay.numel() == 0:
         return None
+    values = delay.detach().numpy() if delay.device.type == "cpu" else None
+    # The common case in a few numpy operations (each a tenth of a torch one's overhead): every
+    # delay finite and at least DELAY_FLOOR, and small enough that no order of summing them
+    # can overflow; anything else is judged below.
+    if values is not None and bool((values >= DELAY_FLOOR).all()) and float(values.max()) * values.size < 1e307:
+        return None
     overflow = _first(~torch.isfinite(delay))
     if overflow is not None:
         return NumericalRangeError(
