@@ -21,6 +21,7 @@ import torch
 
 from model_store import ModelStore, StoreError
 from service.core.data import paper_scenario
+from service.core.evaluation import check
 from service.core.model import LOGNN
 from service.infra.metrics import Metrics
 from service.infra.settings import Settings
@@ -178,7 +179,9 @@ class ModelHolder:
         for users, servers in self.settings.warmup_sizes:
             request = SolveRequest(paper_scenario(users, servers, generator))
             for _ in range(WARMUP_ROUNDS):
-                lognn.solve(request, model)
+                # The answer's exact check too: its kernels compile (or load from numba's
+                # cache) here, before readiness, not on the first request.
+                check(request.scenario, lognn.solve(request, model).allocation)
 
     def _serve(self, version: str, model: LOGNN, manifest: dict) -> None:
         self.serving = Serving(version, model.to(self.device).eval(), manifest)
