@@ -222,7 +222,13 @@ def _user_delays(link_user, task, local_cpu, bandwidth, cycles_per_bit, offload,
 
 
 def _array(tensor: torch.Tensor, dtype: type) -> np.ndarray:
-    return np.ascontiguousarray(tensor.detach().cpu().numpy(), dtype=dtype)
+    """``tensor`` as a C-contiguous numpy array of ``dtype``: a view of a CPU tensor where it
+    already is one (the common case, without detach and cpu's overhead), else a copy."""
+    try:
+        array = tensor.numpy()
+    except (RuntimeError, TypeError):  # it requires grad, or lives on another device
+        array = tensor.detach().cpu().numpy()
+    return array if array.dtype == dtype and array.flags.c_contiguous else np.ascontiguousarray(array, dtype=dtype)
 
 
 def passing_delays(scenario: Scenario, allocation: Allocation, tol: float) -> tuple[torch.Tensor, torch.Tensor] | None:

@@ -374,7 +374,13 @@ def _improve(
 
 
 def _array(tensor: torch.Tensor, dtype: type) -> np.ndarray:
-    return np.ascontiguousarray(tensor.detach().cpu().numpy(), dtype=dtype)
+    """``tensor`` as a C-contiguous numpy array of ``dtype``: a view of a CPU tensor where it
+    already is one (the common case, without detach and cpu's overhead), else a copy."""
+    try:
+        array = tensor.numpy()
+    except (RuntimeError, TypeError):  # it requires grad, or lives on another device
+        array = tensor.detach().cpu().numpy()
+    return array if array.dtype == dtype and array.flags.c_contiguous else np.ascontiguousarray(array, dtype=dtype)
 
 
 def _inputs(batch: Batch, choice: torch.Tensor, link_power: torch.Tensor) -> tuple[list, list]:

@@ -42,7 +42,13 @@ _kernel = numba.njit(cache=True, error_model="numpy", nogil=True)
 
 
 def _array(tensor: torch.Tensor, dtype: type) -> np.ndarray:
-    return np.ascontiguousarray(tensor.detach().cpu().numpy(), dtype=dtype)
+    """``tensor`` as a C-contiguous numpy array of ``dtype``: a view of a CPU tensor where it
+    already is one (the common case, without detach and cpu's overhead), else a copy."""
+    try:
+        array = tensor.numpy()
+    except (RuntimeError, TypeError):  # it requires grad, or lives on another device
+        array = tensor.detach().cpu().numpy()
+    return array if array.dtype == dtype and array.flags.c_contiguous else np.ascontiguousarray(array, dtype=dtype)
 
 
 def _back(array: np.ndarray, like: torch.Tensor) -> torch.Tensor:
