@@ -73,12 +73,12 @@ def _soft_arguments(link_user, offload_score, local_score, has_local):
     peak = np.full(users, -math.inf)
     for link in range(links):
         user = link_user[link]
-        if offload_score[link] > peak[user]:
-            peak[user] = offload_score[link]
+        if offload_score[link] > peak[user] or math.isnan(offload_score[link]):
+            peak[user] = offload_score[link]  # NaN propagates, as torch's amax and maximum
     local_argument = np.empty(users, np.float64)
     for user in range(users):
         own = local_score[user] if has_local[user] else -math.inf
-        if own > peak[user]:
+        if (own > peak[user] or math.isnan(own)) and not math.isnan(peak[user]):
             peak[user] = own
         if peak[user] < -1e30:
             peak[user] = -1e30
@@ -110,8 +110,8 @@ def _network_choice(link_user, link_scenario, has_local, link_weight, local_exp,
     for link in range(links):
         user = link_user[link]
         share[link] = link_weight[link] / total[user]
-        if share[link] > peak[user]:
-            peak[user] = share[link]
+        if (share[link] > peak[user] or math.isnan(share[link])) and not math.isnan(peak[user]):
+            peak[user] = share[link]  # NaN propagates, as torch's amax
     for user in range(users):
         if peak[user] == -math.inf:
             peak[user] = 0.0  # segment_max's empty value

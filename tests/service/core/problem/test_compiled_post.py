@@ -113,3 +113,13 @@ def test_every_user_local_leaves_no_member_to_control():
     power = random_power(batch, 0)
     assert same(compiled_grouped_power(batch, choice, power, 10), grouped_power(batch, choice, power, 10))
     assert same(compiled_fill_server_power(batch, choice, power), fill_server_power(batch, choice, power))
+
+
+def test_nan_scores_choose_as_the_tensor_version_does():
+    _, batch = BATCHES[0]
+    scores = random_scores(batch, 5)
+    for field in ("offload", "local"):
+        getattr(scores, field)[::5] = float("nan")
+    choice, power = network_association_start(batch, scores.offload, scores.local, scores.power)
+    assert same(choice, network_choice(batch, scores))
+    assert same(power, link_power(batch, scores))
