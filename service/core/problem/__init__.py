@@ -5,7 +5,10 @@ the data types (:mod:`.types`), segment reductions (:mod:`.segment`), the rate a
 link (:mod:`.physics`), the exact objective and its training relaxation (:mod:`.objective`),
 the feasibility check and repair (:mod:`.feasibility`), the power fill and per-server power
 control (:mod:`.power`), single-user moves (:mod:`.moves`, run by :mod:`.compiled_moves`) and
-the unit normalisation (:mod:`.units`). Training, the
+the unit normalisation (:mod:`.units`). The serving path's steps run as compiled kernels with
+the same bits as the tensor code they stand in for: :mod:`.compiled_units` (normalisation),
+:mod:`.compiled_post` (the default pipeline around its moves and power control, the floor),
+:mod:`.compiled_check` (the exact check of a passing answer). Training, the
 solvers, the benchmarks and the HTTP API all call these functions, so a predicted delay is
 the delay. Every cost is linear in links (times a server's load where exactness needs it).
 """
