@@ -321,6 +321,9 @@ class Allocation:
         return Allocation(self.offload[e0:e1], self.power[e0:e1], self.cpu_share[e0:e1], self.local_offload[u0:u1])
 
     def to(self, dtype: torch.dtype = torch.float64) -> Allocation:
-        return Allocation(
-            *(t.detach().to("cpu", dtype) for t in (self.offload, self.power, self.cpu_share, self.local_offload))
-        )
+        """Detached CPU tensors of ``dtype``: the allocation itself when it already is that
+        (the serving path converts an answer on its way to the check more than once)."""
+        tensors = (self.offload, self.power, self.cpu_share, self.local_offload)
+        if all(t.dtype == dtype and t.device.type == "cpu" and not t.requires_grad for t in tensors):
+            return self
+        return Allocation(*(t.detach().to("cpu", dtype) for t in tensors))
