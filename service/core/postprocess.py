@@ -19,6 +19,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from service.core.model import LOGNN, LinkOutputs
@@ -116,8 +117,10 @@ def paper_allocation(canonical: Batch, scores: LinkOutputs) -> Allocation:
 def rounds_for(canonical: Batch, base: int) -> torch.Tensor:
     """[B] move rounds per scenario: ``base`` per ROUND_USERS users, at most MAX_ROUNDS. Per
     scenario, so a cell gets the same rounds (and answer) alone or batched with bigger ones."""
-    users = (canonical.user_offsets[1:] - canonical.user_offsets[:-1]).to(torch.float64)
-    return torch.ceil(base * torch.clamp(users / ROUND_USERS, min=1.0)).to(torch.int64).clamp(max=MAX_ROUNDS)
+    # In numpy: the same float64 operations as torch's, without its per-operation overhead.
+    users = np.diff(canonical.user_offsets.cpu().numpy()).astype(np.float64)
+    rounds = np.ceil(base * np.maximum(users / ROUND_USERS, 1.0)).astype(np.int64)
+    return torch.from_numpy(np.minimum(rounds, MAX_ROUNDS))
 
 
 def one_hot_allocation(canonical: Batch, choice: torch.Tensor, power: torch.Tensor) -> Allocation:

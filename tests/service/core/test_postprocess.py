@@ -216,3 +216,18 @@ def test_an_observed_decision_names_each_stage_once_and_answers_the_same(model, 
     for name in ("offload", "power", "cpu_share", "local_offload"):
         assert torch.equal(getattr(observed.allocation, name), getattr(plain.allocation, name))
     assert observed.source == plain.source
+
+
+def test_rounds_for_is_the_torch_formula():
+    # rounds_for runs in numpy; the same float64 operations as the torch formula it replaced.
+    from types import SimpleNamespace
+
+    from service.core.postprocess import MAX_ROUNDS, MOVE_ROUNDS, ROUND_USERS, rounds_for
+
+    counts = torch.tensor([0, 1, 5, 89, 90, 91, 179, 180, 181, 359, 360, 361, 4000, 10**6])
+    offsets = torch.cat([torch.zeros(1, dtype=torch.int64), torch.cumsum(counts, 0)])
+    users = counts.to(torch.float64)
+    for base in (1, 3, MOVE_ROUNDS):
+        expected = torch.ceil(base * torch.clamp(users / ROUND_USERS, min=1.0)).to(torch.int64).clamp(max=MAX_ROUNDS)
+        got = rounds_for(SimpleNamespace(user_offsets=offsets), base)
+        assert got.dtype == torch.int64 and torch.equal(got, expected)
