@@ -13,7 +13,7 @@ from tests.service.core.problem.cells import random_batch, random_shares
 
 
 def family_cells(seed: int) -> list[Scenario]:
-    """One cell of every family (the smallest size each allows), with and without local CPUs."""
+    """Two small cells of every family (4 servers where it allows), one with local CPUs, and one in real units."""
     generator = torch.Generator().manual_seed(seed)
     cells = []
     for family in FAMILIES.values():
