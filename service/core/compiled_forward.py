@@ -25,12 +25,25 @@ model (x / 0 is inf as in torch). Cost: O(U + S + E) per stage, times the layer 
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numba
 import numpy as np
 import torch
+from torch import nn
 
-from .model import COUNT_BOUND, COUNT_SCALE, LOG_BOUND, LOG_SCALE, LOGIT_BOUND, LOGNN, LinkOutputs, LOGNNConfig
+from .model import (
+    COUNT_BOUND,
+    COUNT_SCALE,
+    LOG_BOUND,
+    LOG_SCALE,
+    LOGIT_BOUND,
+    LOGNN,
+    BipartiteAttention,
+    LinkOutputs,
+    LOGNNConfig,
+    NodeEncoder,
+)
 from .problem.physics import LN2
 from .problem.types import Batch
 
@@ -210,12 +223,12 @@ def _regime_features(
     for link in range(links):
         user, server = link_user[link], link_server[link]
         regret[link] = log_lone[link] - log_least[user]
-        best = 1.0 if regret[link] == _F32_ZERO else 0.0
-        is_best[link] = best
+        flag = 1.0 if regret[link] == _F32_ZERO else 0.0
+        is_best[link] = flag
         heard[0, server] += snr64[link]
-        heard[1, server] += snr64[link] * best
-        heard[2, server] += np.float64(root[user]) * best
-        heard[3, server] += best
+        heard[1, server] += snr64[link] * flag
+        heard[2, server] += np.float64(root[user]) * flag
+        heard[3, server] += flag
         if log_snr[link] > server_best_snr[server]:
             server_best_snr[server] = log_snr[link]
 
@@ -466,7 +479,9 @@ def _network(
     width = encode_user[2].shape[1]
     nodes = np.empty((users + servers, width), np.float32)
     _encode(user_features, encode_user[0], encode_user[1], encode_user[2], encode_user[3], slope, nodes, 0)
-    _encode(server_features, encode_server[0], encode_server[1], encode_server[2], encode_server[3], slope, nodes, users)
+    _encode(
+        server_features, encode_server[0], encode_server[1], encode_server[2], encode_server[3], slope, nodes, users
+    )
 
     # Every round's link logit terms: row 2 r the user side, 2 r + 1 the server side. Link
     # quantities are feature-major [D, E], so every inner loop runs along contiguous links.
@@ -513,7 +528,7 @@ def _weights(tensor: torch.Tensor, transpose: bool = False) -> np.ndarray:
     return np.ascontiguousarray((values.T if transpose else values).numpy())
 
 
-def _linear(layer: torch.nn.Linear) -> tuple[np.ndarray, np.ndarray]:
+def _linear(layer: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
     return _weights(layer.weight, transpose=True), _weights(layer.bias)
 
 
@@ -558,23 +573,22 @@ class CompiledForward:
         self.config = config
         self.slope = np.float32(config.negative_slope)
 
-        def encoder(module: torch.nn.Module) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-            first, second = module.net[0], module.net[2]
-            return (*_linear(first), *_linear(second))
+        def encoder(module: NodeEncoder) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            return (*_linear(cast(nn.Linear, module.net[0])), *_linear(cast(nn.Linear, module.net[2])))
+
+        def attention(module: BipartiteAttention) -> tuple[np.ndarray, ...]:
+            return (
+                _weights(module.score.weight, transpose=True),
+                *_linear(cast(nn.Linear, module.update[0])),
+                *_linear(cast(nn.Linear, module.update[2])),
+                _weights(module.norm.weight),
+                _weights(module.norm.bias),
+            )
 
         self.encode_user = encoder(model.encode_user)
         self.encode_server = encoder(model.encode_server)
         self.link_score = _weights(model.link_score.weight), _weights(model.link_score.bias)
-        self.rounds = tuple(
-            (
-                _weights(attention.score.weight, transpose=True),
-                *_linear(attention.update[0]),
-                *_linear(attention.update[2]),
-                _weights(attention.norm.weight),
-                _weights(attention.norm.bias),
-            )
-            for attention in model.rounds
-        )
+        self.rounds = tuple(attention(cast(BipartiteAttention, module)) for module in model.rounds)
         self.head_nodes = _linear(model.head.from_nodes)
         self.head_link = _weights(model.head.from_link.weight)
         self.head_out = _weights(model.head.out.weight), _weights(model.head.out.bias)

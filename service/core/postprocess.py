@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol, TypeAlias
 
 import torch
 
@@ -61,9 +62,24 @@ FLOOR = "best-snr floor"
 DECIDE_STAGES = ("normalise", "forward", "post-processing", "denormalise")
 
 
-def link_scores(model: LOGNN, canonical: Batch) -> LinkOutputs:
+class LinkScorer(Protocol):
+    """An inference engine of a model: the :class:`LinkOutputs` of a canonical-unit batch,
+    float64 on the CPU, as :func:`link_scores` gives for the model itself (e.g.
+    :class:`service.core.compiled_forward.CompiledForward`)."""
+
+    def scores(self, canonical: Batch) -> LinkOutputs: ...
+
+
+# What answers a decision: the torch model itself, or an inference engine built from it.
+Scorer: TypeAlias = LOGNN | LinkScorer
+
+
+def link_scores(model: Scorer, canonical: Batch) -> LinkOutputs:
     """Run ``model`` on a canonical-unit batch (cast to the model's dtype and device); the
-    scores come back as float64 on the batch's device, where the post-processing runs."""
+    scores come back as float64 on the batch's device, where the post-processing runs. An
+    inference engine (:class:`LinkScorer`) answers through its own ``scores``."""
+    if not isinstance(model, LOGNN):
+        return model.scores(canonical)
     parameter = next(model.parameters())
     scores = model(canonical.to(parameter.dtype, device=parameter.device))
     return LinkOutputs(*(score.to(canonical.gain.device, torch.float64) for score in scores))
@@ -256,7 +272,7 @@ def _merge(canonical: Batch, take: torch.Tensor, first: Allocation, second: Allo
 
 
 def decide(
-    model: LOGNN,
+    model: Scorer,
     batch: Batch,
     pipeline: str = DEFAULT_PIPELINE,
     floor: bool = True,
@@ -265,6 +281,9 @@ def decide(
     """Feasible allocation of a raw-unit float64 batch, in the batch's own units; with
     ``floor`` never worse on the exact objective than the safety floor
     (:func:`floor_allocation`). Benchmarks turn the floor off to show what a pipeline alone buys.
+
+    ``model`` is the torch model or an inference engine of it (:data:`Scorer`): the serving
+    path passes the compiled forward (:mod:`service.core.compiled_forward`).
 
     ``stage_done``, when given, is called with the name of each of :data:`DECIDE_STAGES` as
     that stage ends, so ``lognn bench profile`` times this very code; it cannot change the answer.
@@ -297,6 +316,6 @@ def _unobserved(stage: str) -> None:
     """The stage callback of an unobserved :func:`decide`: nothing to record."""
 
 
-def allocate(model: LOGNN, batch: Batch, pipeline: str = DEFAULT_PIPELINE, floor: bool = True) -> Allocation:
+def allocate(model: Scorer, batch: Batch, pipeline: str = DEFAULT_PIPELINE, floor: bool = True) -> Allocation:
     """Feasible allocation of a raw-unit float64 batch, in the batch's own units (see :func:`decide`)."""
     return decide(model, batch, pipeline, floor).allocation

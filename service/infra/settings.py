@@ -38,6 +38,11 @@ class Settings(BaseSettings):
         "(default: $XDG_STATE_HOME/lognn/store, seeded from the shipped versions at first use)",
     )
     device: Literal["cpu", "cuda", "auto"] = "cpu"
+    inference: Literal["compiled", "torch"] = Field(
+        "compiled",
+        description="what runs the lognn forward pass: the compiled (numba) engine, built once per loaded "
+        "model version where it covers the model on the CPU, or the torch model (training always uses torch)",
+    )
 
     torch_threads: int = Field(1, ge=1, description="torch intra-op threads per /allocate solver thread")
     solver_workers: int = Field(2, ge=1, description="threads that run solvers off the event loop")

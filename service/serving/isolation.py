@@ -36,6 +36,7 @@ import torch
 
 from service.core.data import paper_scenario
 from service.core.model import LOGNN
+from service.core.postprocess import Scorer
 from service.core.problem import Allocation, NumericalRangeError
 from service.infra import lifeline
 from service.serving.admission import Admission, Overloaded
@@ -96,7 +97,7 @@ def _process_model(version: str | None) -> LOGNN | None:
     return models[version]
 
 
-def solve_request(request: SolveRequest, model: LOGNN | None = None) -> Outcome:
+def solve_request(request: SolveRequest, model: Scorer | None = None) -> Outcome:
     """Solve ``request`` (in a solver process, or on a thread with the server's ``model``)."""
     spec = SOLVERS[request.solver]
     if spec.needs_model and model is None:
@@ -198,7 +199,7 @@ class SolverPool:
                 for _ in range(self.admissions[solver].limit):
                     pool.submit(warm_up_process, solver, model_version).add_done_callback(_log_failed_warm_up)
 
-    async def solve(self, request: SolveRequest, model_for_threads: Callable[[], LOGNN | None]) -> Outcome:
+    async def solve(self, request: SolveRequest, model_for_threads: Callable[[], Scorer | None]) -> Outcome:
         """Run ``request`` within its solver's limit; raises :class:`Overloaded` when its queue
         is full or its wait runs out, :class:`SolverCrashed` when the solver process died."""
         solver = request.solver

@@ -6,6 +6,10 @@ back to the classical one. Every process then follows the store's active pointer
 (:meth:`ModelHolder.follow_pointer`, every ``watch_interval_s``): a version activated elsewhere
 is loaded and warmed up on the watcher thread while the old one keeps answering, then swapped
 in as a whole. A request may pin another version, loaded once and kept in a bounded cache.
+
+Each loaded version answers through its inference engine (``LOGNN_INFERENCE``): by default the
+compiled forward pass (:mod:`service.core.compiled_forward`), built and compiled once per
+loaded version, where it covers the model's config on the CPU; otherwise the torch model.
 """
 
 from __future__ import annotations
@@ -20,8 +24,10 @@ from dataclasses import dataclass
 import torch
 
 from model_store import ModelStore, StoreError
+from service.core.compiled_forward import CompiledForward, supports
 from service.core.data import paper_scenario
 from service.core.model import LOGNN
+from service.core.postprocess import Scorer
 from service.infra.metrics import Metrics
 from service.infra.settings import Settings
 from service.solvers import SOLVERS, SolveRequest
@@ -33,11 +39,14 @@ WARMUP_ROUNDS = 2
 
 @dataclass(frozen=True)
 class Serving:
-    """The model answering /allocate; replaced as a whole on activation."""
+    """The model answering /allocate; replaced as a whole on activation. ``engine`` is what
+    runs its forward pass for the model solvers (:func:`inference_engine`); ``model`` stays
+    the torch model (fine-tuning starts from it)."""
 
     version: str
     model: LOGNN
     manifest: dict
+    engine: Scorer
 
 
 class UnknownModelVersion(LookupError):
@@ -50,6 +59,22 @@ def resolve_device(setting: str) -> torch.device:
     if setting == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("LOGNN_DEVICE=cuda but torch sees no CUDA device")
     return torch.device(setting)
+
+
+def inference_engine(model: LOGNN, setting: str) -> Scorer:
+    """What answers for an eval-mode ``model``: with ``setting`` "compiled", a
+    :class:`CompiledForward` of it, compiled here (numba's disk cache makes that a load after the
+    first time), where it covers the model (a supported config, float32 on the CPU); otherwise
+    the model itself."""
+    parameter = next(model.parameters())
+    if setting != "compiled" or parameter.device.type != "cpu" or parameter.dtype != torch.float32:
+        return model
+    if not supports(model.config):
+        log.info("the compiled forward does not cover %s; the torch model answers", model.config)
+        return model
+    engine = CompiledForward(model)
+    engine.warm_up()
+    return engine
 
 
 def _as_lognn(version: str, model: torch.nn.Module) -> LOGNN:
@@ -96,11 +121,11 @@ class ModelHolder:
             log.error("no model to serve (%s); /allocate answers with %s", error, fallback_solver)
             self.start_watching()
             return
-        model = _as_lognn(loaded.version, loaded.model)
-        self._serve(loaded.version, model, loaded.manifest)
-        self.not_ready_reason = "the model is warming up"
         started = time.perf_counter()
-        self._warm_up(model)
+        serving = self._prepare(loaded.version, _as_lognn(loaded.version, loaded.model), loaded.manifest)
+        self._serve(serving)
+        self.not_ready_reason = "the model is warming up"
+        self._warm_up(serving)
         self._become_ready()
         log.info(
             "model version %s loaded and warmed up in %.2f s",
@@ -152,12 +177,12 @@ class ModelHolder:
             )
             return False
         started = time.perf_counter()
-        model = _as_lognn(pointer, loaded.model)
-        self._warm_up(model)
+        serving = self._prepare(loaded.version, _as_lognn(pointer, loaded.model), loaded.manifest)
+        self._warm_up(serving)
         with self._activation:
             if self.store.active_version() != pointer:
                 return False  # moved on while this one loaded: the next poll follows
-            self._serve(loaded.version, model, loaded.manifest)
+            self._serve(serving)
             self._become_ready()
         log.info(
             "followed the active pointer to model version %s (loaded and warmed up in %.2f s)",
@@ -172,29 +197,34 @@ class ModelHolder:
             self.ready = True
             self.metrics.ready.set(1)
 
-    def _warm_up(self, model: LOGNN) -> None:
+    def _warm_up(self, serving: Serving) -> None:
         generator = torch.Generator().manual_seed(0)
         lognn = SOLVERS["lognn"]
         for users, servers in self.settings.warmup_sizes:
             request = SolveRequest(paper_scenario(users, servers, generator))
             for _ in range(WARMUP_ROUNDS):
-                lognn.solve(request, model)
+                lognn.solve(request, serving.engine)
 
-    def _serve(self, version: str, model: LOGNN, manifest: dict) -> None:
-        self.serving = Serving(version, model.to(self.device).eval(), manifest)
-        self.metrics.set_active(version, manifest)
+    def _prepare(self, version: str, model: LOGNN, manifest: dict) -> Serving:
+        """A loaded version made ready to answer: on the device, in eval mode, with its engine."""
+        model = model.to(self.device).eval()
+        return Serving(version, model, manifest, inference_engine(model, self.settings.inference))
+
+    def _serve(self, serving: Serving) -> None:
+        self.serving = serving
+        self.metrics.set_active(serving.version, serving.manifest)
 
     def activate(self, version: str) -> Serving:
         """Load ``version``, point the store at it and serve it (raises StoreError)."""
         # One activation at a time, so the store's pointer and the served model agree.
         with self._activation:
             loaded = self.store.load(version)
-            model = _as_lognn(version, loaded.model)
+            prepared = self._prepare(loaded.version, _as_lognn(version, loaded.model), loaded.manifest)
             self.store.activate(version)
             self._followed_pointer = version
-            self._serve(loaded.version, model, loaded.manifest)
+            self._serve(prepared)
             if not self.ready:
-                self._warm_up(model)
+                self._warm_up(prepared)
                 self._become_ready()
             serving = self.serving
         log.info("serving model version %s", version, extra={"model_version": version})
@@ -231,7 +261,7 @@ class ModelHolder:
             raise UnknownModelVersion(f"the store has no good model version {version!r}: {error}") from None
         if not isinstance(loaded.model, LOGNN):
             raise UnknownModelVersion(f"model version {version!r} is not a LOGNN")
-        pinned = Serving(loaded.version, loaded.model.to(self.device).eval(), loaded.manifest)
+        pinned = self._prepare(loaded.version, loaded.model, loaded.manifest)
         with self._pinned_lock:
             self._pinned[version] = pinned
             while len(self._pinned) > self.settings.pinned_models:

@@ -123,7 +123,7 @@ class SolveService:
         if not spec.normalises:
             normalise(request.scenario.as_batch())  # raises NumericalRangeError as the other solvers do
         sent = self._for_solver(spec, request, serving)
-        outcome = await self.pool.solve(sent, lambda: serving.model if serving else None)
+        outcome = await self.pool.solve(sent, lambda: serving.engine if serving else None)
         allocation = unpack_allocation(outcome.allocation)
         solution, measurement = self._checked(
             spec, request.scenario, serving, allocation, outcome.elapsed_s, outcome.pipeline
@@ -147,7 +147,7 @@ class SolveService:
         started = time.perf_counter()
         batch = collate([request.scenario for request in requests])
         try:
-            decision = decide(serving.model, batch) if serving is not None else None
+            decision = decide(serving.engine, batch) if serving is not None else None
         except NumericalRangeError:
             decision = None
         if decision is None or serving is None:
@@ -211,7 +211,7 @@ class SolveService:
         started = time.perf_counter()
         if not spec.normalises:
             normalise(request.scenario.as_batch())  # raises NumericalRangeError as the other solvers do
-        answer = spec.solve(self._for_solver(spec, request, serving), serving.model if serving else None)
+        answer = spec.solve(self._for_solver(spec, request, serving), serving.engine if serving else None)
         elapsed = time.perf_counter() - started
         return self._checked(spec, request.scenario, serving, answer.allocation, elapsed, answer.pipeline)
 

@@ -9,7 +9,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from service.core.model import LOGNN
+from service.core.postprocess import Scorer
 from service.core.problem import Allocation, Scenario
 from service.core.problem.arrays import scenario_arrays, scenario_from_arrays
 
@@ -64,7 +64,7 @@ class SolverAnswer:
 
 
 class SolveFn(Protocol):
-    def __call__(self, request: SolveRequest, model: LOGNN | None = None) -> SolverAnswer: ...
+    def __call__(self, request: SolveRequest, model: Scorer | None = None) -> SolverAnswer: ...
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ class SolverSpec:
     normalises: bool = False
 
 
-def require_model(model: LOGNN | None, name: str) -> LOGNN:
+def require_model(model: Scorer | None, name: str) -> Scorer:
     """The model, or a clear error for a model solver called without one."""
     if model is None:
         raise RuntimeError(f"the {name} solver needs a loaded model")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from service.core.model import LOGNN
+from service.core.postprocess import Scorer
 from service.core.problem import Allocation, Scenario
 
 from .base import SolverAnswer, SolveRequest, SolverSpec
@@ -26,7 +26,7 @@ def equal_split_allocation(scenario: Scenario) -> Allocation:
     return Allocation(offload, power, cpu, has_local / options)
 
 
-def _solve(request: SolveRequest, model: LOGNN | None = None) -> SolverAnswer:
+def _solve(request: SolveRequest, model: Scorer | None = None) -> SolverAnswer:
     return SolverAnswer(equal_split_allocation(request.scenario))
 
 

@@ -9,14 +9,14 @@ warm start it was given.
 from __future__ import annotations
 
 from service.core.evaluation import check
-from service.core.model import LOGNN
+from service.core.postprocess import Scorer
 from service.solvers.genetic import ga_allocation
 
 from .base import SolverAnswer, SolveRequest, SolverSpec
 from .local_search import local_search
 
 
-def _solve(request: SolveRequest, model: LOGNN | None = None) -> SolverAnswer:
+def _solve(request: SolveRequest, model: Scorer | None = None) -> SolverAnswer:
     scenario = request.scenario
     answer = ga_allocation(scenario, seed=request.seed, time_budget_s=request.time_budget_s)
     if request.warm_start is None:

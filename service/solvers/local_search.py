@@ -44,7 +44,7 @@ from collections.abc import Sequence
 
 import torch
 
-from service.core.model import LOGNN
+from service.core.postprocess import Scorer
 from service.core.problem import (
     LOCAL,
     Allocation,
@@ -336,7 +336,7 @@ def _best_of(scenario: Scenario, allocations: list[Allocation]) -> Allocation:
     return best
 
 
-def _solve(request: SolveRequest, model: LOGNN | None = None) -> SolverAnswer:
+def _solve(request: SolveRequest, model: Scorer | None = None) -> SolverAnswer:
     budget = DEFAULT_TIME_BUDGET_S if request.time_budget_s is None else request.time_budget_s
     answer = local_search(request.scenario, time_budget_s=budget, seed=request.seed, warm_start=request.warm_start)
     return SolverAnswer(answer)

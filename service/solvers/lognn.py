@@ -3,13 +3,12 @@ safety floor (:func:`service.core.postprocess.decide`)."""
 
 from __future__ import annotations
 
-from service.core.model import LOGNN
-from service.core.postprocess import decide
+from service.core.postprocess import Scorer, decide
 
 from .base import SolverAnswer, SolveRequest, SolverSpec, require_model
 
 
-def _solve(request: SolveRequest, model: LOGNN | None = None) -> SolverAnswer:
+def _solve(request: SolveRequest, model: Scorer | None = None) -> SolverAnswer:
     batch = request.scenario.as_batch()
     decision = decide(require_model(model, "lognn"), batch)
     return SolverAnswer(decision.allocation.scenario(batch, 0), decision.source[0])

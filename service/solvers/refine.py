@@ -27,8 +27,7 @@ from collections.abc import Callable
 import torch
 
 from service.core.evaluation import check
-from service.core.model import LOGNN
-from service.core.postprocess import allocate
+from service.core.postprocess import Scorer, allocate
 from service.core.problem import (
     LOCAL,
     Allocation,
@@ -79,7 +78,7 @@ PACE = NetworkPace()
 
 
 def refine(
-    model: LOGNN,
+    model: Scorer,
     scenario: Scenario,
     *,
     time_budget_s: float | None = DEFAULT_TIME_BUDGET_S,
@@ -140,7 +139,7 @@ def best_checked(scenario: Scenario, candidates: list[Allocation]) -> Allocation
     return best
 
 
-def _solve(request: SolveRequest, model: LOGNN | None = None) -> SolverAnswer:
+def _solve(request: SolveRequest, model: Scorer | None = None) -> SolverAnswer:
     network = require_model(model, "lognn-refine")
     scenario, budget, seed, warm = request.scenario, request.time_budget_s, request.seed, request.warm_start
     expected = PACE.expected(scenario.num_links)
