@@ -10,8 +10,10 @@ and the exact objective of the returned numbers), answer (the response body) and
 Then, per payload, the improving-move rounds of the default pipeline from the network's
 association, run by the compiled kernel (:func:`service.core.problem.improve`; the vectorised
 torch version it replaced is now the tests' oracle). With ``--forward`` it times the forward pass
-under ``no_grad`` and ``inference_mode`` and, with ``--compile``, ``torch.compile(dynamic=True)``
-(its compile time too). With ``--cprofile`` it also prints cProfile's top functions. The
+under ``no_grad`` and ``inference_mode``, the compiled (numba) engine the service answers with
+(:class:`service.core.compiled_forward.CompiledForward`, from the float64 canonical batch to
+float64 scores, so its casts are in its time; its build and warm-up time too) and, with
+``--compile``, ``torch.compile(dynamic=True)`` (its compile time too). With ``--cprofile`` it also prints cProfile's top functions. The
 tables' figures go to the result file (``benchmarks/results/profile.json`` by default).
 """
 
@@ -36,6 +38,7 @@ from service.core.postprocess import DECIDE_STAGES
 
 if TYPE_CHECKING:
     from service.core.model import LOGNN
+    from service.core.postprocess import Scorer
     from service.core.problem import Scenario
     from service.serving.runtime import Service
 
@@ -47,7 +50,7 @@ PAYLOADS = {
 }
 
 
-def one_request(raw: bytes, service: Service, model: LOGNN, times: dict[str, list[float]] | None) -> None:
+def one_request(raw: bytes, service: Service, model: Scorer, times: dict[str, list[float]] | None) -> None:
     """The /allocate path for ``raw`` (lognn), stage by stage; each stage's seconds go to
     ``times``. The decision is the service's own :func:`~service.core.postprocess.decide`,
     which names its stages as it ends them."""
@@ -82,7 +85,7 @@ def one_request(raw: bytes, service: Service, model: LOGNN, times: dict[str, lis
     lap("serialise")
 
 
-def moves_row(name: str, scenario: Scenario, model: LOGNN, repeats: int) -> dict:
+def moves_row(name: str, scenario: Scenario, model: Scorer, repeats: int) -> dict:
     """One payload's row: the median milliseconds of the default pipeline's move rounds."""
     from service.core import postprocess
     from service.core.problem import improve, normalise
@@ -108,30 +111,40 @@ def moves_row(name: str, scenario: Scenario, model: LOGNN, repeats: int) -> dict
 
 
 def forward_rows(model: LOGNN, compiled: bool) -> list[dict]:
-    """Median ms of the forward pass per payload under each execution mode (and, compiled,
-    the seconds of torch.compile's first call)."""
+    """Median ms of the forward pass per payload under each execution mode, the modes timed
+    side by side on each payload (and, with ``compiled``, the seconds of torch.compile's first
+    call; the engine's build and warm-up seconds go in every row)."""
+    from service.core.compiled_forward import CompiledForward
     from service.core.problem import normalise
 
-    modes: dict[str, tuple[Callable[..., object], type]] = {
-        "no_grad": (model, torch.no_grad),
-        "inference_mode": (model, torch.inference_mode),
+    started = time.perf_counter()
+    engine = CompiledForward(model)
+    engine.warm_up()
+    engine_s = time.perf_counter() - started
+    # (network, execution mode, whether it takes the float64 canonical batch itself)
+    modes: dict[str, tuple[Callable[..., object], type, bool]] = {
+        "no_grad": (model, torch.no_grad, False),
+        "inference_mode": (model, torch.inference_mode, False),
+        "compiled engine": (engine.scores, torch.inference_mode, True),
     }
     if compiled:
-        modes["torch.compile"] = (torch.compile(model, dynamic=True), torch.inference_mode)
+        modes["torch.compile"] = (torch.compile(model, dynamic=True), torch.inference_mode, False)
     rows = []
     for name, (make, _, repeats) in PAYLOADS.items():
         scenario = make()
-        canonical = normalise(scenario.as_batch())[0].to(torch.float32)
-        row: dict = {"payload": name, "links": scenario.num_links, "ms": {}}
-        for label, (network, mode) in modes.items():
+        canonical64 = normalise(scenario.as_batch())[0]
+        canonical = canonical64.to(torch.float32)
+        row: dict = {"payload": name, "links": scenario.num_links, "ms": {}, "engine_build_s": engine_s}
+        for label, (network, mode, float64) in modes.items():
+            batch = canonical64 if float64 else canonical
             with mode():
                 started = time.perf_counter()
-                network(canonical)
+                network(batch)
                 first = time.perf_counter() - started
                 seconds = []
                 for _ in range(repeats):
                     started = time.perf_counter()
-                    network(canonical)
+                    network(batch)
                     seconds.append(time.perf_counter() - started)
             row["ms"][label] = 1e3 * statistics.median(seconds)
             if label == "torch.compile":
@@ -140,7 +153,7 @@ def forward_rows(model: LOGNN, compiled: bool) -> list[dict]:
     return rows
 
 
-def stage_rows(model: LOGNN, cprofile: bool) -> tuple[list[dict], dict[str, cProfile.Profile]]:
+def stage_rows(model: Scorer, cprofile: bool) -> tuple[list[dict], dict[str, cProfile.Profile]]:
     """Per payload, the median ms of each stage of :func:`one_request` (and, with
     ``cprofile``, a profile of as many more requests)."""
     from service.infra.settings import Settings
@@ -187,6 +200,9 @@ def markdown(figures: dict) -> str:
             mode_cells = [f"{row['ms'][mode]:.2f}" for mode in modes]
             if "compile_first_call_s" in row:
                 mode_cells[-1] += f" (first call {row['compile_first_call_s']:.1f} s)"
+            if "compiled engine" in row["ms"] and row is figures["forward"][0]:
+                index = modes.index("compiled engine")
+                mode_cells[index] += f" (built and warmed up in {row['engine_build_s']:.1f} s)"
             lines.append(f"| {row['payload']} | {row['links']} | " + " | ".join(mode_cells) + " |")
     return "\n".join(lines)
 
@@ -195,7 +211,9 @@ def register(kinds: argparse._SubParsersAction) -> None:
     parser = kinds.add_parser("profile", help="stage-by-stage time of the /allocate path, in process")
     parser.add_argument("--model-store", type=Path, help="model store (default: the shipped one)")
     parser.add_argument("--cprofile", action="store_true", help="also print cProfile's top functions")
-    parser.add_argument("--forward", action="store_true", help="also time the forward pass's execution modes")
+    parser.add_argument(
+        "--forward", action="store_true", help="also time the forward pass's execution modes, the compiled engine's too"
+    )
     parser.add_argument("--compile", action="store_true", help="with --forward: torch.compile too (slow to compile)")
     add_results_option(parser, "profile")
     parser.set_defaults(handler=run)
@@ -204,17 +222,21 @@ def register(kinds: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from model_store import SHIPPED_ROOT
     from service.core.model import LOGNN
+    from service.infra.settings import Settings
     from service.infra.storage import open_store
+    from service.serving.models import inference_engine
 
     torch.set_num_threads(1)
     loaded = open_store(args.model_store or SHIPPED_ROOT).active()
     if not isinstance(loaded.model, LOGNN):
         raise TypeError(f"model version {loaded.version} is not a LOGNN")
     model = loaded.model.eval()
-    figures: dict = {}
-    figures["stages"], profiles = stage_rows(model, args.cprofile)
+    # The stages are the service's own: the forward pass through the engine it answers with.
+    engine = inference_engine(model, Settings().inference)
+    figures: dict = {"inference": type(engine).__name__}
+    figures["stages"], profiles = stage_rows(engine, args.cprofile)
     figures["moves"] = [
-        moves_row(name, make(), model, max(3, repeats // 10)) for name, (make, _, repeats) in PAYLOADS.items()
+        moves_row(name, make(), engine, max(3, repeats // 10)) for name, (make, _, repeats) in PAYLOADS.items()
     ]
     if args.forward:
         figures["forward"] = forward_rows(model, args.compile)

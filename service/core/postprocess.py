@@ -78,7 +78,7 @@ def link_scores(model: Scorer, canonical: Batch) -> LinkOutputs:
     """Run ``model`` on a canonical-unit batch (cast to the model's dtype and device); the
     scores come back as float64 on the batch's device, where the post-processing runs. An
     inference engine (:class:`LinkScorer`) answers through its own ``scores``."""
-    if not isinstance(model, LOGNN):
+    if not isinstance(model, torch.nn.Module):
         return model.scores(canonical)
     parameter = next(model.parameters())
     scores = model(canonical.to(parameter.dtype, device=parameter.device))
