@@ -24,6 +24,7 @@ model (x / 0 is inf as in torch). Cost: O(U + S + E) per stage, times the layer 
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import cast
 
@@ -65,6 +66,9 @@ _F32_TOTAL_FLOOR = np.float32(1e-30)
 _F32_NORM_EPS = np.float32(1e-5)
 _F64_SNR_FLOOR = 1e-30
 _INF32 = np.float32(np.inf)
+# Nodes (users + servers) from which the per-node dense layers run as torch products: on the
+# 2-core VM the two ways tie at 500 nodes (400 x 100) and torch's sgemm wins from 1000 on.
+TORCH_LAYERS_FROM = 1000
 
 
 def supports(config: LOGNNConfig) -> bool:
@@ -380,16 +384,14 @@ def _attention_weight(logit, slope):
 
 
 @_kernel
-def _round(
-    nodes, link_logits, link_user, link_server, by_server, users, score_t, update1_t, update1_b, update2_t, update2_b,
-    norm_w, norm_b, slope,
-):  # fmt: skip
-    """One :class:`~.model.BipartiteAttention` round (no link messages): ``nodes`` [N, H] and
-    this round's ``link_logits`` [2, E] (user side, server side; link order) → new [N, H].
+def _pool(nodes, link_logits, link_user, link_server, by_server, users, score_t, slope):
+    """The attention pooling of a :class:`~.model.BipartiteAttention` round: ``nodes`` [N, H],
+    this round's ``link_logits`` [2, E] (user side, server side; link order) and its score
+    weights ``score_t`` [H, 2] → [N, H] each node's attention-weighted mean of its neighbours.
 
     Every user pools its servers in link order, every server its users in ``by_server``
     order, as the block-sparse product does; weights exp(LeakyReLU(a x_t + b x_n + w e)),
-    pooled / max(total weight, 1e-30); then LayerNorm(x + update([x, pooled, type]))."""
+    pooled / max(total weight, 1e-30) (0 for a node without links)."""
     count, width = nodes.shape
     links = link_user.shape[0]
     target = np.empty(count, np.float32)
@@ -415,17 +417,32 @@ def _round(
         total[server] += weight
         for k in range(width):
             pooled[server, k] += weight * nodes[user, k]
+    for node in range(count):
+        share = total[node] if total[node] > _F32_TOTAL_FLOOR else _F32_TOTAL_FLOOR
+        for k in range(width):
+            pooled[node, k] = pooled[node, k] / share
+    return pooled
 
+
+@_kernel
+def _round(
+    nodes, link_logits, link_user, link_server, by_server, users, score_t, update1_t, update1_b, update2_t, update2_b,
+    norm_w, norm_b, slope,
+):  # fmt: skip
+    """One :class:`~.model.BipartiteAttention` round (no link messages): ``nodes`` [N, H] and
+    this round's ``link_logits`` [2, E] → new [N, H]: :func:`_pool`, then
+    LayerNorm(x + update([x, pooled, type]))."""
+    count, width = nodes.shape
+    pooled = _pool(nodes, link_logits, link_user, link_server, by_server, users, score_t, slope)
     out = np.empty((count, width), np.float32)
     joined = np.empty(2 * width + 1, np.float32)
     hidden = np.empty((1, update1_t.shape[1]), np.float32)
     update = np.empty((1, width), np.float32)
     inverse_width = np.float32(1.0 / width)
     for node in range(count):
-        share = total[node] if total[node] > _F32_TOTAL_FLOOR else _F32_TOTAL_FLOOR
         for k in range(width):
             joined[k] = nodes[node, k]
-            joined[width + k] = pooled[node, k] / share
+            joined[width + k] = pooled[node, k]
         joined[2 * width] = _F32_ZERO if node < users else _F32_ONE
         _dense(joined, update1_t, update1_b, hidden, 0, 2 * width + 1)
         for o in range(hidden.shape[1]):
@@ -465,6 +482,26 @@ def _link_rows(inputs, weight, bias):
 
 
 @_kernel
+def _head_links(table, link_features, link_user, link_server, users, head_link_w, head_out_w, head_out_b, slope):
+    """The per-link part of :class:`~.model.LinkHead`: ``table`` [N, 2 hh] (every node's user
+    part and server part of the hidden layer), ``link_features`` [Fe, E] → [3, E] (offload,
+    power, cpu): each link's two parts gathered, plus its own part, LeakyReLU, the output layer."""
+    half, links = head_link_w.shape[0], link_user.shape[0]
+    columns = table.T.copy()
+    hidden = np.empty((half, links), np.float32)
+    for k in range(half):
+        user_part, server_part, row = columns[k], columns[half + k], hidden[k]
+        for link in range(links):
+            row[link] = user_part[link_user[link]] + server_part[users + link_server[link]]
+    own = _link_rows(link_features, head_link_w, np.zeros(half, np.float32))
+    for k in range(half):
+        row, extra = hidden[k], own[k]
+        for link in range(links):
+            row[link] = _leaky(row[link] + extra[link], slope)
+    return _link_rows(hidden, head_out_w, head_out_b)
+
+
+@_kernel
 def _network(
     user_features, server_features, link_features, link_user, link_server, by_server,
     encode_user, encode_server, link_score_w, link_score_b, rounds, head_nodes_t, head_nodes_b, head_link_w,
@@ -475,7 +512,7 @@ def _network(
     float32. ``encode_*``: (W1ᵀ, b1, W2ᵀ, b2); ``rounds``: per round (scoreᵀ [H, 2], update
     W1ᵀ, b1, W2ᵀ, b2, norm weight, norm bias); ``head_nodes_t`` transposed ([In, Out]);
     the link-level weights as torch holds them ([Out, In])."""
-    users, servers, links = user_features.shape[0], server_features.shape[0], link_features.shape[1]
+    users, servers = user_features.shape[0], server_features.shape[0]
     width = encode_user[2].shape[1]
     nodes = np.empty((users + servers, width), np.float32)
     _encode(user_features, encode_user[0], encode_user[1], encode_user[2], encode_user[3], slope, nodes, 0)
@@ -494,23 +531,14 @@ def _network(
         )  # fmt: skip
 
     # The head: every node's user part and server part of the hidden layer ([N, 2 hh], as
-    # one Linear), gathered per link, plus the link's own part; then the output layer.
+    # one Linear), then per link.
     half = head_link_w.shape[0]
     table = np.empty((users + servers, 2 * half), np.float32)
     for node in range(users + servers):
         _dense(nodes[node], head_nodes_t, head_nodes_b, table, node, width)
-    columns = table.T.copy()
-    hidden = np.empty((half, links), np.float32)
-    for k in range(half):
-        user_part, server_part, row = columns[k], columns[half + k], hidden[k]
-        for link in range(links):
-            row[link] = user_part[link_user[link]] + server_part[users + link_server[link]]
-    own = _link_rows(link_features, head_link_w, np.zeros(half, np.float32))
-    for k in range(half):
-        row, extra = hidden[k], own[k]
-        for link in range(links):
-            row[link] = _leaky(row[link] + extra[link], slope)
-    outputs = _link_rows(hidden, head_out_w, head_out_b)
+    outputs = _head_links(
+        table, link_features, link_user, link_server, users, head_link_w, head_out_w, head_out_b, slope
+    )
     local = np.empty(users, np.float32)
     for user in range(users):
         value = local_b
@@ -564,13 +592,21 @@ class CompiledForward:
     to float32 as the model's input is) → :class:`~.model.LinkOutputs` as float64 CPU tensors.
     The parameters are copied at construction: a model trained further afterwards needs a new
     engine. :meth:`warm_up` compiles the kernels (or loads them from numba's disk cache).
+
+    From ``torch_layers_from`` nodes (users + servers) on, the per-node dense layers (encoders,
+    round updates, LayerNorm, the head's node part) run as torch matrix products on a private
+    copy of the model, whose sgemm beats these loops once the layers are big, while every
+    per-link stage (features, attention pooling, the head's link part) stays compiled: the
+    fastest of both at every size (docs/BENCHMARKS.md, "Forward pass").
     """
 
-    def __init__(self, model: LOGNN) -> None:
+    def __init__(self, model: LOGNN, torch_layers_from: int = TORCH_LAYERS_FROM) -> None:
         config = model.config
         if not supports(config):
             raise ValueError(f"the compiled forward does not cover this config: {config}")
         self.config = config
+        self.torch_layers_from = torch_layers_from
+        self._layers = copy.deepcopy(model).to("cpu", torch.float32).eval().requires_grad_(False)
         self.slope = np.float32(config.negative_slope)
 
         def encoder(module: NodeEncoder) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -621,12 +657,43 @@ class CompiledForward:
         inputs = _Inputs(canonical)
         user, server, link = self._features(inputs)
         index = inputs.index
+        if canonical.num_users + canonical.num_servers >= self.torch_layers_from:
+            return self._with_torch_layers(user, server, link, inputs)
         outputs = _network(
             user, server, link, index["link_user"], index["link_server"], inputs.by_server,
             self.encode_user, self.encode_server, *self.link_score, self.rounds, *self.head_nodes,
             self.head_link, *self.head_out, self.local_w, self.local_b, self.slope,
         )  # fmt: skip
         return LinkOutputs(*(torch.from_numpy(values).to(torch.float64) for values in outputs))
+
+    def _with_torch_layers(
+        self, user: np.ndarray, server: np.ndarray, link: np.ndarray, inputs: _Inputs
+    ) -> LinkOutputs:
+        """The network with its per-node dense layers as torch products (see the class docstring)."""
+        model, index = self._layers, inputs.index
+        users = user.shape[0]
+        with torch.no_grad():
+            nodes = torch.cat(
+                [model.encode_user.net(torch.from_numpy(user)), model.encode_server.net(torch.from_numpy(server))]
+            )
+            kind = torch.ones(nodes.shape[0], 1)
+            kind[:users] = 0.0
+            link_logits = _link_rows(link, *self.link_score)
+            for number, module in enumerate(model.rounds):
+                attention = cast(BipartiteAttention, module)
+                pooled = _pool(
+                    nodes.numpy(), link_logits[2 * number : 2 * number + 2], index["link_user"], index["link_server"],
+                    inputs.by_server, users, self.rounds[number][0], self.slope,
+                )  # fmt: skip
+                joined = torch.cat([nodes, torch.from_numpy(pooled), kind], dim=1)
+                nodes = attention.norm(nodes + attention.update(joined)).contiguous()
+            table = np.ascontiguousarray(model.head.from_nodes(nodes).numpy())
+            outputs = _head_links(
+                table, link, index["link_user"], index["link_server"], users, self.head_link, *self.head_out, self.slope
+            )
+            local = model.local_head(nodes[:users]).squeeze(1)
+        scores = [torch.from_numpy(values) for values in outputs]
+        return LinkOutputs(*(values.to(torch.float64) for values in (*scores, local)))
 
     def warm_up(self) -> None:
         """Compile the kernels (or load them from the disk cache) on a tiny batch."""

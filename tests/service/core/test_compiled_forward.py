@@ -132,6 +132,15 @@ def test_a_batch_of_cells_of_different_sizes_matches_and_equals_each_cell_alone(
             torch.testing.assert_close(part, expected, rtol=1e-6, atol=1e-6, msg=name)
 
 
+def test_the_torch_layers_of_big_batches_give_the_same_scores(shipped):
+    model, _ = shipped
+    engine = CompiledForward(model, torch_layers_from=0)  # every batch takes the big batches' way
+    cells = [family_cells(name, seed=2)[1] for name in NAMES]
+    canonical, _ = normalise(collate(cells))
+    assert_scores_close(engine, model, canonical)
+    assert_same_decision(engine, model, collate(cells))
+
+
 @pytest.mark.parametrize(
     "config",
     [LOGNNConfig(features="minimal", layers=1), LOGNNConfig(layers=3, hidden=16, head_hidden=8, negative_slope=0.1)],
