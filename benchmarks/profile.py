@@ -12,7 +12,7 @@ association, run by the compiled kernel (:func:`service.core.problem.improve`; t
 torch version it replaced is now the tests' oracle). With ``--forward`` it times the forward pass
 under ``no_grad`` and ``inference_mode``, the compiled (numba) engine the service answers with
 (:class:`service.core.compiled_forward.CompiledForward`, from the float64 canonical batch to
-float64 scores, so its casts are in its time; its build and warm-up time too) and, with
+float64 scores, so its casts are in its time) and, with
 ``--compile``, ``torch.compile(dynamic=True)`` (its compile time too). With ``--cprofile`` it also prints cProfile's top functions. The
 tables' figures go to the result file (``benchmarks/results/profile.json`` by default).
 """
@@ -113,14 +113,12 @@ def moves_row(name: str, scenario: Scenario, model: Scorer, repeats: int) -> dic
 def forward_rows(model: LOGNN, compiled: bool) -> list[dict]:
     """Median ms of the forward pass per payload under each execution mode, the modes timed
     side by side on each payload (and, with ``compiled``, the seconds of torch.compile's first
-    call; the engine's build and warm-up seconds go in every row)."""
+    call)."""
     from service.core.compiled_forward import CompiledForward
     from service.core.problem import normalise
 
-    started = time.perf_counter()
     engine = CompiledForward(model)
     engine.warm_up()
-    engine_s = time.perf_counter() - started
     # (network, execution mode, whether it takes the float64 canonical batch itself)
     modes: dict[str, tuple[Callable[..., object], type, bool]] = {
         "no_grad": (model, torch.no_grad, False),
@@ -134,7 +132,7 @@ def forward_rows(model: LOGNN, compiled: bool) -> list[dict]:
         scenario = make()
         canonical64 = normalise(scenario.as_batch())[0]
         canonical = canonical64.to(torch.float32)
-        row: dict = {"payload": name, "links": scenario.num_links, "ms": {}, "engine_build_s": engine_s}
+        row: dict = {"payload": name, "links": scenario.num_links, "ms": {}}
         for label, (network, mode, float64) in modes.items():
             batch = canonical64 if float64 else canonical
             with mode():
@@ -200,9 +198,6 @@ def markdown(figures: dict) -> str:
             mode_cells = [f"{row['ms'][mode]:.2f}" for mode in modes]
             if "compile_first_call_s" in row:
                 mode_cells[-1] += f" (first call {row['compile_first_call_s']:.1f} s)"
-            if "compiled engine" in row["ms"] and row is figures["forward"][0]:
-                index = modes.index("compiled engine")
-                mode_cells[index] += f" (built and warmed up in {row['engine_build_s']:.1f} s)"
             lines.append(f"| {row['payload']} | {row['links']} | " + " | ".join(mode_cells) + " |")
     return "\n".join(lines)
 
