@@ -696,8 +696,11 @@ class CompiledForward:
         return LinkOutputs(*(values.to(torch.float64) for values in (*scores, local)))
 
     def warm_up(self) -> None:
-        """Compile the kernels (or load them from the disk cache) on a tiny batch."""
+        """Compile the kernels (or load them from the disk cache) on a tiny batch, both ways
+        (all compiled, and with the big batches' torch layers)."""
         from .problem.types import Params, Scenario
 
         cell = Scenario.from_links([1.0, 0.5], [1.0], [0], [0], [1.0], Params(1.0, 1.0, 1.0, 1.0), [0.0, 1.0])
         self.scores(cell.as_batch())
+        inputs = _Inputs(cell.as_batch())
+        self._with_torch_layers(*self._features(inputs), inputs)
