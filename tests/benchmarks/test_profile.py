@@ -27,3 +27,12 @@ def test_the_tables_show_each_figure():
     assert lines[2] == "| p | 9 | " + " | ".join(["0.50"] * len(STAGES)) + f" | {0.5 * len(STAGES):.2f} |"
     assert "| p | 9 | 3 | 0.20 |" in lines
     assert lines[-1] == "| p | 9 | 1.25 | 0.75 (first call 4.0 s) |"
+
+
+def test_the_forward_table_puts_the_compiled_engine_beside_torch():
+    from benchmarks.profile import markdown
+
+    forward = {"payload": "p", "links": 9, "ms": {"no_grad": 2.0, "inference_mode": 1.5, "compiled engine": 0.25}}
+    lines = markdown({"stages": [], "moves": [], "forward": [forward]}).splitlines()
+    assert lines[-3] == "| payload | links | no_grad ms | inference_mode ms | compiled engine ms |"
+    assert lines[-1] == "| p | 9 | 2.00 | 1.50 | 0.25 |"
