@@ -10,9 +10,10 @@ and the exact objective of the returned numbers), answer (the response body) and
 Then, per payload, the improving-move rounds of the default pipeline from the network's
 association, run by the compiled kernel (:func:`service.core.problem.improve`; the vectorised
 torch version it replaced is now the tests' oracle). With ``--forward`` it times the forward pass
-under ``no_grad`` and ``inference_mode``, the compiled (numba) engine the service answers with
+under ``no_grad`` and ``inference_mode``; the compiled engine the service answers with
 (:class:`service.core.compiled_forward.CompiledForward`, from the float64 canonical batch to
-float64 scores, so its casts are in its time) and, with
+float64 scores, so its casts are in its time) and the two ways it chooses from by size,
+"numba only" and "numba + torch layers" (its per-node dense layers as torch products); and, with
 ``--compile``, ``torch.compile(dynamic=True)`` (its compile time too). With ``--cprofile`` it also prints cProfile's top functions. The
 tables' figures go to the result file (``benchmarks/results/profile.json`` by default).
 """
@@ -117,12 +118,18 @@ def forward_rows(model: LOGNN, compiled: bool) -> list[dict]:
     from service.core.compiled_forward import CompiledForward
     from service.core.problem import normalise
 
+    never = 2**62
     engine = CompiledForward(model)
-    engine.warm_up()
+    numba_only = CompiledForward(model, torch_layers_from=never, torch_from_links=never)
+    torch_layers = CompiledForward(model, torch_layers_from=0, torch_from_links=never)
+    for each in (engine, numba_only, torch_layers):
+        each.warm_up()
     # (network, execution mode, whether it takes the float64 canonical batch itself)
     modes: dict[str, tuple[Callable[..., object], type, bool]] = {
         "no_grad": (model, torch.no_grad, False),
         "inference_mode": (model, torch.inference_mode, False),
+        "numba only": (numba_only.scores, torch.inference_mode, True),
+        "numba + torch layers": (torch_layers.scores, torch.inference_mode, True),
         "compiled engine": (engine.scores, torch.inference_mode, True),
     }
     if compiled:
