@@ -4,9 +4,10 @@
 copies the parameters to contiguous float32 arrays and computes :func:`~.model.regime_features`
 (or :func:`~.model.minimal_features`) and the network in two compiled passes, single-threaded,
 with no tensor operation in between. At the sizes served the torch forward costs its number
-of tensor operations (about 150 of them, 2-3 ms at 90 x 30) far more than its arithmetic;
-here the same arithmetic runs in one loop nest per stage (numbers in docs/BENCHMARKS.md,
-"Forward pass").
+of tensor operations (about 150 of them, 2 ms at 90 x 30) far more than its arithmetic;
+here the same arithmetic runs in one loop nest per stage (0.8 ms at 90 x 30). Bigger batches
+take torch's faster products where those win (:class:`CompiledForward`; numbers in
+docs/BENCHMARKS.md, "Forward pass").
 
 The torch model stays the one definition: this file mirrors it operation by operation, in
 float32 where torch uses float32 and float64 where the features do (I, I*, L and the SNRs),
@@ -18,7 +19,7 @@ keep the torch model (they need gradients); :func:`supports` says which configs 
 engine covers (not ``link_messages``), and callers fall back to torch for the others.
 
 The kernels follow the house style of :mod:`.problem.compiled_moves`: ``njit(cache=True)``
-(the first call compiles, about 10 s, then cached on disk in ``__pycache__``), numpy's error
+(the first call compiles, 10-15 s on the 2-core VM, then cached on disk in ``__pycache__``), numpy's error
 model (x / 0 is inf as in torch). Cost: O(U + S + E) per stage, times the layer widths.
 """
 
