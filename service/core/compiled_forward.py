@@ -132,12 +132,6 @@ def _count_feature(value):
 
 
 @_kernel
-def _bit_time(sinr):
-    """1 / log2(1 + SINR) in float32: :func:`.problem.physics.bit_time` (LN2 / log1p)."""
-    return _F32_LN2 / np.float32(math.log1p(sinr))
-
-
-@_kernel
 def _scenario_mean(values, offsets, scenario):
     """The mean of float32 ``values`` [X] over scenario ``scenario``'s elements
     ``offsets[scenario]:offsets[scenario + 1]``, summed in float64; 1 without any (as
@@ -165,50 +159,35 @@ def _link_snr(gain, link_scenario, p_max, noise_power):
 
 
 @_kernel
-def _regime_features(
-    task,
-    cpu,
-    local,
-    link_user,
-    link_server,
-    gain,
-    user_scenario,
-    server_scenario,
-    link_scenario,
-    bandwidth,
-    noise_power,
-    cycles_per_bit,
-    p_max,
-    user_offsets,
-    server_offsets,
-    user_rows,
-    server_rows,
-    by_server,
-):
-    """:func:`.model.regime_features` → (user [U, 6], server [S, 6], link [9, E]) float32:
-    nodes node-major (a row per node), links feature-major (a row per feature, as torch). Inputs: the batch's float32 fields and int64 indices,
-    and the CSR structures of :func:`_graph`. Same operations in the same precision as torch."""
-    users, servers, links = task.shape[0], cpu.shape[0], gain.shape[0]
-    scenarios = bandwidth.shape[0]
-    work = np.empty(scenarios, np.float32)
-    for scenario in range(scenarios):
-        work[scenario] = cycles_per_bit[scenario] * bandwidth[scenario]
-
-    snr64 = _link_snr(gain, link_scenario, p_max, noise_power)
-    log_snr = np.empty(links, np.float32)
+def _regime_times(snr64, nats, work, cpu, link_scenario, link_server):
+    """The lone times of :func:`.model.regime_features`: from the float64 SNRs ``snr64`` [E] and
+    ``nats`` [E] = log1p(float32 snr) → (transmit, compute [E] float32: 1 / log2(1 + snr) and c /
+    f per bit, and ``arguments`` [2, E]: the lone time t = transmit + compute and transmit /
+    compute, whose logs come next). ``bit_time`` as torch computes LN2 / x: reciprocal(x) * LN2."""
+    links = snr64.shape[0]
     transmit = np.empty(links, np.float32)
     compute = np.empty(links, np.float32)
-    log_lone = np.empty(links, np.float32)
+    arguments = np.empty((2, links), np.float32)
     for link in range(links):
-        snr = np.float32(snr64[link])
-        log_snr[link] = np.float32(math.log(snr))
-        transmit[link] = _bit_time(snr)
+        transmit[link] = (_F32_ONE / nats[link]) * _F32_LN2
         compute[link] = work[link_scenario[link]] / cpu[link_server[link]]
-        log_lone[link] = np.float32(math.log(transmit[link] + compute[link]))
+        arguments[0, link] = transmit[link] + compute[link]
+        arguments[1, link] = transmit[link] / compute[link]
+    return transmit, compute, arguments
 
-    # Per user: least log lone time (+inf without links), best log SNR (-inf without links).
+
+@_kernel
+def _regime_best(snr64, log_snr, log_lone, task, link_user, link_server, user_rows, servers):
+    """Each user's best links and what the servers hear: → (log_least [U] least log lone time,
+    +inf without links; log_best_snr [U], -inf without links; root [U] sqrt d; regret [E];
+    heard [4, S] float64 sums in link order (as index_add_) of snr, snr of best links, sqrt d of
+    best links, best links; server_best_snr [S]; ``log_arguments`` [2, E] (SINR if every user
+    takes its best, crowding k) and ``log1p_arguments`` [2, E] (I, the same SINR), whose logs
+    come next)."""
+    users, links = task.shape[0], snr64.shape[0]
     log_least = np.empty(users, np.float32)
     log_best_snr = np.empty(users, np.float32)
+    root = np.empty(users, np.float32)
     for user in range(users):
         least, best = _INF32, -_INF32
         for link in range(user_rows[user], user_rows[user + 1]):
@@ -218,14 +197,9 @@ def _regime_features(
                 best = log_snr[link]
         log_least[user] = least
         log_best_snr[user] = best
-
-    root = np.empty(users, np.float32)
-    for user in range(users):
         root[user] = np.float32(math.sqrt(task[user]))
     regret = np.empty(links, np.float32)
     is_best = np.empty(links, np.float64)
-    # heard: per server, sums over its links of snr, snr of best links, sqrt d of best links,
-    # best links (float64, summed in link order as index_add_).
     heard = np.zeros((4, servers), np.float64)
     server_best_snr = np.full(servers, -_INF32, np.float32)
     for link in range(links):
@@ -239,28 +213,55 @@ def _regime_features(
         heard[3, server] += flag
         if log_snr[link] > server_best_snr[server]:
             server_best_snr[server] = log_snr[link]
-
-    link_features = np.empty((9, links), np.float32)
-    log_estimate = np.empty(links, np.float32)
+    log_arguments = np.empty((2, links), np.float32)
+    log1p_arguments = np.empty((2, links), np.float32)
     for link in range(links):
         user, server = link_user[link], link_server[link]
-        snr = np.float32(snr64[link])
         interference = np.float32(max(heard[0, server] - snr64[link], 0.0))
         best_interference = np.float32(max(heard[1, server] - snr64[link] * is_best[link], 0.0))
         load = np.float32(max(heard[2, server] - np.float64(root[user]) * is_best[link], 0.0))
-        crowding = _F32_ONE + _F32_TWO * (load / root[user])
-        sinr_best = snr / (_F32_ONE + best_interference)
+        sinr_best = np.float32(snr64[link]) / (_F32_ONE + best_interference)
         if sinr_best < _F32_SNR_FLOOR:
             sinr_best = _F32_SNR_FLOOR
-        log_estimate[link] = np.float32(math.log(_bit_time(sinr_best) + compute[link] * crowding))
+        log_arguments[0, link] = sinr_best
+        log_arguments[1, link] = _F32_ONE + _F32_TWO * (load / root[user])
+        log1p_arguments[0, link] = interference
+        log1p_arguments[1, link] = sinr_best
+    return log_least, log_best_snr, root, regret, heard, server_best_snr, log_arguments, log1p_arguments
+
+
+@_kernel
+def _regime_estimate(sinr_nats, compute, crowding):
+    """[E] e = 1 / log2(1 + SINR if every user takes its best) + k t_c, from ``sinr_nats`` [E] =
+    log1p of that SINR (its log comes next)."""
+    estimate = np.empty(compute.shape[0], np.float32)
+    for link in range(compute.shape[0]):
+        estimate[link] = (_F32_ONE / sinr_nats[link]) * _F32_LN2 + compute[link] * crowding[link]
+    return estimate
+
+
+@_kernel
+def _regime_assemble(
+    log_snr, log_ratio, log_interference, log_sinr_best, log_crowding, log_estimate, regret, log_least, log_best_snr,
+    root, heard, server_best_snr, task, cpu, local, work, link_user, link_server, user_scenario, server_scenario,
+    user_offsets, server_offsets, user_rows, server_rows,
+):  # fmt: skip
+    """The features of :func:`.model.regime_features` from the logs of the stages before →
+    (user [U, 6], server [S, 6], link [9, E]) float32: nodes node-major (a row per node), links
+    feature-major (a row per feature, as torch). The few per-node logs use libm."""
+    users, servers, links = task.shape[0], cpu.shape[0], log_snr.shape[0]
+    scenarios = work.shape[0]
+    link_features = np.empty((9, links), np.float32)
+    for link in range(links):
+        user, server = link_user[link], link_server[link]
         link_features[0, link] = _log_feature(log_snr[link])
         link_features[1, link] = _log_feature(log_snr[link] - log_best_snr[user])
         link_features[2, link] = _log_feature(log_snr[link] - server_best_snr[server])
-        link_features[3, link] = _log_feature(np.float32(math.log(transmit[link] / compute[link])))
-        link_features[4, link] = _log_feature(log_snr[link] - np.float32(math.log1p(interference)))
-        link_features[5, link] = _log_feature(np.float32(math.log(sinr_best)))
+        link_features[3, link] = _log_feature(log_ratio[link])
+        link_features[4, link] = _log_feature(log_snr[link] - log_interference[link])
+        link_features[5, link] = _log_feature(log_sinr_best[link])
         link_features[6, link] = _count_feature(regret[link])
-        link_features[7, link] = _count_feature(np.float32(math.log(crowding)))
+        link_features[7, link] = _count_feature(log_crowding[link])
     for user in range(users):
         least = _INF32
         for link in range(user_rows[user], user_rows[user + 1]):
@@ -305,6 +306,45 @@ def _regime_features(
         best_load = np.float32(heard[2, server])
         row[5] = _count_feature(np.float32(math.log1p(best_load / mean_root[scenario])))
     return user_features, server_features, link_features
+
+
+def _log(values: np.ndarray) -> np.ndarray:
+    """Elementwise ln of a float32 array by torch's vectorised kernel (the model's own)."""
+    return torch.log(torch.from_numpy(values)).numpy()
+
+
+def _log1p(values: np.ndarray) -> np.ndarray:
+    """Elementwise ln(1 + x) of a float32 array by torch's vectorised kernel (the model's own)."""
+    return torch.log1p(torch.from_numpy(values)).numpy()
+
+
+def _regime_features(inputs: _Inputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`.model.regime_features` → (user [U, 6], server [S, 6], link [9, E]) float32.
+
+    Four compiled stages with the per-link logs between them taken by torch's vectorised log
+    and log1p, the very kernels the model's features use, on whole arrays (six calls): libm's
+    scalar logf was three quarters of this pass. Every other operation is compiled, in the
+    model's order and precision (float64 for the SNRs and the server sums)."""
+    floats, index = inputs.floats, inputs.index
+    link_user, link_server, link_scenario = index["link_user"], index["link_server"], index["link_scenario"]
+    work = floats["cycles_per_bit"] * floats["bandwidth"]
+    snr64 = _link_snr(floats["gain"], link_scenario, floats["p_max"], floats["noise_power"])
+    snr = snr64.astype(np.float32)
+    log_snr, nats = _log(snr), _log1p(snr)
+    _, compute, arguments = _regime_times(snr64, nats, work, floats["cpu"], link_scenario, link_server)
+    log_lone, log_ratio = _log(arguments)
+    log_least, log_best_snr, root, regret, heard, server_best_snr, log_arguments, log1p_arguments = _regime_best(
+        snr64, log_snr, log_lone, floats["task_size"], link_user, link_server, inputs.user_rows, floats["cpu"].shape[0]
+    )
+    log_sinr_best, log_crowding = _log(log_arguments)
+    log_interference, sinr_nats = _log1p(log1p_arguments)
+    log_estimate = _log(_regime_estimate(sinr_nats, compute, log_arguments[1]))
+    return _regime_assemble(
+        log_snr, log_ratio, log_interference, log_sinr_best, log_crowding, log_estimate, regret, log_least,
+        log_best_snr, root, heard, server_best_snr, floats["task_size"], floats["cpu"], floats["local_cpu"], work,
+        link_user, link_server, index["user_scenario"], index["server_scenario"], index["user_offsets"],
+        index["server_offsets"], inputs.user_rows, inputs.server_rows,
+    )  # fmt: skip
 
 
 @_kernel
@@ -654,12 +694,7 @@ class CompiledForward:
                 index["server_scenario"], index["link_scenario"], floats["bandwidth"], floats["noise_power"],
                 floats["cycles_per_bit"], floats["p_max"], *offsets,
             )  # fmt: skip
-        return _regime_features(
-            floats["task_size"], floats["cpu"], floats["local_cpu"], index["link_user"], index["link_server"],
-            floats["gain"], index["user_scenario"], index["server_scenario"], index["link_scenario"],
-            floats["bandwidth"], floats["noise_power"], floats["cycles_per_bit"], floats["p_max"], *offsets,
-            inputs.user_rows, inputs.server_rows, inputs.by_server,
-        )  # fmt: skip
+        return _regime_features(inputs)
 
     def scores(self, canonical: Batch) -> LinkOutputs:
         """The model's :class:`~.model.LinkOutputs` of a canonical-unit batch, float64 on the CPU."""
