@@ -112,8 +112,8 @@ def moves_row(name: str, scenario: Scenario, model: Scorer, repeats: int) -> dic
 
 
 def forward_rows(model: LOGNN, compiled: bool) -> list[dict]:
-    """Median ms of the forward pass per payload under each execution mode, the modes timed
-    side by side on each payload (and, with ``compiled``, the seconds of torch.compile's first
+    """Median ms of the forward pass per payload under each execution mode, the modes called
+    in turn on each payload (and, with ``compiled``, the seconds of torch.compile's first
     call)."""
     from service.core.compiled_forward import CompiledForward
     from service.core.problem import normalise
@@ -140,20 +140,24 @@ def forward_rows(model: LOGNN, compiled: bool) -> list[dict]:
         canonical64 = normalise(scenario.as_batch())[0]
         canonical = canonical64.to(torch.float32)
         row: dict = {"payload": name, "links": scenario.num_links, "ms": {}}
-        for label, (network, mode, float64) in modes.items():
-            batch = canonical64 if float64 else canonical
-            with mode():
-                started = time.perf_counter()
-                network(batch)
-                first = time.perf_counter() - started
-                seconds = []
-                for _ in range(repeats):
+        seconds: dict[str, list[float]] = {label: [] for label in modes}
+        # Round-robin, so a shared machine's changing load slows every mode alike: each round
+        # calls each mode twice and times the second call (the first after another mode pays
+        # for the memory and caches the other left); the first round is each one's first call.
+        for repeat in range(repeats + 1):
+            for label, (network, mode, float64) in modes.items():
+                batch = canonical64 if float64 else canonical
+                with mode():
+                    if repeat:
+                        network(batch)
                     started = time.perf_counter()
                     network(batch)
-                    seconds.append(time.perf_counter() - started)
-            row["ms"][label] = 1e3 * statistics.median(seconds)
-            if label == "torch.compile":
-                row["compile_first_call_s"] = first
+                    elapsed = time.perf_counter() - started
+                if repeat:
+                    seconds[label].append(elapsed)
+                elif label == "torch.compile":
+                    row["compile_first_call_s"] = elapsed
+        row["ms"] = {label: 1e3 * statistics.median(values) for label, values in seconds.items()}
         rows.append(row)
     return rows
 
