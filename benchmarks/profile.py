@@ -120,8 +120,8 @@ def forward_rows(model: LOGNN, compiled: bool) -> list[dict]:
 
     never = 2**62
     engine = CompiledForward(model)
-    numba_only = CompiledForward(model, torch_layers_from=never, torch_from_links=never)
-    torch_layers = CompiledForward(model, torch_layers_from=0, torch_from_links=never)
+    numba_only = CompiledForward(model, torch_layers_from=never)
+    torch_layers = CompiledForward(model, torch_layers_from=0)
     for each in (engine, numba_only, torch_layers):
         each.warm_up()
     # (network, execution mode, whether it takes the float64 canonical batch itself)

@@ -70,9 +70,6 @@ _INF32 = np.float32(np.inf)
 # Nodes (users + servers) from which the per-node dense layers run as torch products: on the
 # 2-core VM the two ways tie at 500 nodes (400 x 100) and torch's sgemm wins from 1000 on.
 TORCH_LAYERS_FROM = 1000
-# Links from which the whole forward pass is torch's: its vectorised logs and exps beat libm's
-# in the per-link stages there (the engine ties torch at 24k links, trails by ~15 % at 48k).
-TORCH_FROM_LINKS = 32_768
 
 
 def supports(config: LOGNNConfig) -> bool:
@@ -641,20 +638,15 @@ class CompiledForward:
     round updates, LayerNorm, the head's node part) run as torch matrix products on a private
     copy of the model, whose sgemm beats these loops once the layers are big, while every
     per-link stage (features, attention pooling, the head's link part) stays compiled: the
-    fastest of both at every size (docs/BENCHMARKS.md, "Forward pass"). From ``torch_from_links``
-    links on, the private copy runs the whole forward pass: torch's vectorised transcendentals
-    make its per-link stages the faster there.
+    fastest of both at every size (docs/BENCHMARKS.md, "Forward pass").
     """
 
-    def __init__(
-        self, model: LOGNN, torch_layers_from: int = TORCH_LAYERS_FROM, torch_from_links: int = TORCH_FROM_LINKS
-    ) -> None:
+    def __init__(self, model: LOGNN, torch_layers_from: int = TORCH_LAYERS_FROM) -> None:
         config = model.config
         if not supports(config):
             raise ValueError(f"the compiled forward does not cover this config: {config}")
         self.config = config
         self.torch_layers_from = torch_layers_from
-        self.torch_from_links = torch_from_links
         self._layers = copy.deepcopy(model).to("cpu", torch.float32).eval().requires_grad_(False)
         self.slope = np.float32(config.negative_slope)
 
@@ -698,10 +690,6 @@ class CompiledForward:
 
     def scores(self, canonical: Batch) -> LinkOutputs:
         """The model's :class:`~.model.LinkOutputs` of a canonical-unit batch, float64 on the CPU."""
-        if canonical.num_links >= self.torch_from_links:
-            with torch.no_grad():
-                scores = self._layers(canonical.to(torch.float32, device="cpu"))
-            return LinkOutputs(*(score.to(torch.float64) for score in scores))
         inputs = _Inputs(canonical)
         user, server, link = self._features(inputs)
         index = inputs.index

@@ -132,16 +132,6 @@ def test_a_batch_of_cells_of_different_sizes_matches_and_equals_each_cell_alone(
             torch.testing.assert_close(part, expected, rtol=1e-6, atol=1e-6, msg=name)
 
 
-def test_batches_of_many_links_are_the_torch_model_s_own_scores(shipped):
-    model, _ = shipped
-    engine = CompiledForward(model, torch_from_links=1)
-    canonical, _ = normalise(family_cells("paper")[1].as_batch())
-    with torch.inference_mode():
-        expected = link_scores(model, canonical)
-    for name, mine, theirs in zip(expected._fields, engine.scores(canonical), expected):
-        torch.testing.assert_close(mine, theirs, rtol=0, atol=0, msg=name)
-
-
 def test_the_torch_layers_of_big_batches_give_the_same_scores(shipped):
     model, _ = shipped
     engine = CompiledForward(model, torch_layers_from=0)  # every batch takes the big batches' way
