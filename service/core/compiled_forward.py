@@ -2,25 +2,27 @@
 
 :class:`CompiledForward` is built once from an eval-mode :class:`~service.core.model.LOGNN`: it
 copies the parameters to contiguous float32 arrays and computes :func:`~.model.regime_features`
-(or :func:`~.model.minimal_features`) and the network in two compiled passes, single-threaded,
-with no tensor operation in between. At the sizes served the torch forward costs its number
-of tensor operations (about 150 of them, 2 ms at 90 x 30) far more than its arithmetic;
-here the same arithmetic runs in one loop nest per stage (0.8 ms at 90 x 30). Bigger batches
-take torch's faster products where those win (:class:`CompiledForward`; numbers in
-docs/BENCHMARKS.md, "Forward pass").
+(or :func:`~.model.minimal_features`) and the network in compiled kernels, single-threaded.
+At the sizes served the torch forward costs its number of tensor operations (about 150 of
+them, 2 ms at 90 x 30) far more than its arithmetic; here the same arithmetic runs in one loop
+nest per stage (under 1 ms at 90 x 30). Two things stay torch's, where its kernels are the
+faster: the per-link logs of the features (its vectorised log and log1p on whole arrays,
+between compiled stages) and, from TORCH_LAYERS_FROM nodes on, the per-node dense layers
+(sgemm); see :class:`CompiledForward` and docs/BENCHMARKS.md, "Forward pass".
 
 The torch model stays the one definition: this file mirrors it operation by operation, in
 float32 where torch uses float32 and float64 where the features do (I, I*, L and the SNRs),
 and ``tests/service/core/test_compiled_forward.py`` ties the two together on cells of every
-family, alone and batched. The remaining differences are float rounding: libm's logf and
-expf against torch's vectorised ones (1 ulp), and the summation order of the matrix
-products (torch's sgemm blocks, these kernels sum in index order). Training and fine-tuning
-keep the torch model (they need gradients); :func:`supports` says which configs this
-engine covers (not ``link_messages``), and callers fall back to torch for the others.
+family, alone and batched. The remaining differences are float rounding: libm's expf and the
+few per-node logf against torch's vectorised ones (1 ulp), and the summation order of the
+matrix products (torch's sgemm blocks, these kernels sum in index order). Training and
+fine-tuning keep the torch model (they need gradients); :func:`supports` says which configs
+this engine covers (not ``link_messages``), and callers fall back to torch for the others.
 
 The kernels follow the house style of :mod:`.problem.compiled_moves`: ``njit(cache=True)``
-(the first call compiles, 10-15 s on the 2-core VM, then cached on disk in ``__pycache__``), numpy's error
-model (x / 0 is inf as in torch). Cost: O(U + S + E) per stage, times the layer widths.
+(the first call compiles, 15-25 s on the shared 2-core VM, then loads from numba's disk cache
+in ``__pycache__``), numpy's error model (x / 0 is inf as in torch). Cost: O(U + S + E) per
+stage, times the layer widths.
 """
 
 from __future__ import annotations
@@ -673,8 +675,8 @@ class CompiledForward:
         self.local_b = np.float32(model.local_head.bias.detach().to("cpu", torch.float32)[0])
 
     def features(self, canonical: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(user [U, Fu], server [S, Fs], link [E, Fe]) float32 node-major: the transposes of
-        :func:`service.core.model.features` of ``canonical`` cast to float32."""
+        """(user [U, Fu], server [S, Fs], link [Fe, E]) float32: :func:`service.core.model.features`
+        of ``canonical`` cast to float32, its node features transposed (a row per node)."""
         return self._features(_Inputs(canonical))
 
     def _features(self, inputs: _Inputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
