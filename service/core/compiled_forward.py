@@ -550,11 +550,11 @@ def _network(
     encode_user, encode_server, link_score_w, link_score_b, rounds, head_nodes_t, head_nodes_b, head_link_w,
     head_out_w, head_out_b, local_w, local_b, slope,
 ):  # fmt: skip
-    """:meth:`~.model.LOGNN.forward` after the features (node-major float32 from
-    :func:`_regime_features` or :func:`_minimal_features`) → (offload, power, cpu [E], local [U])
-    float32. ``encode_*``: (W1ᵀ, b1, W2ᵀ, b2); ``rounds``: per round (scoreᵀ [H, 2], update
-    W1ᵀ, b1, W2ᵀ, b2, norm weight, norm bias); ``head_nodes_t`` transposed ([In, Out]);
-    the link-level weights as torch holds them ([Out, In])."""
+    """:meth:`~.model.LOGNN.forward` after the features (float32 from :func:`_regime_features`
+    or :func:`_minimal_features`) → (scores [3, E]: offload, power, cpu; local [U]), float64
+    holding the float32 results exactly. ``encode_*``: (W1ᵀ, b1, W2ᵀ, b2); ``rounds``: per round
+    (scoreᵀ [H, 2], update W1ᵀ, b1, W2ᵀ, b2, norm weight, norm bias); ``head_nodes_t``
+    transposed ([In, Out]); the link-level weights as torch holds them ([Out, In])."""
     users, servers = user_features.shape[0], server_features.shape[0]
     width = encode_user[2].shape[1]
     nodes = np.empty((users + servers, width), np.float32)
@@ -588,7 +588,8 @@ def _network(
         for k in range(width):
             value += nodes[user, k] * local_w[k]
         local[user] = value
-    return outputs[0], outputs[1], outputs[2], local
+    # float64 here (exact), so the scores need no cast outside.
+    return outputs.astype(np.float64), local.astype(np.float64)
 
 
 # --- the engine -----------------------------------------------------------------------------
@@ -604,6 +605,7 @@ def _linear(layer: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _array(tensor: torch.Tensor, dtype: type) -> np.ndarray:
+    """A tensor's values on the CPU as a contiguous array of ``dtype`` (a view where it already is one)."""
     return np.ascontiguousarray(tensor.detach().cpu().numpy(), dtype=dtype)
 
 
@@ -697,12 +699,13 @@ class CompiledForward:
         index = inputs.index
         if canonical.num_users + canonical.num_servers >= self.torch_layers_from:
             return self._with_torch_layers(user, server, link, inputs)
-        outputs = _network(
+        scores, local = _network(
             user, server, link, index["link_user"], index["link_server"], inputs.by_server,
             self.encode_user, self.encode_server, *self.link_score, self.rounds, *self.head_nodes,
             self.head_link, *self.head_out, self.local_w, self.local_b, self.slope,
         )  # fmt: skip
-        return LinkOutputs(*(torch.from_numpy(values).to(torch.float64) for values in outputs))
+        offload, power, cpu = torch.from_numpy(scores)
+        return LinkOutputs(offload, power, cpu, torch.from_numpy(local))
 
     def _with_torch_layers(
         self, user: np.ndarray, server: np.ndarray, link: np.ndarray, inputs: _Inputs
