@@ -20,6 +20,8 @@ float32 itself, not the engine, sets that bound.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import pytest
 import torch
 
@@ -148,12 +150,23 @@ def test_the_torch_layers_of_big_batches_give_the_same_scores(shipped):
 )
 def test_other_supported_configs_match(config):
     model = seeded(config)
-    engine = CompiledForward(model)
     generator = torch.Generator().manual_seed(5)
     cells = [FAMILIES[name](generator, num_servers=3, num_users=9) for name in ("paper", "sparse", "pathloss")]
     canonical, _ = normalise(collate(cells))
-    assert_features_close(engine, model, canonical)
-    assert_scores_close(engine, model, canonical)
+    for engine in (CompiledForward(model), CompiledForward(model, torch_layers_from=0)):
+        assert_features_close(engine, model, canonical)
+        assert_scores_close(engine, model, canonical)
+
+
+def test_one_engine_answers_several_threads_at_once(shipped):
+    engine = shipped[1]
+    cells = [family_cells(name, seed=3)[1] for name in NAMES]
+    alone = [engine.scores(normalise(cell.as_batch())[0]) for cell in cells]
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(lambda cell: engine.scores(normalise(cell.as_batch())[0]), cells * 3))
+    for index, scores in enumerate(together):
+        for mine, theirs in zip(scores, alone[index % len(cells)]):
+            assert torch.equal(mine, theirs)
 
 
 def test_link_messages_are_not_supported_and_refused():
