@@ -10,8 +10,11 @@ and the exact objective of the returned numbers), answer (the response body) and
 Then, per payload, the improving-move rounds of the default pipeline from the network's
 association, run by the compiled kernel (:func:`service.core.problem.improve`; the vectorised
 torch version it replaced is now the tests' oracle). With ``--forward`` it times the forward pass
-under ``no_grad`` and ``inference_mode`` and, with ``--compile``, ``torch.compile(dynamic=True)``
-(its compile time too). With ``--cprofile`` it also prints cProfile's top functions. The
+under ``no_grad`` and ``inference_mode``; the compiled engine the service answers with
+(:class:`service.core.compiled_forward.CompiledForward`, from the float64 canonical batch to
+float64 scores, so its casts are in its time) and the two ways it chooses from by size,
+"numba only" and "numba + torch layers" (its per-node dense layers as torch products); and, with
+``--compile``, ``torch.compile(dynamic=True)`` (its compile time too). With ``--cprofile`` it also prints cProfile's top functions. The
 tables' figures go to the result file (``benchmarks/results/profile.json`` by default).
 """
 
@@ -36,6 +39,7 @@ from service.core.postprocess import DECIDE_STAGES
 
 if TYPE_CHECKING:
     from service.core.model import LOGNN
+    from service.core.postprocess import Scorer
     from service.core.problem import Scenario
     from service.serving.runtime import Service
 
@@ -47,7 +51,7 @@ PAYLOADS = {
 }
 
 
-def one_request(raw: bytes, service: Service, model: LOGNN, times: dict[str, list[float]] | None) -> None:
+def one_request(raw: bytes, service: Service, model: Scorer, times: dict[str, list[float]] | None) -> None:
     """The /allocate path for ``raw`` (lognn), stage by stage; each stage's seconds go to
     ``times``. The decision is the service's own :func:`~service.core.postprocess.decide`,
     which names its stages as it ends them."""
@@ -82,7 +86,7 @@ def one_request(raw: bytes, service: Service, model: LOGNN, times: dict[str, lis
     lap("serialise")
 
 
-def moves_row(name: str, scenario: Scenario, model: LOGNN, repeats: int) -> dict:
+def moves_row(name: str, scenario: Scenario, model: Scorer, repeats: int) -> dict:
     """One payload's row: the median milliseconds of the default pipeline's move rounds."""
     from service.core import postprocess
     from service.core.problem import improve, normalise
@@ -108,39 +112,57 @@ def moves_row(name: str, scenario: Scenario, model: LOGNN, repeats: int) -> dict
 
 
 def forward_rows(model: LOGNN, compiled: bool) -> list[dict]:
-    """Median ms of the forward pass per payload under each execution mode (and, compiled,
-    the seconds of torch.compile's first call)."""
+    """Median ms of the forward pass per payload under each execution mode, the modes called
+    in turn on each payload (and, with ``compiled``, the seconds of torch.compile's first
+    call)."""
+    from service.core.compiled_forward import CompiledForward
     from service.core.problem import normalise
 
-    modes: dict[str, tuple[Callable[..., object], type]] = {
-        "no_grad": (model, torch.no_grad),
-        "inference_mode": (model, torch.inference_mode),
+    never = 2**62
+    engine = CompiledForward(model)
+    numba_only = CompiledForward(model, torch_layers_from=never)
+    torch_layers = CompiledForward(model, torch_layers_from=0)
+    for each in (engine, numba_only, torch_layers):
+        each.warm_up()
+    # (network, execution mode, whether it takes the float64 canonical batch itself)
+    modes: dict[str, tuple[Callable[..., object], type, bool]] = {
+        "no_grad": (model, torch.no_grad, False),
+        "inference_mode": (model, torch.inference_mode, False),
+        "numba only": (numba_only.scores, torch.inference_mode, True),
+        "numba + torch layers": (torch_layers.scores, torch.inference_mode, True),
+        "compiled engine": (engine.scores, torch.inference_mode, True),
     }
     if compiled:
-        modes["torch.compile"] = (torch.compile(model, dynamic=True), torch.inference_mode)
+        modes["torch.compile"] = (torch.compile(model, dynamic=True), torch.inference_mode, False)
     rows = []
     for name, (make, _, repeats) in PAYLOADS.items():
         scenario = make()
-        canonical = normalise(scenario.as_batch())[0].to(torch.float32)
+        canonical64 = normalise(scenario.as_batch())[0]
+        canonical = canonical64.to(torch.float32)
         row: dict = {"payload": name, "links": scenario.num_links, "ms": {}}
-        for label, (network, mode) in modes.items():
-            with mode():
-                started = time.perf_counter()
-                network(canonical)
-                first = time.perf_counter() - started
-                seconds = []
-                for _ in range(repeats):
+        seconds: dict[str, list[float]] = {label: [] for label in modes}
+        # Round-robin, so a shared machine's changing load slows every mode alike: each round
+        # calls each mode twice and times the second call (the first after another mode pays
+        # for the memory and caches the other left); the first round is each one's first call.
+        for repeat in range(repeats + 1):
+            for label, (network, mode, float64) in modes.items():
+                batch = canonical64 if float64 else canonical
+                with mode():
+                    if repeat:
+                        network(batch)
                     started = time.perf_counter()
-                    network(canonical)
-                    seconds.append(time.perf_counter() - started)
-            row["ms"][label] = 1e3 * statistics.median(seconds)
-            if label == "torch.compile":
-                row["compile_first_call_s"] = first
+                    network(batch)
+                    elapsed = time.perf_counter() - started
+                if repeat:
+                    seconds[label].append(elapsed)
+                elif label == "torch.compile":
+                    row["compile_first_call_s"] = elapsed
+        row["ms"] = {label: 1e3 * statistics.median(values) for label, values in seconds.items()}
         rows.append(row)
     return rows
 
 
-def stage_rows(model: LOGNN, cprofile: bool) -> tuple[list[dict], dict[str, cProfile.Profile]]:
+def stage_rows(model: Scorer, cprofile: bool) -> tuple[list[dict], dict[str, cProfile.Profile]]:
     """Per payload, the median ms of each stage of :func:`one_request` (and, with
     ``cprofile``, a profile of as many more requests)."""
     from service.infra.settings import Settings
@@ -195,7 +217,9 @@ def register(kinds: argparse._SubParsersAction) -> None:
     parser = kinds.add_parser("profile", help="stage-by-stage time of the /allocate path, in process")
     parser.add_argument("--model-store", type=Path, help="model store (default: the shipped one)")
     parser.add_argument("--cprofile", action="store_true", help="also print cProfile's top functions")
-    parser.add_argument("--forward", action="store_true", help="also time the forward pass's execution modes")
+    parser.add_argument(
+        "--forward", action="store_true", help="also time the forward pass's execution modes, the compiled engine's too"
+    )
     parser.add_argument("--compile", action="store_true", help="with --forward: torch.compile too (slow to compile)")
     add_results_option(parser, "profile")
     parser.set_defaults(handler=run)
@@ -204,17 +228,21 @@ def register(kinds: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from model_store import SHIPPED_ROOT
     from service.core.model import LOGNN
+    from service.infra.settings import Settings
     from service.infra.storage import open_store
+    from service.serving.models import inference_engine
 
     torch.set_num_threads(1)
     loaded = open_store(args.model_store or SHIPPED_ROOT).active()
     if not isinstance(loaded.model, LOGNN):
         raise TypeError(f"model version {loaded.version} is not a LOGNN")
     model = loaded.model.eval()
-    figures: dict = {}
-    figures["stages"], profiles = stage_rows(model, args.cprofile)
+    # The stages are the service's own: the forward pass through the engine it answers with.
+    engine = inference_engine(model, Settings().inference)
+    figures: dict = {"inference": type(engine).__name__}
+    figures["stages"], profiles = stage_rows(engine, args.cprofile)
     figures["moves"] = [
-        moves_row(name, make(), model, max(3, repeats // 10)) for name, (make, _, repeats) in PAYLOADS.items()
+        moves_row(name, make(), engine, max(3, repeats // 10)) for name, (make, _, repeats) in PAYLOADS.items()
     ]
     if args.forward:
         figures["forward"] = forward_rows(model, args.compile)
