@@ -16,30 +16,34 @@ import math
 import os
 import sys
 from collections.abc import Callable, Sequence
-from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from clients.client import DEFAULT_BASE_URL, LognnClient
+from clients.defaults import DEFAULT_BASE_URL
 from clients.errors import ApiError, InvalidRequest, LognnError
-from clients.help import HelpfulParser
-from clients.models import (
-    AllocateRequest,
-    AllocateResponse,
-    BatchRequest,
-    BatchResponse,
-    ErrorItem,
-    FinetuneRequest,
-    Job,
-    ModelList,
-)
+from clients.help import HelpfulParser, VersionAction, skip_httpx_cli
+
+if TYPE_CHECKING:
+    from clients.client import LognnClient
+    from clients.models import (
+        AllocateRequest,
+        AllocateResponse,
+        BatchRequest,
+        BatchResponse,
+        FinetuneRequest,
+        Job,
+        ModelList,
+    )
 
 Handler = Callable[[argparse.Namespace], int]
 DISTRIBUTION = "lognn-client"
 
 
 def make_client(args: argparse.Namespace) -> LognnClient:
-    """The client every command uses (tests replace this to inject a transport)."""
+    """The client every command uses (tests replace this to inject a transport). httpx and
+    the models are imported here, when a command runs, not when the parser is built."""
+    from clients.client import LognnClient
+
     return LognnClient(
         base_url=args.url, token=args.token, admin_token=args.admin_token, timeout=args.timeout, retries=args.retries
     )
@@ -152,6 +156,8 @@ def _register_allocate(subparsers: argparse._SubParsersAction, parent: argparse.
 
 
 def _load_request(args: argparse.Namespace) -> AllocateRequest:
+    from clients.models import AllocateRequest
+
     if args.input is not None:
         text = sys.stdin.read() if str(args.input) == "-" else args.input.read_text()
         return AllocateRequest.model_validate(json.loads(text))
@@ -168,6 +174,8 @@ def _read_json(path: Path) -> Any:
 
 
 def _load_batch(path: Path) -> BatchRequest:
+    from clients.models import BatchRequest
+
     loaded = _read_json(path)
     return BatchRequest.model_validate({"cells": loaded} if isinstance(loaded, list) else loaded)
 
@@ -202,6 +210,8 @@ def _allocate(args: argparse.Namespace, client: LognnClient) -> int:
 
 def batch_table(result: BatchResponse) -> str:
     """One line per cell: its delay figures, or the service's refusal."""
+    from clients.models import ErrorItem
+
     lines = []
     for index, item in enumerate(result.results):
         if isinstance(item, ErrorItem):
@@ -274,6 +284,8 @@ def _register_finetune(subparsers: argparse._SubParsersAction, parent: argparse.
 
 
 def _finetune_request(args: argparse.Namespace) -> FinetuneRequest:
+    from clients.models import FinetuneRequest
+
     scenarios = None
     if args.scenarios is not None:
         loaded = json.loads(args.scenarios.read_text())
@@ -431,18 +443,25 @@ def _register_health(subparsers: argparse._SubParsersAction, parent: argparse.Ar
 
 
 def _health(args: argparse.Namespace, client: LognnClient) -> int:
-    live, ready = client.health(), client.ready()
+    # The fields of client.health() and client.ready() without their pydantic model: the
+    # command then imports no pydantic at all (tests/clients/test_import_sets.py).
+    from clients.client import health_fields_call
+
+    live, ready = (client._send(health_fields_call(path)) for path in ("/healthz", "/readyz"))
     if args.json:
-        print(json.dumps({"healthz": live.model_dump(), "readyz": ready.model_dump()}, indent=2))
+        print(json.dumps({"healthz": live, "readyz": ready}, indent=2))
     else:
         for name, state in (("healthz", live), ("readyz", ready)):
             extra = "".join(
                 f", {key} {value}"
-                for key, value in (("model version", state.model_version), ("detail", state.detail))
+                for key, value in (("model version", state["model_version"]), ("detail", state["detail"]))
                 if value
             )
-            print(f"{name}: {'ok' if state.ok else 'NOT OK'} (HTTP {state.status_code}, {state.status or '-'}{extra})")
-    return 0 if live.ok and ready.ok else 1
+            print(
+                f"{name}: {'ok' if state['ok'] else 'NOT OK'} "
+                f"(HTTP {state['status_code']}, {state['status'] or '-'}{extra})"
+            )
+    return 0 if live["ok"] and ready["ok"] else 1
 
 
 # --- simulate -------------------------------------------------------------------------
@@ -604,6 +623,8 @@ def _simulate(args: argparse.Namespace, client: LognnClient) -> int:
 
 
 def version_text() -> str:
+    from importlib import metadata
+
     try:
         version = metadata.version(DISTRIBUTION)
     except metadata.PackageNotFoundError:  # the service's install, which carries this package
@@ -613,12 +634,13 @@ def version_text() -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = HelpfulParser(prog="lognn", description="client commands of the LOGNN allocation service")
-    parser.add_argument("--version", action="version", version=version_text(), help="print the version and exit")
+    parser.add_argument("--version", action=VersionAction, text=version_text, help="print the version and exit")
     register(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    skip_httpx_cli()
     args = build_parser().parse_args(argv)
     return int(args.handler(args) or 0)
 

@@ -11,8 +11,6 @@ not waited out but raised, carrying it.
 
 from __future__ import annotations
 
-import asyncio
-import email.utils
 import inspect
 import math
 import random
@@ -20,12 +18,12 @@ import time
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TypeAlias, TypeVar
 from urllib.parse import quote
 
 import httpx
-import pydantic
 
+from clients.defaults import DEFAULT_BASE_URL, DEFAULT_TIMEOUT_S
 from clients.errors import (
     ApiError,
     InvalidRequest,
@@ -36,25 +34,26 @@ from clients.errors import (
     WaitTimeout,
     error_class,
 )
-from clients.models import (
-    AllocateRequest,
-    AllocateResponse,
-    BatchRequest,
-    BatchResponse,
-    FinetuneAccepted,
-    FinetuneRequest,
-    Health,
-    Job,
-    ModelList,
-    ModelVersion,
-    WarmStart,
-    cell_form_problem,
-)
 
-DEFAULT_BASE_URL = "http://127.0.0.1:8000"
-DEFAULT_TIMEOUT_S = 30.0
+# The models are imported on first use: ``lognn health`` needs none of them, nor pydantic.
+if TYPE_CHECKING:
+    from clients.health import Health
+    from clients.models import (
+        AllocateRequest,
+        AllocateResponse,
+        BatchRequest,
+        BatchResponse,
+        FinetuneAccepted,
+        FinetuneRequest,
+        Job,
+        ModelList,
+        ModelVersion,
+        WarmStart,
+    )
+
 T = TypeVar("T")
-ProgressCallback = Callable[[Job], Any]
+# Aliases as strings: the models they name are imported on first use.
+ProgressCallback: TypeAlias = "Callable[[Job], Any]"
 TimeoutOption = float | httpx.Timeout
 # The request never reached the service, so resending it cannot repeat its effect.
 NOT_SENT = (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout)
@@ -87,8 +86,16 @@ def _json(response: httpx.Response) -> Any:
         ) from exc
 
 
-def _model(model: type[pydantic.BaseModel]) -> Callable[[httpx.Response], Any]:
+def _model(name: str) -> Callable[[httpx.Response], Any]:
+    """A parser of the answer into the model of :mod:`clients.models` named ``name`` (imported
+    when an answer comes, not with the client)."""
+
     def parse(response: httpx.Response) -> Any:
+        import pydantic
+
+        from clients import models
+
+        model: type[pydantic.BaseModel] = getattr(models, name)
         try:
             return model.model_validate(_json(response))
         except pydantic.ValidationError as exc:
@@ -97,8 +104,9 @@ def _model(model: type[pydantic.BaseModel]) -> Callable[[httpx.Response], Any]:
     return parse
 
 
-def _health(response: httpx.Response) -> Health:
-    """A health body, or the error body that /readyz sends while not ready."""
+def health_fields(response: httpx.Response) -> dict[str, Any]:
+    """The fields of :class:`Health` from a health body, or from the error body that /readyz
+    sends while not ready (``lognn health`` prints them without building the model)."""
     try:
         body = response.json()
     except ValueError:
@@ -108,13 +116,19 @@ def _health(response: httpx.Response) -> Health:
     if isinstance(body.get("error"), dict):
         body = {"status": body["error"].get("code"), "detail": body["error"].get("message")}
     status, version, detail = body.get("status"), body.get("model_version"), body.get("detail")
-    return Health(
-        ok=response.is_success,
-        status_code=response.status_code,
-        status=str(status or ""),
-        model_version=None if version is None else str(version),
-        detail=None if detail is None else str(detail),
-    )
+    return {
+        "ok": response.is_success,
+        "status_code": response.status_code,
+        "status": str(status or ""),
+        "model_version": None if version is None else str(version),
+        "detail": None if detail is None else str(detail),
+    }
+
+
+def _health(response: httpx.Response) -> Health:
+    from clients.health import Health
+
+    return Health(**health_fields(response))
 
 
 def retry_after_seconds(value: str | None) -> float | None:
@@ -125,6 +139,8 @@ def retry_after_seconds(value: str | None) -> float | None:
         seconds = float(value)
     except ValueError:
         try:
+            import email.utils
+
             when = email.utils.parsedate_to_datetime(value)
         except (TypeError, ValueError):
             return None
@@ -211,8 +227,8 @@ class _Policy:
         return call.idempotent and isinstance(failure, BROKEN_AFTER_SENDING)
 
 
-CellRequest = AllocateRequest | Mapping[str, Any]
-WarmStartHints = list[WarmStart] | list[dict[str, Any]] | Mapping[str, str | None]
+CellRequest: TypeAlias = "AllocateRequest | Mapping[str, Any]"
+WarmStartHints: TypeAlias = "list[WarmStart] | list[dict[str, Any]] | Mapping[str, str | None]"
 
 
 @dataclass(frozen=True)
@@ -227,11 +243,13 @@ class CellOptions:
 
     def apply(self, request: CellRequest, path: str | None = None) -> dict[str, Any]:
         """The body of ``request`` (at ``path`` in a batch) with these overrides."""
-        if isinstance(request, AllocateRequest):
+        from clients import models
+
+        if isinstance(request, models.AllocateRequest):
             body = request.body()
         else:
             body = dict(request)
-            problem = cell_form_problem(body.get("channel_gains") is not None, body.get("links") is not None)
+            problem = models.cell_form_problem(body.get("channel_gains") is not None, body.get("links") is not None)
             if problem:
                 raise InvalidRequest.before_sending([(path, f"{path} {problem}" if path else problem)])
         for name in ("solver", "model_version", "time_budget_ms"):
@@ -247,19 +265,23 @@ def warm_start_body(hints: WarmStartHints) -> list[dict[str, Any]]:
     (for instance :meth:`AllocateResponse.association` of the previous slot)."""
     if isinstance(hints, Mapping):
         return [{"user": user, "server": server} for user, server in hints.items()]
+    from clients.models import WarmStart
+
     return [hint.model_dump(mode="json") if isinstance(hint, WarmStart) else dict(hint) for hint in hints]
 
 
 def _allocate(request: CellRequest, options: CellOptions) -> _Call[AllocateResponse]:
-    return _Call("POST", "/allocate", _model(AllocateResponse), json=options.apply(request))
+    return _Call("POST", "/allocate", _model("AllocateResponse"), json=options.apply(request))
 
 
 def _allocate_batch(cells: BatchRequest | list[CellRequest], options: CellOptions) -> _Call[BatchResponse]:
+    from clients.models import BatchRequest
+
     items: list[CellRequest] = list(cells.cells) if isinstance(cells, BatchRequest) else list(cells)
     return _Call(
         "POST",
         "/allocate/batch",
-        _model(BatchResponse),
+        _model("BatchResponse"),
         json={"cells": [options.apply(c, f"cells[{k}]") for k, c in enumerate(items)]},
     )
 
@@ -268,32 +290,39 @@ def _finetune(request: FinetuneRequest | Mapping[str, Any] | None) -> _Call[Fine
     if request is None:
         body: dict[str, Any] = {}
     else:
+        from clients.models import FinetuneRequest
+
         body = request.body() if isinstance(request, FinetuneRequest) else dict(request)
-    return _Call("POST", "/finetune", _model(FinetuneAccepted), json=body, admin=True, idempotent=False)
+    return _Call("POST", "/finetune", _model("FinetuneAccepted"), json=body, admin=True, idempotent=False)
 
 
 def _get_job(job_id: str) -> _Call[Job]:
-    return _Call("GET", f"/finetune/{quote(job_id, safe='')}", _model(Job), admin=True)
+    return _Call("GET", f"/finetune/{quote(job_id, safe='')}", _model("Job"), admin=True)
 
 
 def _cancel_job(job_id: str) -> _Call[Job]:
-    return _Call("DELETE", f"/finetune/{quote(job_id, safe='')}", _model(Job), admin=True)
+    return _Call("DELETE", f"/finetune/{quote(job_id, safe='')}", _model("Job"), admin=True)
 
 
 def _models() -> _Call[ModelList]:
-    return _Call("GET", "/models", _model(ModelList))
+    return _Call("GET", "/models", _model("ModelList"))
 
 
 def _active_model() -> _Call[ModelVersion]:
-    return _Call("GET", "/models/active", _model(ModelVersion))
+    return _Call("GET", "/models/active", _model("ModelVersion"))
 
 
 def _activate(version: str) -> _Call[ModelVersion]:
-    return _Call("POST", f"/models/{quote(version, safe='')}/activate", _model(ModelVersion), admin=True)
+    return _Call("POST", f"/models/{quote(version, safe='')}/activate", _model("ModelVersion"), admin=True)
 
 
 def _health_call(path: str) -> _Call[Health]:
     return _Call("GET", path, _health, passthrough=frozenset({503}), retry=False)
+
+
+def health_fields_call(path: str) -> _Call[dict[str, Any]]:
+    """``GET path`` (/healthz or /readyz) as :func:`health_fields`, for ``lognn health``."""
+    return _Call("GET", path, health_fields, passthrough=frozenset({503}), retry=False)
 
 
 def _metrics() -> _Call[str]:
@@ -501,7 +530,7 @@ class AsyncLognnClient(_Base):
         backoff: float = 0.5,
         max_backoff: float = 10.0,
         http_client: httpx.AsyncClient | None = None,
-        sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+        sleep: Callable[[float], Awaitable[None]] | None = None,
         rng: Callable[[], float] = random.random,
     ) -> None:
         super().__init__(
@@ -517,6 +546,10 @@ class AsyncLognnClient(_Base):
         )
         self._owns_http = http_client is None
         self._http = http_client or httpx.AsyncClient(timeout=DEFAULT_TIMEOUT_S)
+        if sleep is None:  # asyncio is imported here, so the sync client's users do without it
+            import asyncio
+
+            sleep = asyncio.sleep
         self._sleep = sleep
 
     async def __aenter__(self) -> AsyncLognnClient:

@@ -14,6 +14,8 @@ import pydantic
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from clients.errors import InvalidRequest
+from clients.health import Health as Health  # re-exported, its home before clients.health
+from clients.health import _Response
 
 JOB_ACTIVE_STATUSES = frozenset({"queued", "running"})
 JOB_STATUSES = JOB_ACTIVE_STATUSES | {"succeeded", "rejected", "failed", "cancelled"}
@@ -77,10 +79,6 @@ class _Request(BaseModel):
     def body(self) -> dict[str, Any]:
         """The JSON body: unset optional fields are left out so the service applies its defaults."""
         return self.model_dump(mode="json", exclude_none=True)
-
-
-class _Response(BaseModel):
-    model_config = ConfigDict(extra="ignore", protected_namespaces=(), defer_build=True)
 
 
 class User(_Request):
@@ -301,13 +299,3 @@ class ModelList(_Response):
     active: str | None = None
     serving: str | None = None
     versions: list[ModelVersion] = Field(default_factory=list)
-
-
-class Health(_Response):
-    """``GET /healthz`` or ``GET /readyz``; ``ok`` and ``status_code`` come from the HTTP answer."""
-
-    ok: bool
-    status_code: int
-    status: str = ""
-    model_version: str | None = None
-    detail: str | None = None

@@ -21,13 +21,14 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from clients.client import LognnClient
 from clients.errors import Conflict, InvalidRequest, Unavailable, WaitTimeout
-from clients.models import AllocateRequest, FinetuneRequest, Job
 
-# The cell needs numpy (the simulate extra), and the CLI imports this module without it.
+# The cell needs numpy (the simulate extra), and the CLI imports this module without it; the
+# client and the models are imported when the controller runs, not when `lognn` builds its parser.
 if TYPE_CHECKING:
+    from clients.client import LognnClient
     from clients.mec_cell import MecCell
+    from clients.models import AllocateRequest, Job
 
 MAX_STEPS = 100_000
 # The physics after a regime shift: harsher propagation than the default cell's.
@@ -316,6 +317,8 @@ class EdgeController:
         reason = self._trigger_reason(slot)
         if reason is None:
             return
+        from clients.models import FinetuneRequest
+
         request = FinetuneRequest(
             scenarios=list(self._cells),
             use_recent_traffic=False,

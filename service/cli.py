@@ -14,9 +14,12 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
-from importlib import metadata
+from typing import TYPE_CHECKING
 
-from clients.help import HelpfulParser
+from clients.help import HelpfulParser, VersionAction, skip_httpx_cli
+
+if TYPE_CHECKING:
+    from importlib import metadata
 
 # The module of each command. Each exposes ``register(subparsers)``, adding its commands with
 # ``set_defaults(handler=...)``; a handler takes the parsed args and returns an exit code.
@@ -38,10 +41,14 @@ PLUGIN_GROUP = "lognn.commands"
 
 
 def plugin_commands() -> dict[str, metadata.EntryPoint]:
+    from importlib import metadata
+
     return {entry.name: entry for entry in metadata.entry_points(group=PLUGIN_GROUP)}
 
 
 def version_text() -> str:
+    from importlib import metadata
+
     try:
         version = metadata.version(DISTRIBUTION)
     except metadata.PackageNotFoundError:  # a source checkout that was never installed
@@ -63,7 +70,7 @@ def modules_needed(arguments: Sequence[str]) -> list[str] | None:
 def build_parser(modules: Sequence[str] | None = None) -> argparse.ArgumentParser:
     """The parser with the commands of ``modules``; None: every command and plugin."""
     parser = HelpfulParser(prog="lognn", description="LOGNN edge-computing allocation service")
-    parser.add_argument("--version", action="version", version=version_text(), help="print the version and exit")
+    parser.add_argument("--version", action=VersionAction, text=version_text, help="print the version and exit")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in EVERY_MODULE if modules is None else modules:
         importlib.import_module(module).register(subparsers)
@@ -86,8 +93,12 @@ def run_plugin(entry: metadata.EntryPoint, argv: Sequence[str]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    skip_httpx_cli()
     arguments = list(sys.argv[1:] if argv is None else argv)
-    plugin = plugin_commands().get(arguments[0]) if arguments else None
+    # The entry points are read (importlib.metadata, a scan of every installed distribution)
+    # only for a word that is none of this package's commands.
+    builtin = not arguments or arguments[0] in COMMAND_MODULES or arguments[0].startswith("-")
+    plugin = None if builtin else plugin_commands().get(arguments[0])
     if plugin is not None:
         return run_plugin(plugin, arguments[1:])
     args = build_parser(modules_needed(arguments)).parse_args(arguments)

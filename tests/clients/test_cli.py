@@ -9,6 +9,7 @@ import httpx
 import pytest
 
 from clients import LognnClient, cli
+from clients.models import AllocateResponse
 
 ANSWER = {
     "model_version": "1",
@@ -201,7 +202,7 @@ def test_allocate_batch_prints_one_line_per_cell_and_fails_on_a_refused_one(serv
 
 
 def test_allocation_table_shows_local_shares_and_unserved_users():
-    answer = cli.AllocateResponse.model_validate(
+    answer = AllocateResponse.model_validate(
         {
             **ANSWER,
             "allocations": [{"user": "u1", "server": None, "offload": 1.0, "power": 0.0, "cpu": 0.3}],
