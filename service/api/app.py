@@ -22,6 +22,7 @@ from fastapi.responses import HTMLResponse
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
+from service.infra import startup
 from service.infra.build import package_version
 from service.infra.metrics import Metrics
 from service.infra.settings import Settings
@@ -226,6 +227,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         service = Service(settings, metrics)
         app.state.service = service
         loading = asyncio.ensure_future(service.run(service.load_and_warm_up))
+        # The collector, paused by `lognn serve` for the start-up, runs again once the model is
+        # warmed up (or failed to load).
+        loading.add_done_callback(lambda _: startup.resume())
         try:
             yield
         finally:

@@ -25,18 +25,20 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import ValidationError
 
 from model_store.files import atomic_write
 from service.core.problem.arrays import scenario_arrays, scenario_from_arrays
-from service.core.training import PublishGate
 from service.infra.storage import load_checkpoint, save_checkpoint
 from service.jobs import JobConflict, JobFinished, JobRecord, JobSpec, UnknownJob
 from service.jobs.records import now, wait_until_finished
 
 from . import QUEUE_LOCK, jobs_dir, queue_dir
+
+if TYPE_CHECKING:
+    from service.core.training import PublishGate
 
 log = logging.getLogger(__name__)
 
@@ -148,8 +150,16 @@ def load_spec(request: QueuedRequest, store_root: Path, threads: int, niceness: 
         threads,
         dict(job["data"]),
         niceness,
-        PublishGate(**job["gate"]),
+        _publish_gate(job["gate"]),
     )
+
+
+def _publish_gate(gate: dict) -> PublishGate:
+    """The job's gate; service.core.training is imported here, by the trainer that runs the
+    job, not by every server that imports this module for its queue (start-up, issue 18)."""
+    from service.core.training import PublishGate
+
+    return PublishGate(**gate)
 
 
 # -- records ---------------------------------------------------------------------------------

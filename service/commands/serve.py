@@ -17,6 +17,7 @@ import logging
 import os
 from typing import TYPE_CHECKING, Any
 
+from service.infra import startup
 from service.infra.settings import Settings
 
 if TYPE_CHECKING:
@@ -41,6 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def worker_app() -> FastAPI:
     """The app of one worker process (uvicorn's factory when LOGNN_WORKERS > 1)."""
+    startup.pause()
     from service.api.app import create_app
     from service.infra.logs import configure_logging
 
@@ -50,6 +52,9 @@ def worker_app() -> FastAPI:
 
 
 def serve(args: argparse.Namespace) -> int:
+    # No collections until the model is warmed up (the lifespan resumes them): start-up only
+    # builds objects that live as long as the process.
+    startup.pause()
     import uvicorn
 
     from service.api.app import create_app
@@ -75,6 +80,7 @@ def serve(args: argparse.Namespace) -> int:
     if settings.workers == 1:
         uvicorn.run(create_app(settings), **options)
         return 0
+    startup.resume()  # this process only supervises: each worker pauses and resumes its own
     cores = os.cpu_count() or 1
     threads = settings.torch_threads
     if settings.workers * threads > cores:

@@ -7,10 +7,9 @@ The core never touches files; everything that writes or reads a model file goes 
 from __future__ import annotations
 
 import io
-import json
 from collections.abc import Sequence
-from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -23,7 +22,6 @@ from service.core.model import LOGNN
 from service.core.postprocess import DEFAULT_PIPELINE
 from service.core.problem import Scenario
 from service.core.problem.arrays import scenario_arrays, scenario_from_arrays
-from service.core.training import Callback, TrainConfig, TrainingState
 
 
 def open_store(root: Path) -> ModelStore:
@@ -105,28 +103,11 @@ def model_from_checkpoint(path: Path) -> LOGNN:
     return LOGNN.from_checkpoint(checkpoint["config"], checkpoint["state_dict"])
 
 
-class Checkpointing(Callback):
-    """After every evaluation, saves the full training state to ``directory/checkpoint.pt``
-    (resumable) and the best model to ``directory/best.pt``; both load with weights_only=True."""
+def __getattr__(name: str) -> Any:
+    # Checkpointing is training's (service.infra.checkpoints): imported on first use, so the
+    # server, which opens the store through this module, does not import the training loop.
+    if name == "Checkpointing":
+        from .checkpoints import Checkpointing
 
-    def __init__(self, directory: Path, config: TrainConfig) -> None:
-        self.directory = Path(directory)
-        self.config = config
-        self.state: TrainingState | None = None
-
-    def on_start(self, state: TrainingState) -> None:
-        self.state = state
-        self.directory.mkdir(parents=True, exist_ok=True)
-
-    def on_evaluate(self, step: int, metrics: dict[str, float]) -> None:
-        if self.state is None:
-            raise RuntimeError("Checkpointing.on_evaluate called before on_start")
-        save_checkpoint(self.state.to_checkpoint(self.config), self.directory / "checkpoint.pt")
-        best = {
-            "config": self.state.model.config.to_dict(),
-            "state_dict": self.state.best_state,
-            "metrics": self.state.best_metrics,
-            "train_config": asdict(self.config),
-        }
-        save_checkpoint(best, self.directory / "best.pt")
-        atomic_write(self.directory / "history.json", json.dumps(self.state.history, indent=1).encode())
+        return Checkpointing
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -41,7 +41,6 @@ from service.core.problem import (
 )
 
 from .base import SolverAnswer, SolveRequest, SolverSpec, require_model
-from .compiled_search import AssociationSearch
 from .local_search import choice_from_servers, choice_of, local_search
 
 DEFAULT_TIME_BUDGET_S = 0.05
@@ -110,6 +109,10 @@ def refine(
         candidates.append(allocation_from_choice(batch, start))
     set_up = clock()
     canonical, scale = normalise(batch)
+    # Imported here: its 30 numba kernels cost the server's start-up ~0.1-0.2 s to define, and
+    # lognn-refine runs in the solver processes (service.serving.isolation), not in the server.
+    from .compiled_search import AssociationSearch
+
     search = AssociationSearch(canonical, canonical_choice(canonical, scale, start))
     deadline = None if time_budget_s is None else started + time_budget_s
     search.run(deadline, reserve_s=FINISH_RESERVE * (clock() - set_up), clock=clock)
