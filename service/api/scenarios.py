@@ -4,18 +4,27 @@ pydantic has already checked types, signs and finiteness. Here come the size lim
 the cross-field rules (one link form, unique ids, matrix shape, known link ends) and the
 mapping between ids and tensor indices. Users with no positive-gain link and no local CPU
 are unserved: they are left out of the scenario and listed in the answer (docs/API.md).
-The links are sorted once, by (user, server), and the scenario checked once, here.
+The links are sorted once, by (user, server), and the scenario checked once, here: the
+tensors are built so that :meth:`Scenario.check`'s invariants hold by construction (sorted
+unique links, known ends, positive gains, every user linked or with a local CPU), which
+tests/service/api/test_scenarios.py checks, so the request path does not run it again.
+The body is read once: each column (ids, sizes, CPUs, link ends and gains) is taken from the
+validated objects in one C-level pass (``map`` of an attribute or item getter into
+``np.fromiter``), with no Python loop body per user or link.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
+from itertools import repeat
+from operator import attrgetter, itemgetter
 
+import numpy as np
 import torch
 
 from service.api.errors import ApiError, invalid
-from service.api.schemas import AllocateRequest, ErrorCode, UserIn
+from service.api.schemas import AllocateRequest, ErrorCode
 from service.core.problem import NumericalRangeError, Params, Scenario
 from service.core.problem.types import stable_order
 from service.core.wording import counted
@@ -79,21 +88,31 @@ class ParsedScenario:
 def read_scenario(body: AllocateRequest, settings: Settings, prefix: str = "") -> ParsedScenario:
     """Check ``body`` against the limits and the contract's rules; raises :class:`ApiError` (413 or 422)."""
     check_limits(body, settings, prefix)
+    user_ids = list(map(_ID, body.users))
+    server_ids = list(map(_ID, body.servers))
     problems = _link_form_problems(body, prefix)
-    problems += _duplicate_ids(body.users, f"{prefix}users") + _duplicate_ids(body.servers, f"{prefix}servers")
+    problems += _duplicate_ids(user_ids, f"{prefix}users") + _duplicate_ids(server_ids, f"{prefix}servers")
     if problems:
         raise invalid(problems)
-    server_ids = [server.id for server in body.servers]
     if body.channel_gains is not None:
-        problems = _dense_shape_problems(body.channel_gains, len(body.users), len(server_ids), prefix)
+        problems = _dense_shape_problems(body.channel_gains, len(user_ids), len(server_ids), prefix)
         if problems:
             raise invalid(problems)
         users, servers, gains, origin = _dense_links(body.channel_gains)
         columns: int | None = len(server_ids)
     else:
-        users, servers, gains, origin = _sparse_links(body, server_ids, prefix)
+        users, servers, gains, origin = _sparse_links(body.links or [], user_ids, server_ids, prefix)
         columns = None
-    return _served_scenario(body, server_ids, users, servers, gains, origin, columns, prefix)
+    return _served_scenario(body, user_ids, server_ids, users, servers, gains, origin, columns, prefix)
+
+
+_ID = attrgetter("id")
+_LOCAL_CPU = attrgetter("local_cpu")
+
+
+def _floats(values: Iterable, count: int) -> torch.Tensor:
+    """A float64 tensor of ``count`` numbers from an iterable, in one C-level pass."""
+    return torch.from_numpy(np.fromiter(values, dtype=np.float64, count=count))
 
 
 def check_limits(body: AllocateRequest, settings: Settings, prefix: str = "") -> None:
@@ -124,6 +143,7 @@ def limit_problems(
 
 def _served_scenario(
     body: AllocateRequest,
+    user_ids: list[str],
     server_ids: list[str],
     users: torch.Tensor,
     servers: torch.Tensor,
@@ -134,14 +154,19 @@ def _served_scenario(
 ) -> ParsedScenario:
     """The solve request of the served users (linked users and users with a local CPU), from
     the links in (user, server) order."""
-    local = torch.tensor([user.local_cpu or 0.0 for user in body.users], dtype=torch.float64)
-    linked = torch.zeros(len(body.users), dtype=torch.bool)
+    count = len(user_ids)
+    local_cpus = list(map(_LOCAL_CPU, body.users))
+    if any(local_cpus):
+        local = _floats((value or 0.0 for value in local_cpus), count)
+    else:  # the usual cell: no user computes locally
+        local = torch.zeros(count, dtype=torch.float64)
+    linked = torch.zeros(count, dtype=torch.bool)
     linked[users] = True
     served = linked | (local > 0)
     everyone = bool(served.all())
     positions = torch.arange(len(body.users)) if everyone else torch.nonzero(served).flatten()
-    task = torch.tensor([user.task_size for user in body.users], dtype=torch.float64)
-    cpu = torch.tensor([server.cpu for server in body.servers], dtype=torch.float64)
+    task = _floats(map(attrgetter("task_size"), body.users), count)
+    cpu = _floats(map(attrgetter("cpu"), body.servers), len(server_ids))
     params = Params(**body.params.model_dump()) if body.params else Params()
     if everyone:
         link_user = users
@@ -151,8 +176,6 @@ def _served_scenario(
         renumber[positions] = torch.arange(positions.shape[0])
         task, local, link_user = task[positions], local[positions], renumber[users]
     scenario = Scenario(task, cpu, link_user, servers, gains, local, params)
-    scenario.check()
-    user_ids = [user.id for user in body.users]
     unserved: list[str] = []
     if not everyone:
         unserved = [user_ids[i] for i in torch.nonzero(~served).flatten().tolist()]
@@ -181,8 +204,9 @@ def _warm_start(body: AllocateRequest, user_ids: list[str], server_ids: list[str
 
 def _dense_links(gains: list[list[float]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(users, servers, gains, flat index i M + j) [E] of the positive entries of an N x M
-    matrix, in (user, server) order: the row-major order of the matrix itself."""
-    matrix = torch.tensor(gains, dtype=torch.float64)
+    matrix, in (user, server) order: the row-major order of the matrix itself (numpy reads
+    the nested lists about 3x faster than torch.tensor)."""
+    matrix = torch.from_numpy(np.array(gains, dtype=np.float64))
     flat = torch.nonzero(matrix.reshape(-1) > 0).flatten()
     columns = matrix.shape[1]
     return flat // columns, flat % columns, matrix.reshape(-1)[flat], flat
@@ -198,19 +222,23 @@ def _link_form_problems(body: AllocateRequest, prefix: str) -> list[tuple[str | 
     return []
 
 
-def _duplicate_ids(items: Sequence[UserIn] | Sequence, field: str) -> list[tuple[str | None, str]]:
+def _duplicate_ids(ids: list[str], field: str) -> list[tuple[str | None, str]]:
+    """Every id that repeats an earlier one (a set's size says whether to look: the error path only)."""
+    if len(set(ids)) == len(ids):
+        return []
     first_seen: dict[str, int] = {}
     problems: list[tuple[str | None, str]] = []
-    for index, item in enumerate(items):
-        if item.id in first_seen:
+    for index, identifier in enumerate(ids):
+        if identifier in first_seen:
             problems.append(
                 (
                     f"{field}[{index}].id",
-                    f"{field}[{index}].id {item.id!r} repeats {field}[{first_seen[item.id]}].id; ids must be unique",
+                    f"{field}[{index}].id {identifier!r} repeats {field}[{first_seen[identifier]}].id; "
+                    "ids must be unique",
                 )
             )
         else:
-            first_seen[item.id] = index
+            first_seen[identifier] = index
     return problems
 
 
@@ -228,18 +256,22 @@ def _dense_shape_problems(
 
 
 def _sparse_links(
-    body: AllocateRequest, server_ids: list[str], prefix: str
+    links: list, user_ids: list[str], server_ids: list[str], prefix: str
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(users, servers, gains, index in ``links``) [E] of the positive-gain links, in (user,
     server) order; 422 naming every unknown id and repeated pair. Ids are mapped by one dict
-    lookup per link in list comprehensions, and the one sort of the request's links (none when
-    they come in order) both orders them and finds repeats, with no per-link Python loop body."""
-    links = body.links or []
-    user_index = {user.id: i for i, user in enumerate(body.users)}
+    lookup per link, in C (``map`` of the dict's ``get`` over an item getter, into
+    ``np.fromiter``), and the one sort of the request's links (none when they come in order)
+    both orders them and finds repeats, with no per-link Python loop body."""
+    user_index = {uid: i for i, uid in enumerate(user_ids)}
     server_index = {sid: j for j, sid in enumerate(server_ids)}
-    users = torch.tensor([user_index.get(link["user"], -1) for link in links], dtype=torch.int64)
-    servers = torch.tensor([server_index.get(link["server"], -1) for link in links], dtype=torch.int64)
-    gains = torch.tensor([link["gain"] for link in links], dtype=torch.float64)
+    users, servers = (
+        torch.from_numpy(
+            np.fromiter(map(index.get, map(itemgetter(end), links), repeat(-1)), dtype=np.int64, count=len(links))
+        )
+        for end, index in (("user", user_index), ("server", server_index))
+    )
+    gains = _floats(map(itemgetter("gain"), links), len(links))
     key = users * max(len(server_ids), 1) + servers
     order = stable_order(key)
     ordered = key if order is None else key[order]
