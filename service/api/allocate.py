@@ -23,7 +23,16 @@ from service.serving.runtime import Service
 from service.serving.solve import Solution, UnanswerableCell
 
 from .answers import response_body
-from .bodies import count_entries_if_large, errors, parse_body, read_raw_body
+from .bodies import (
+    EntryCounts,
+    count_entries,
+    count_entries_if_large,
+    errors,
+    parse_body,
+    parse_first,
+    parsed_counts,
+    read_raw_body,
+)
 from .deps import ServiceDep, require_api_token
 from .errors import ApiError, error_body, invalid, validation_problems
 from .scenarios import ParsedScenario, check_solver, limit_problems, read_scenario
@@ -98,14 +107,31 @@ def json_response(body: dict, model_version: str | None) -> Response:
 
 
 def _prepare(service: Service, raw: bytes) -> ParsedScenario:
-    """Parse and check one body on a solver thread (large bodies stay off the loop); one over
-    the size limits is refused from a byte count before it is parsed."""
-    counts = count_entries_if_large(raw, service.settings)
-    if counts is not None:
-        problems = limit_problems(counts.users, counts.servers, counts.links, counts.dense, service.settings)
-        if problems:
-            raise invalid(problems, status=413)
-    return prepare_cell(service, parse_body(raw, AllocateRequest))
+    """Parse and check one body on a solver thread (large bodies stay off the loop). One over
+    the size limits is refused with its entries' counts. A body no larger than the largest
+    legal cell is parsed first and counted from the parse (its bytes only when it does not
+    parse, so that a 413 still comes before the 422 of a body that is both), so a large legal
+    body is read once rather than scanned and then parsed; a larger one is counted from its
+    bytes before it is parsed (:mod:`.bodies`)."""
+    settings = service.settings
+    if count_entries_if_large(raw, settings, scan=False) is None:  # too small to be over a limit
+        return prepare_cell(service, parse_body(raw, AllocateRequest))
+    if not parse_first(raw, settings):
+        _refuse_over_limits(count_entries(raw), settings)
+        return prepare_cell(service, parse_body(raw, AllocateRequest))
+    try:
+        body = parse_body(raw, AllocateRequest)
+    except ApiError:
+        _refuse_over_limits(count_entries(raw), settings)
+        raise
+    _refuse_over_limits(parsed_counts(len(body.users), len(body.servers), body.links, body.channel_gains), settings)
+    return prepare_cell(service, body)
+
+
+def _refuse_over_limits(counts: EntryCounts, settings: Settings) -> None:
+    problems = limit_problems(counts.users, counts.servers, counts.links, counts.dense, settings)
+    if problems:
+        raise invalid(problems, status=413)
 
 
 def prepare_cell(service: Service, body: AllocateRequest, prefix: str = "") -> ParsedScenario:

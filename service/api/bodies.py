@@ -96,14 +96,47 @@ _ARRAY_KEYS = ("users", "servers", "links", "channel_gains")
 _ARRAY_VALUE = re.compile(rb"\s*:\s*\[")
 
 
-def count_entries_if_large(raw: bytes, settings: Settings) -> EntryCounts | None:
+# What count_entries_if_large(scan=False) answers for a body that could be over the limits.
+_MAYBE = EntryCounts(-1, -1, -1, False)
+
+
+def count_entries_if_large(raw: bytes, settings: Settings, scan: bool = True) -> EntryCounts | None:
     """:func:`count_entries` of a body that could be over the limits, None for one that cannot
-    (fewer objects and commas in all than any limit: the usual body costs two byte counts)."""
+    (fewer objects and commas in all than any limit: the usual body costs two byte counts).
+    With ``scan`` False, a body that could be over them is not counted: the answer is only
+    whether it is None."""
     objects, commas = raw.count(b"{"), raw.count(b",")
     # Dense entries number at most the commas plus one per matrix (at most one per object).
     if objects <= min(settings.max_users, settings.max_servers) and 2 * objects + commas <= settings.max_links:
         return None
-    return count_entries(raw)
+    return count_entries(raw) if scan else _MAYBE
+
+
+# Values a legal cell may hold per user, server and link (an object, its fields' separators
+# and its own), and a margin for the envelope and params (docs/RELIABILITY.md, "Nothing left behind").
+_VALUES_PER_USER, _VALUES_PER_SERVER, _VALUES_PER_LINK, _VALUES_MARGIN = 4, 3, 4, 64
+
+
+def parse_first(raw: bytes, settings: Settings) -> bool:
+    """Whether a body may be parsed before its entries are counted: it holds no more values
+    (objects plus commas, two byte counts) than the largest cell within the limits, so parsing
+    it costs no more than parsing a cell the service accepts. Its counts then come from the
+    parse (:func:`parsed_counts`), and its bytes are counted only if it fails to parse; a
+    larger body is counted first (:func:`count_entries`), as before."""
+    bound = (
+        _VALUES_PER_USER * settings.max_users
+        + _VALUES_PER_SERVER * settings.max_servers
+        + _VALUES_PER_LINK * settings.max_links
+        + _VALUES_MARGIN
+    )
+    return raw.count(b"{") + raw.count(b",") <= bound
+
+
+def parsed_counts(users: int, servers: int, links: list | None, channel_gains: list[list] | None) -> EntryCounts:
+    """What :func:`count_entries` gives for the bytes of a body that parsed into these fields:
+    a matrix's entries are its commas plus one, so an empty row counts as one."""
+    dense = sum(max(len(row), 1) for row in channel_gains) if channel_gains else 0
+    return EntryCounts(users, servers, len(links or ()) + dense, dense > 0)
 
 
 def count_entries(raw: bytes) -> EntryCounts:
