@@ -118,18 +118,20 @@ _VALUES_PER_USER, _VALUES_PER_SERVER, _VALUES_PER_LINK, _VALUES_MARGIN = 4, 3, 4
 
 
 def parse_first(raw: bytes, settings: Settings) -> bool:
-    """Whether a body may be parsed before its entries are counted: it holds no more values
-    (objects plus commas, two byte counts) than the largest cell within the limits, so parsing
-    it costs no more than parsing a cell the service accepts. Its counts then come from the
-    parse (:func:`parsed_counts`), and its bytes are counted only if it fails to parse; a
-    larger body is counted first (:func:`count_entries`), as before."""
-    bound = (
+    """Whether a body may be parsed before its entries are counted: it holds no more objects,
+    and no more values (objects plus commas), than the largest cell within the limits (two
+    byte counts), so parsing it, or listing the problems of each of its objects, costs no more
+    than for a cell of a size the service accepts. Its counts then come from the parse
+    (:func:`parsed_counts`), and its bytes are counted only if it fails to parse; a larger
+    body is counted first (:func:`count_entries`), as before."""
+    limits = settings.max_users + settings.max_servers + settings.max_links
+    values = (
         _VALUES_PER_USER * settings.max_users
         + _VALUES_PER_SERVER * settings.max_servers
         + _VALUES_PER_LINK * settings.max_links
-        + _VALUES_MARGIN
     )
-    return raw.count(b"{") + raw.count(b",") <= bound
+    objects = raw.count(b"{")
+    return objects <= limits + _VALUES_MARGIN and objects + raw.count(b",") <= values + _VALUES_MARGIN
 
 
 def parsed_counts(users: int, servers: int, links: list | None, channel_gains: list[list] | None) -> EntryCounts:

@@ -89,6 +89,8 @@ def test_a_large_body_is_parsed_first_a_huge_one_counted_first():
     settings = Settings(max_users=20, max_servers=10, max_links=100)
     assert parse_first(json.dumps(sparse_from_dense(dense_body(20, 5))).encode(), settings)
     assert not parse_first(json.dumps({"users": [{"id": "u", "task_size": 1.0}] * 200}).encode(), settings)
+    # More objects than a legal cell holds, each of which would be a 422 detail: counted first.
+    assert not parse_first(json.dumps({"users": [{}] * 200}).encode(), settings)
 
 
 @pytest.mark.parametrize("sparse", [False, True])
