@@ -605,8 +605,10 @@ def _linear(layer: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _array(tensor: torch.Tensor, dtype: type) -> np.ndarray:
-    """A tensor's values on the CPU as a contiguous array of ``dtype`` (a view where it already is one)."""
-    return np.ascontiguousarray(tensor.detach().cpu().numpy(), dtype=dtype)
+    """A tensor's values on the CPU as a contiguous array of ``dtype`` (a view where it already is one).
+    A value beyond float32 becomes inf, as torch's cast makes it, without a warning."""
+    with np.errstate(over="ignore"):
+        return np.ascontiguousarray(tensor.detach().cpu().numpy(), dtype=dtype)
 
 
 _FLOATS = ("task_size", "cpu", "local_cpu", "gain", "bandwidth", "noise_power", "cycles_per_bit", "p_max")

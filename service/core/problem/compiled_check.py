@@ -273,7 +273,9 @@ def passing_delays(scenario: Scenario, allocation: Allocation, tol: float) -> tu
         local_offload,
         log_term,
     )
-    delay = transmission + computing
+    # A delay beyond float64 is expected here (the tensor check then names it): no warning.
+    with np.errstate(over="ignore"):
+        delay = transmission + computing
     if not bool(np.isfinite(delay).all()):
         return None
     return torch.from_numpy(transmission), torch.from_numpy(computing)
