@@ -74,12 +74,24 @@ class _ProcessState:
     models: ClassVar[OrderedDict] = OrderedDict()
 
 
-def _init_process(store_root: str, threads: int, niceness: int, server_pid: int) -> None:
+def _init_process(store_root: str, threads: int, niceness: int, server_pid: int, solver: str) -> None:
     lifeline.install(server_pid)  # a killed server leaves no solver process behind
-    torch.set_num_threads(threads)
     if niceness:
         os.nice(niceness)
     _ProcessState.store_root = Path(store_root)
+    _init_thread(threads, solver)
+
+
+def _init_thread(threads: int, solver: str) -> None:
+    """A solver thread's (or process's) set-up, before its first request's clock starts."""
+    torch.set_num_threads(threads)
+    prepare = SOLVERS[solver].prepare
+    if prepare is None:
+        return
+    try:
+        prepare()
+    except Exception:  # a failed initializer would break the whole pool; the first request loads it instead
+        log.exception("could not prepare solver %s ahead of its requests", solver)
 
 
 def _process_model(version: str | None) -> LOGNN | None:
@@ -176,11 +188,11 @@ class SolverPool:
                     size,
                     mp_context=multiprocessing.get_context("spawn"),
                     initializer=_init_process,
-                    initargs=(str(self._store_root), self._threads, self._niceness, os.getpid()),
+                    initargs=(str(self._store_root), self._threads, self._niceness, os.getpid(), solver),
                 )
             else:
                 executor = ThreadPoolExecutor(
-                    size, thread_name_prefix=solver, initializer=torch.set_num_threads, initargs=(self._threads,)
+                    size, thread_name_prefix=solver, initializer=_init_thread, initargs=(self._threads, solver)
                 )
             self._executors[solver] = executor
         return executor

@@ -3,6 +3,7 @@ a feasible allocation; and the request itself, the one carrier from the API to e
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -81,6 +82,9 @@ class SolverSpec:
     description: str
     iterative: bool = False
     normalises: bool = False
+    # Loads what the solver's first call would otherwise load inside its time budget (compiled
+    # kernels); the solver pools run it once per process or thread, before any request.
+    prepare: Callable[[], None] | None = None
 
 
 def require_model(model: Scorer | None, name: str) -> Scorer:

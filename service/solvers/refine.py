@@ -142,6 +142,25 @@ def best_checked(scenario: Scenario, candidates: list[Allocation]) -> Allocation
     return best
 
 
+# A three-user, two-server cell that every search kernel's first call runs on.
+PREPARE_CELL = (3, 2)
+
+
+def load_search_kernels() -> None:
+    """Run the compiled search once on a tiny cell, so its kernels are loaded from numba's
+    cache (or compiled) before a request's budget starts: the first call otherwise spends
+    most of a 50-200 ms budget on it and returns its start unchanged."""
+    from service.core.data import paper_scenario
+
+    from .compiled_search import AssociationSearch
+
+    scenario = paper_scenario(*PREPARE_CELL, torch.Generator().manual_seed(0))
+    canonical, scale = normalise(scenario.as_batch())
+    search = AssociationSearch(canonical, best_snr_choice(canonical))
+    search.run()
+    search.allocation(scale)
+
+
 def _solve(request: SolveRequest, model: Scorer | None = None) -> SolverAnswer:
     network = require_model(model, "lognn-refine")
     scenario, budget, seed, warm = request.scenario, request.time_budget_s, request.seed, request.warm_start
@@ -159,6 +178,7 @@ SPEC = SolverSpec(
     needs_model=True,
     iterative=True,
     normalises=True,
+    prepare=load_search_kernels,
     description="LOGNN output as the start of a compiled association search (moves, swaps, displacements, group "
     "exchanges) with per-server power control; never worse than lognn",
 )

@@ -2,12 +2,14 @@
 
 import multiprocessing
 from concurrent.futures import Future
+from dataclasses import replace
 from typing import ClassVar
 
 import pytest
 from fastapi.testclient import TestClient
 
 import service.serving.isolation as isolation
+import service.solvers.refine as refine_module
 from service.api.app import create_app
 from service.infra.settings import Settings
 from service.serving.isolation import SolverPool
@@ -66,3 +68,44 @@ def test_a_default_server_starts_one_solver_process_at_its_solvers_first_request
         response = client.post("/allocate", json=dense_body(5, 2, seed=1, solver="local-search"))
         assert response.status_code == 200 and response.json()["solver"] == "local-search"
         assert len(set(multiprocessing.active_children()) - before) == 1  # one of its two slots
+
+
+def test_a_solver_thread_prepares_its_solver_before_its_first_request(monkeypatch, tmp_path):
+    calls: list[str] = []
+    spec = isolation.SOLVERS["lognn-refine"]
+    monkeypatch.setitem(isolation.SOLVERS, "lognn-refine", replace(spec, prepare=lambda: calls.append("prepare")))
+    pool = SolverPool(
+        store_root=tmp_path,
+        processes=False,
+        threads=1,
+        niceness=0,
+        concurrency={"lognn-refine": 1},
+        queue_length=1,
+        queue_wait_s=1,
+    )
+    assert pool._pool("lognn-refine").submit(lambda: calls.append("request")).result(timeout=10) is None
+    assert calls == ["prepare", "request"]
+
+
+def test_a_failing_preparation_leaves_the_pool_answering(monkeypatch, tmp_path, caplog):
+    def broken() -> None:
+        raise RuntimeError("no kernels")
+
+    spec = isolation.SOLVERS["lognn-refine"]
+    monkeypatch.setitem(isolation.SOLVERS, "lognn-refine", replace(spec, prepare=broken))
+    pool = SolverPool(
+        store_root=tmp_path,
+        processes=False,
+        threads=1,
+        niceness=0,
+        concurrency={"lognn-refine": 1},
+        queue_length=1,
+        queue_wait_s=1,
+    )
+    assert pool._pool("lognn-refine").submit(lambda: 7).result(timeout=10) == 7
+    assert "could not prepare solver lognn-refine" in caplog.text
+
+
+def test_refine_is_prepared_by_loading_its_search_kernels():
+    assert isolation.SOLVERS["lognn-refine"].prepare is refine_module.load_search_kernels
+    refine_module.load_search_kernels()  # runs the compiled search on its tiny cell
