@@ -17,7 +17,7 @@ import logging
 import os
 from typing import TYPE_CHECKING, Any
 
-from service.infra import startup
+from service.infra import memory, startup
 from service.infra.settings import Settings
 
 if TYPE_CHECKING:
@@ -43,6 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def worker_app() -> FastAPI:
     """The app of one worker process (uvicorn's factory when LOGNN_WORKERS > 1)."""
     startup.pause()
+    memory.map_large_buffers()
     from service.api.app import create_app
     from service.infra.logs import configure_logging
 
@@ -55,6 +56,7 @@ def serve(args: argparse.Namespace) -> int:
     # No collections until the model is warmed up (the lifespan resumes them): start-up only
     # builds objects that live as long as the process.
     startup.pause()
+    memory.map_large_buffers()
     import uvicorn
 
     from service.api.app import create_app

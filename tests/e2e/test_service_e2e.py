@@ -82,7 +82,10 @@ def test_fine_tune_lifecycle_restart_and_corruption(model_store_copy, start_serv
         if candidate is None:
             assert "diverged" in rejected["error"]
         else:
-            assert candidate > rejected["validation"]["active"]
+            # Worse on the two held-out cells, or (as with version 3, a hair better on them)
+            # far worse on a reference family: either way the gate says which.
+            worse_held_out = candidate > rejected["validation"]["active"]
+            assert worse_held_out or "regresses on the reference set" in rejected["error"], rejected["error"]
         assert rejected["model_version"] is None and rejected["data"]["from_recent_traffic"] == 0
         assert all(a.status_code == 200 and a.headers["X-Model-Version"] == "1" for a in answers)
         assert len(answers) >= 4 and store.version_ids() == ["1", "2"]
