@@ -34,6 +34,7 @@ import numba
 import numpy as np
 import torch
 
+from .compiled_moves import kernel_array
 from .physics import LN2
 from .types import Allocation, Scenario
 
@@ -221,35 +222,25 @@ def _user_delays(link_user, task, local_cpu, bandwidth, cycles_per_bit, offload,
     return transmission, computing
 
 
-def _array(tensor: torch.Tensor, dtype: type) -> np.ndarray:
-    """``tensor`` as a C-contiguous numpy array of ``dtype``: a view of a CPU tensor where it
-    already is one (the common case, without detach and cpu's overhead), else a copy."""
-    try:
-        array = tensor.numpy()
-    except (RuntimeError, TypeError):  # it requires grad, or lives on another device
-        array = tensor.detach().cpu().numpy()
-    return array if array.dtype == dtype and array.flags.c_contiguous else np.ascontiguousarray(array, dtype=dtype)
-
-
 def passing_delays(scenario: Scenario, allocation: Allocation, tol: float) -> tuple[torch.Tensor, torch.Tensor] | None:
     """(transmission [N], computing [N]) float64: the exact per-user delays of a float64
     ``allocation`` whose shapes fit ``scenario``, when it passes every constraint of
     :func:`.feasibility.checked_report` with a finite delay; None when it fails any of them
     (the caller then runs the torch check, which names the failures)."""
     params = scenario.params
-    link_user = _array(scenario.link_user, np.int64)
-    link_server = _array(scenario.link_server, np.int64)
-    gain = _array(scenario.gain, np.float64)
-    offload = _array(allocation.offload, np.float64)
-    power = _array(allocation.power, np.float64)
-    cpu_share = _array(allocation.cpu_share, np.float64)
-    local_offload = _array(allocation.local_offload, np.float64)
-    local_cpu = _array(scenario.local_cpu, np.float64)
+    link_user = kernel_array(scenario.link_user, np.int64)
+    link_server = kernel_array(scenario.link_server, np.int64)
+    gain = kernel_array(scenario.gain, np.float64)
+    offload = kernel_array(allocation.offload, np.float64)
+    power = kernel_array(allocation.power, np.float64)
+    cpu_share = kernel_array(allocation.cpu_share, np.float64)
+    local_offload = kernel_array(allocation.local_offload, np.float64)
+    local_cpu = kernel_array(scenario.local_cpu, np.float64)
     passes, sinr = _constraints_and_sinr(
         link_user,
         link_server,
         gain,
-        _array(scenario.cpu, np.float64),
+        kernel_array(scenario.cpu, np.float64),
         local_cpu,
         float(params.p_max),
         float(params.noise_power),
@@ -264,7 +255,7 @@ def passing_delays(scenario: Scenario, allocation: Allocation, tol: float) -> tu
     log_term = torch.log1p(torch.from_numpy(sinr)).numpy()
     transmission, computing = _user_delays(
         link_user,
-        _array(scenario.task_size, np.float64),
+        kernel_array(scenario.task_size, np.float64),
         local_cpu,
         float(params.bandwidth),
         float(params.cycles_per_bit),

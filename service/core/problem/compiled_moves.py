@@ -373,7 +373,7 @@ def _improve(
     return choice
 
 
-def _array(tensor: torch.Tensor, dtype: type) -> np.ndarray:
+def kernel_array(tensor: torch.Tensor, dtype: type) -> np.ndarray:
     """``tensor`` as a C-contiguous numpy array of ``dtype``: a view of a CPU tensor where it
     already is one (the common case, without detach and cpu's overhead), else a copy."""
     try:
@@ -386,7 +386,7 @@ def _array(tensor: torch.Tensor, dtype: type) -> np.ndarray:
 def _inputs(batch: Batch, choice: torch.Tensor, link_power: torch.Tensor) -> tuple[list, list]:
     """The kernels' float64 and int64 arrays (views of the CPU tensors where they already are)."""
     floats = [
-        _array(t, np.float64)
+        kernel_array(t, np.float64)
         for t in (
             batch.gain,
             link_power,
@@ -399,7 +399,7 @@ def _inputs(batch: Batch, choice: torch.Tensor, link_power: torch.Tensor) -> tup
         )
     ]
     ints = [
-        _array(t, np.int64)
+        kernel_array(t, np.int64)
         for t in (
             choice,
             batch.link_user,

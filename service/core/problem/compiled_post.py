@@ -33,6 +33,7 @@ import numba
 import numpy as np
 import torch
 
+from .compiled_moves import kernel_array
 from .compiled_power import _control
 from .physics import LN2
 from .power import _LOG_FLOOR
@@ -41,27 +42,17 @@ from .types import LOCAL, Allocation, Batch
 _kernel = numba.njit(cache=True, error_model="numpy", nogil=True)
 
 
-def _array(tensor: torch.Tensor, dtype: type) -> np.ndarray:
-    """``tensor`` as a C-contiguous numpy array of ``dtype``: a view of a CPU tensor where it
-    already is one (the common case, without detach and cpu's overhead), else a copy."""
-    try:
-        array = tensor.numpy()
-    except (RuntimeError, TypeError):  # it requires grad, or lives on another device
-        array = tensor.detach().cpu().numpy()
-    return array if array.dtype == dtype and array.flags.c_contiguous else np.ascontiguousarray(array, dtype=dtype)
-
-
 def _back(array: np.ndarray, like: torch.Tensor) -> torch.Tensor:
     """A kernel's result as a tensor on ``like``'s device (a view where that is the CPU)."""
     return torch.from_numpy(array).to(like.device)
 
 
 def _floats(tensor: torch.Tensor) -> np.ndarray:
-    return _array(tensor, np.float64)
+    return kernel_array(tensor, np.float64)
 
 
 def _ints(tensor: torch.Tensor) -> np.ndarray:
-    return _array(tensor, np.int64)
+    return kernel_array(tensor, np.int64)
 
 
 @_kernel
@@ -137,7 +128,7 @@ def network_association_start(
     ``offload`` [E], ``local`` [U] and ``power`` [E]: each user's largest-offload option
     (:func:`service.core.postprocess.network_choice`) and p_max·sigmoid(score)
     (:func:`service.core.postprocess.link_power`), the same bits."""
-    link_user, has_local = _ints(batch.link_user), _array(batch.has_local, np.bool_)
+    link_user, has_local = _ints(batch.link_user), kernel_array(batch.has_local, np.bool_)
     link_argument, local_argument = _soft_arguments(link_user, _floats(offload), _floats(local), has_local)
     link_weight = torch.exp(torch.from_numpy(link_argument)).numpy()
     local_exp = torch.exp(torch.from_numpy(local_argument)).numpy()

@@ -19,7 +19,8 @@ import numba
 import numpy as np
 import torch
 
-from .compiled_check import _ldexp, _normal
+from .compiled_check import _ldexp, _normal, _scaled_one
+from .compiled_moves import kernel_array
 from .types import Batch
 
 _kernel = numba.njit(cache=True, error_model="numpy", nogil=True)
@@ -39,24 +40,6 @@ def _divided_twice(value, first, second):
     m, e = math.frexp(first)
     mantissa, exponent = mantissa / m, exponent - e
     m, e = math.frexp(second)
-    mantissa, exponent = mantissa / m, exponent - e
-    return _ldexp(mantissa, exponent)
-
-
-@_kernel
-def _times_over(value, factor, divisor):
-    """value x factor / divisor as :func:`.objective.scaled` forms it (plain where every
-    intermediate is normal)."""
-    once = value * factor
-    plain = once / divisor
-    if _normal(once) and _normal(plain):
-        return plain
-    if value == 0 and _normal(factor) and _normal(divisor):
-        return 0.0
-    mantissa, exponent = math.frexp(value)
-    m, e = math.frexp(factor)
-    mantissa, exponent = mantissa * m, exponent + e
-    m, e = math.frexp(divisor)
     mantissa, exponent = mantissa / m, exponent - e
     return _ldexp(mantissa, exponent)
 
@@ -161,38 +144,28 @@ def _fast_canonical(
         in_range = in_range and value >= low and value <= high
     for link in range(links):
         scenario = link_scenario[link]
-        canonical_gain[link] = _times_over(gain[link], p_max[scenario], noise_power[scenario])
+        canonical_gain[link] = _scaled_one(gain[link], p_max[scenario], noise_power[scenario])
         value = canonical_gain[link]
         in_range = in_range and value >= low and value <= high
     return in_range, task, peak, mean_ratio, canonical_cpu, local, canonical_gain
-
-
-def _array(tensor: torch.Tensor, dtype: type) -> np.ndarray:
-    """``tensor`` as a C-contiguous numpy array of ``dtype``: a view of a CPU tensor where it
-    already is one (the common case, without detach and cpu's overhead), else a copy."""
-    try:
-        array = tensor.numpy()
-    except (RuntimeError, TypeError):  # it requires grad, or lives on another device
-        array = tensor.detach().cpu().numpy()
-    return array if array.dtype == dtype and array.flags.c_contiguous else np.ascontiguousarray(array, dtype=dtype)
 
 
 def fast_canonical_values(batch: Batch, tiny: float, low: float, high: float) -> tuple[torch.Tensor, ...] | None:
     """(task [U], task_peak [B], task_mean_ratio [B], cpu [S], local_cpu [U], gain [E]) of a
     float64 CPU ``batch`` when the fast path of :func:`.units.normalise` applies, else None."""
     in_range, *values = _fast_canonical(
-        _array(batch.task_size, np.float64),
-        _array(batch.cpu, np.float64),
-        _array(batch.local_cpu, np.float64),
-        _array(batch.gain, np.float64),
-        _array(batch.user_scenario, np.int64),
-        _array(batch.server_scenario, np.int64),
-        _array(batch.link_scenario, np.int64),
-        _array(batch.user_offsets, np.int64),
-        _array(batch.bandwidth, np.float64),
-        _array(batch.cycles_per_bit, np.float64),
-        _array(batch.p_max, np.float64),
-        _array(batch.noise_power, np.float64),
+        kernel_array(batch.task_size, np.float64),
+        kernel_array(batch.cpu, np.float64),
+        kernel_array(batch.local_cpu, np.float64),
+        kernel_array(batch.gain, np.float64),
+        kernel_array(batch.user_scenario, np.int64),
+        kernel_array(batch.server_scenario, np.int64),
+        kernel_array(batch.link_scenario, np.int64),
+        kernel_array(batch.user_offsets, np.int64),
+        kernel_array(batch.bandwidth, np.float64),
+        kernel_array(batch.cycles_per_bit, np.float64),
+        kernel_array(batch.p_max, np.float64),
+        kernel_array(batch.noise_power, np.float64),
         tiny,
         low,
         high,
@@ -233,12 +206,12 @@ def raw_units(
     """(power [E'], cpu [E'], first lost power link or None, first lost cpu link or None) of
     float64 canonical ``power`` and ``cpu_share`` [E'] (see :func:`_raw_units`)."""
     raw_power, raw_cpu, lost_power, lost_cpu = _raw_units(
-        _array(power, np.float64),
-        _array(cpu_share, np.float64),
-        _array(link_scenario, np.int64),
-        _array(p_max, np.float64),
-        _array(cycles_per_bit, np.float64),
-        _array(bandwidth, np.float64),
+        kernel_array(power, np.float64),
+        kernel_array(cpu_share, np.float64),
+        kernel_array(link_scenario, np.int64),
+        kernel_array(p_max, np.float64),
+        kernel_array(cycles_per_bit, np.float64),
+        kernel_array(bandwidth, np.float64),
     )
     return (
         torch.from_numpy(raw_power),

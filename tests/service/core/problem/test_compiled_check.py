@@ -138,7 +138,7 @@ def test_the_scaled_helpers_give_scaleds_bits_across_float64s_range():
     # Plain arithmetic where every intermediate is normal, mantissas and exponents elsewhere:
     # both must be objective.scaled's bits, subnormal and overflowing results included.
     from service.core.problem.compiled_check import _scaled, _scaled_cpu, _scaled_one
-    from service.core.problem.compiled_units import _divided_twice, _times_once, _times_over, _times_twice
+    from service.core.problem.compiled_units import _divided_twice, _times_once, _times_twice
     from service.core.problem.objective import scaled
 
     generator = torch.Generator().manual_seed(3)
@@ -152,7 +152,7 @@ def test_the_scaled_helpers_give_scaleds_bits_across_float64s_range():
         (_scaled_one, (v, a, b), scaled(v, (a,), (b,))),
         (_scaled_cpu, (v, a, b, c), scaled(v, (a, b), (c,))),
         (_divided_twice, (v, a, b), scaled(v, (), (a, b))),
-        (_times_over, (v, a, b), scaled(v, (a,), (b,))),
+        (_scaled_one, (v, a, b), scaled(v, (a,), (b,))),
         (_times_once, (v, a), scaled(v, (a,))),
         (_times_twice, (v, a, b), scaled(v, (a, b))),
     ]
