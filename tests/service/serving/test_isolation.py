@@ -70,12 +70,10 @@ def test_a_default_server_starts_one_solver_process_at_its_solvers_first_request
         assert len(set(multiprocessing.active_children()) - before) == 1  # one of its two slots
 
 
-def test_a_solver_thread_prepares_its_solver_before_its_first_request(monkeypatch, tmp_path):
-    calls: list[str] = []
-    spec = isolation.SOLVERS["lognn-refine"]
-    monkeypatch.setitem(isolation.SOLVERS, "lognn-refine", replace(spec, prepare=lambda: calls.append("prepare")))
-    pool = SolverPool(
-        store_root=tmp_path,
+def refine_thread_pool(root) -> SolverPool:
+    """A pool of one lognn-refine thread."""
+    return SolverPool(
+        store_root=root,
         processes=False,
         threads=1,
         niceness=0,
@@ -83,6 +81,13 @@ def test_a_solver_thread_prepares_its_solver_before_its_first_request(monkeypatc
         queue_length=1,
         queue_wait_s=1,
     )
+
+
+def test_a_solver_thread_prepares_its_solver_before_its_first_request(monkeypatch, tmp_path):
+    calls: list[str] = []
+    spec = isolation.SOLVERS["lognn-refine"]
+    monkeypatch.setitem(isolation.SOLVERS, "lognn-refine", replace(spec, prepare=lambda: calls.append("prepare")))
+    pool = refine_thread_pool(tmp_path)
     assert pool._pool("lognn-refine").submit(lambda: calls.append("request")).result(timeout=10) is None
     assert calls == ["prepare", "request"]
 
@@ -93,15 +98,7 @@ def test_a_failing_preparation_leaves_the_pool_answering(monkeypatch, tmp_path, 
 
     spec = isolation.SOLVERS["lognn-refine"]
     monkeypatch.setitem(isolation.SOLVERS, "lognn-refine", replace(spec, prepare=broken))
-    pool = SolverPool(
-        store_root=tmp_path,
-        processes=False,
-        threads=1,
-        niceness=0,
-        concurrency={"lognn-refine": 1},
-        queue_length=1,
-        queue_wait_s=1,
-    )
+    pool = refine_thread_pool(tmp_path)
     assert pool._pool("lognn-refine").submit(lambda: 7).result(timeout=10) == 7
     assert "could not prepare solver lognn-refine" in caplog.text
 
