@@ -1,5 +1,8 @@
 """Typed dependencies of the routes: the settings, the service and the bearer-token guards.
 
+Every dependency is a coroutine: FastAPI runs a plain function dependency on its thread pool,
+and the three of /allocate cost 1.2 ms of thread hops at 90x30 (docs/BENCHMARKS.md).
+
 The guards are FastAPI security dependencies (``HTTPBearer``), so /openapi.json declares the
 two bearer schemes on the routes they protect and /docs has an Authorize button; the checks
 themselves are ours, to answer 401 and 403 in the service's error body.
@@ -8,8 +11,8 @@ themselves are ours, to answer 401 and 403 in the service's error body.
 from __future__ import annotations
 
 import hmac
-from collections.abc import Callable
-from typing import Annotated
+from collections.abc import Callable, Coroutine
+from typing import Annotated, Any
 
 from fastapi import Depends, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -32,12 +35,12 @@ ADMIN_SCHEME = HTTPBearer(
 )
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
 
 
-def get_service(request: Request) -> Service:
+async def get_service(request: Request) -> Service:
     service: Service = request.app.state.service
     return service
 
@@ -65,21 +68,21 @@ def _check(credentials: Credentials, accepted: list[SecretStr], kind: str) -> No
         raise ApiError(403, f"the bearer token is not the {kind} token")
 
 
-def require_api_token(settings: SettingsDep, credentials: Annotated[Credentials, Security(API_SCHEME)]) -> None:
+async def require_api_token(settings: SettingsDep, credentials: Annotated[Credentials, Security(API_SCHEME)]) -> None:
     if settings.api_token is not None:
         _check(credentials, [settings.api_token], "api")
 
 
-def require_admin_token(settings: SettingsDep, credentials: Annotated[Credentials, Security(ADMIN_SCHEME)]) -> None:
+async def require_admin_token(settings: SettingsDep, credentials: Annotated[Credentials, Security(ADMIN_SCHEME)]) -> None:
     if settings.admin_token is not None:
         _check(credentials, [settings.admin_token], "admin")
 
 
-def read_guard(route: str) -> Callable[..., None]:
+def read_guard(route: str) -> Callable[..., Coroutine[Any, Any, None]]:
     """The guard of a read route (``models`` or ``metrics``): open when no token is set or the
     route is listed in ``LOGNN_PUBLIC_ROUTES``; otherwise the API or the admin token."""
 
-    def check(
+    async def check(
         settings: SettingsDep,
         api: Annotated[Credentials, Security(API_SCHEME)],
         admin: Annotated[Credentials, Security(ADMIN_SCHEME)],
