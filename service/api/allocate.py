@@ -41,6 +41,10 @@ from .schemas import AllocateRequest, AllocateResponse, BatchResponse, ErrorResp
 router = APIRouter()
 
 ERRORS = errors(401, 403, 404, 413, 415, 422, 429)
+# Bodies up to this size are parsed on the event loop itself: a 90 x 30 dense cell (60 KB)
+# parses and checks in about 1 ms, less than the two thread hops a solver thread costs
+# (0.35 ms at 90 x 30, and the GIL they hand back and forth); larger ones stay off the loop.
+INLINE_PREPARE_BYTES = 128 * 1024
 
 
 # -- /allocate -----------------------------------------------------------------------------
@@ -70,7 +74,10 @@ async def allocate(request: Request, service: ServiceDep) -> Response:
     """Allocate offload, power and CPU for one cell with the chosen solver."""
     async with admitted(service.admission):
         raw = await read_raw_body(request, service.settings)
-        parsed = await service.run(_prepare, service, raw)
+        if len(raw) <= INLINE_PREPARE_BYTES:
+            parsed = _prepare(service, raw)
+        else:
+            parsed = await service.run(_prepare, service, raw)
         queued = service.solvers[parsed.request.solver].iterative
         if not queued:
             result = await _solve_quick(service, parsed)

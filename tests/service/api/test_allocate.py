@@ -1,4 +1,6 @@
+import json
 import math
+import threading
 
 import pytest
 
@@ -110,3 +112,25 @@ def test_every_solver_names_a_batch_cells_fields_with_its_index(client):
     results = client.post("/allocate/batch", json={"cells": cells}).json()["results"]
     fields = [result["error"]["details"][0]["field"] for result in results]
     assert fields == ["cells[0].model_version", "cells[1].model_version"]
+
+
+def test_a_small_body_is_prepared_on_the_event_loop_and_a_large_one_on_a_solver_thread(client, monkeypatch):
+    from service.api import allocate
+
+    threads: list[str] = []
+    prepare = allocate._prepare
+
+    def recording(service, raw):
+        threads.append(threading.current_thread().name)
+        return prepare(service, raw)
+
+    monkeypatch.setattr(allocate, "_prepare", recording)
+    small = dense_body(4, 2)
+    text = json.dumps(small).encode()
+    # Whitespace is legal JSON: the same cell, padded past the inline limit.
+    padded = text[:-1] + b" " * (allocate.INLINE_PREPARE_BYTES + 1 - len(text)) + b"}"
+    assert client.post("/allocate", json=small).status_code == 200
+    assert client.post("/allocate", content=padded, headers={"Content-Type": "application/json"}).status_code == 200
+    loop_thread, solver_thread = threads
+    assert not loop_thread.startswith("solver_")
+    assert solver_thread.startswith("solver_")
