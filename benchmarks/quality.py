@@ -5,7 +5,9 @@ the family's fixed reference cells with ``lognn`` (the default pipeline and the 
 floor), ``lognn-refine`` (at its 50 ms default budget, or ``--refine-budget``), the floor
 alone and ``local-search``, and reports per family:
 the mean and the worst-cell ratio of each solver's mean delay to local-search's, the mean
-delay itself, each solver's median time, and the time ratio to local-search.
+delay itself, each solver's median time, and the time ratio to local-search. ``lognn`` and
+``lognn-refine`` score links with the inference engine the service answers with
+(``LOGNN_INFERENCE``'s default: the compiled forward pass), so their times are the service's.
 
 Part 2, the paper's draw. For every M of the paper's Table IV, at N = 3M and N = 2M, the
 mean delay of each post-processing pipeline (without the floor, to show what each step
@@ -37,7 +39,9 @@ from service.core.evaluation import check_batch, measure, model_allocator
 from service.core.model import LOGNN
 from service.core.postprocess import DEFAULT_PIPELINE, PIPELINES, allocate, floor_allocation
 from service.core.problem import Allocation, Scenario, collate, denormalise, normalise
+from service.infra.settings import Settings
 from service.infra.storage import model_from_checkpoint, open_store
+from service.serving.models import inference_engine
 from service.solvers.local_search import local_search
 from service.solvers.refine import DEFAULT_TIME_BUDGET_S as REFINE_BUDGET_S
 from service.solvers.refine import refine
@@ -62,10 +66,11 @@ def floor_only(scenario: Scenario) -> Allocation:
 def family_solvers(
     model: LOGNN, search_budget_s: float | None, refine_budget_s: float | None
 ) -> dict[str, Callable[[Scenario, int], Allocation]]:
-    network = model_allocator(model)
+    engine = inference_engine(model.eval(), Settings().inference)
+    network = model_allocator(engine)
     return {
         "lognn": lambda cell, _: network(cell),
-        "lognn-refine": lambda cell, _: refine(model, cell, time_budget_s=refine_budget_s),
+        "lognn-refine": lambda cell, _: refine(engine, cell, time_budget_s=refine_budget_s),
         "floor": lambda cell, _: floor_only(cell),
         "local-search": lambda cell, _: local_search(cell, time_budget_s=search_budget_s, seed=0),
     }

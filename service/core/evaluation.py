@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from service.core.model import LOGNN
-from service.core.postprocess import DEFAULT_PIPELINE, allocate
+from service.core.postprocess import DEFAULT_PIPELINE, Scorer, allocate
 from service.core.problem import (
     Allocation,
     Batch,
@@ -102,7 +102,7 @@ def mean_of_means(measurements: Sequence[Measurement]) -> float:
     return statistics.mean(m.mean_delay for m in measurements)
 
 
-def model_allocator(model: LOGNN, pipeline: str = DEFAULT_PIPELINE, floor: bool = True) -> Allocator:
+def model_allocator(model: Scorer, pipeline: str = DEFAULT_PIPELINE, floor: bool = True) -> Allocator:
     """The model's feasible allocation of one scenario, in the scenario's own units (with or
     without the safety floor of :func:`service.core.postprocess.decide`)."""
 

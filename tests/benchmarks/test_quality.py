@@ -27,3 +27,26 @@ def test_refine_without_a_budget_is_never_worse_than_the_network_on_a_family_row
     assert refine["infeasible"] == network["infeasible"] == 0
     assert math.isfinite(refine["mean_delay"])
     assert refine["mean_delay"] <= network["mean_delay"] * (1 + 1e-12)
+
+
+def test_the_network_and_refine_score_links_with_the_services_inference_engine(monkeypatch):
+    import benchmarks.quality as quality
+    from service.core.compiled_forward import CompiledForward
+    from service.core.data import reference_set
+
+    scored: list[str] = []
+    original = CompiledForward.scores
+
+    def counting(self, canonical):
+        scored.append("engine")
+        return original(self, canonical)
+
+    monkeypatch.setattr(CompiledForward, "scores", counting)
+    model = open_store(SHIPPED_ROOT).active().model.eval()
+    solvers = quality.family_solvers(model, search_budget_s=0.1, refine_budget_s=0.01)
+    cell = reference_set("paper", 1, seed=5)[0]
+    scored.clear()  # the engine's own warm-up
+    solvers["lognn"](cell, 0)
+    assert scored == ["engine"]
+    solvers["lognn-refine"](cell, 0)
+    assert len(scored) >= 2
