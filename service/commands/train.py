@@ -43,8 +43,14 @@ QUICK = {
 }
 
 
+# Seconds between the bar's updates when stderr is a file or a pipe (a job's log), where each
+# update is one more line rather than a redraw.
+LOGGED_UPDATE_S = 30.0
+
+
 class ProgressBar(Callback):
-    """A tqdm bar with the running loss; tqdm shows the ETA."""
+    """A tqdm bar with the running loss; tqdm shows the ETA. Into a log (stderr not a terminal)
+    it writes a line every :data:`LOGGED_UPDATE_S` seconds instead of updating in place."""
 
     def __init__(self, description: str = "train") -> None:
         self.description = description
@@ -54,9 +60,19 @@ class ProgressBar(Callback):
         if self.bar is None:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, initial=step - 1, desc=self.description, unit="step")
+            logged = not sys.stderr.isatty()
+            self.bar = tqdm(
+                total=total,
+                initial=step - 1,
+                desc=self.description,
+                unit="step",
+                mininterval=LOGGED_UPDATE_S if logged else 0.1,
+                ascii=logged,
+            )
+        # The postfix first and without its own refresh (tqdm's default redraws on every call,
+        # so every step reached the log); update draws both at the bar's interval.
+        self.bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
         self.bar.update(1)
-        self.bar.set_postfix(loss=f"{loss:.4f}")
 
     def on_evaluate(self, step: int, metrics: dict[str, float]) -> None:
         if self.bar is not None and "mean_delay" in metrics:

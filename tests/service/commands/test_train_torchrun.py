@@ -76,3 +76,14 @@ def test_two_torchrun_processes_checkpoint_and_publish_once_and_resume_where_an_
     assert [entry["step"] for entry in resumed["history"]] == [1, 4, 8]
     for name, tensor in straight["state_dict"].items():
         assert torch.equal(tensor, resumed["state_dict"][name]), name
+
+
+def test_the_progress_bar_writes_a_log_seldom_rather_than_every_step(capsys):
+    bar = ProgressBar()
+    for step in range(1, 201):
+        bar.on_step(step, 200, loss=1.0 / step)
+    bar.on_end(None)
+    written = capsys.readouterr().err
+    # The first and the final state only: 200 fast steps are well inside one update interval.
+    assert 1 <= written.count("\r") + written.count("\n") <= 3, written
+    assert "200/200" in written
