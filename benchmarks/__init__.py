@@ -1,5 +1,5 @@
-"""``lognn bench ...``: quality, gap, adapt, http, batch, scale, profile, paper, solver, start-up, torchrun and replica
-benchmarks (docs/BENCHMARKS.md). A package beside the service: it calls the service down, and
+"""``lognn bench ...``: quality, gap, adapt, http, batch, scale, profile, paper, solver, start-up, torchrun, replica and
+versus benchmarks (docs/BENCHMARKS.md). A package beside the service: it calls the service down, and
 the service never imports it (``service.cli`` hands ``lognn bench`` over). Each command prints
 markdown and writes its figures to a result file under ``benchmarks/results/``
 (:func:`benchmarks.harness.write_results`)."""
@@ -28,6 +28,7 @@ BENCH_MODULES = (
     "startup",
     "torchrun",
     "replicas",
+    "versus",
 )
 
 

@@ -11,7 +11,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 
 
@@ -22,11 +22,16 @@ def free_port() -> int:
 
 
 @contextmanager
-def running(command: list[str], port: int, env: dict[str, str], ready_path: str) -> Iterator[str]:
-    """Run ``command`` until the block ends; yields its base URL once ``ready_path`` answers 200."""
+def running(
+    command: list[str], port: int, env: dict[str, str], ready_path: str, cwd: Path | None = None
+) -> Iterator[str]:
+    """Run ``command`` (in ``cwd``, default this directory) until the block ends; yields its
+    base URL once ``ready_path`` answers 200."""
     import httpx
 
-    process = subprocess.Popen(command, env={**os.environ, **env}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        command, env={**os.environ, **env}, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     try:
         deadline = time.monotonic() + 180
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=2) as client:
@@ -64,9 +69,15 @@ def store_copy(source: Path | None) -> Path:
     return root
 
 
-@contextmanager
-def service(store: Path, **settings: str) -> Iterator[str]:
+def service(store: Path, **settings: str) -> AbstractContextManager[str]:
     """``lognn serve`` over ``store`` with the given LOGNN_ settings (names without the prefix)."""
+    return service_of(None, store, settings)
+
+
+@contextmanager
+def service_of(source: Path | None, store: Path, settings: dict[str, str]) -> Iterator[str]:
+    """:func:`service`, of the source tree ``source`` (a checkout of another commit: Python
+    imports the packages of its working directory first), or of this one for None."""
     port = free_port()
     env = {
         "LOGNN_MODEL_STORE": str(store),
@@ -75,7 +86,7 @@ def service(store: Path, **settings: str) -> Iterator[str]:
         "LOGNN_LOG_LEVEL": "warning",
         **{f"LOGNN_{name.upper()}": value for name, value in settings.items()},
     }
-    with running([sys.executable, "-m", "service.cli", "serve"], port, env, "/readyz") as url:
+    with running([sys.executable, "-m", "service.cli", "serve"], port, env, "/readyz", cwd=source) as url:
         yield url
 
 
