@@ -46,12 +46,27 @@ RUN pip install -c constraints.txt . \
     && rm -rf /app/model_store/jobs \
     && chown -R lognn:lognn /app/model_store
 
+# Bytecode for every installed module, so that no start compiles any: PYTHONDONTWRITEBYTECODE
+# keeps a start from writing what it compiled, and a read-only root could not keep it either.
+RUN python -m compileall -q -j 0 "$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+
+# numba's kernels, compiled once here into a seed that `lognn serve` copies into an empty
+# NUMBA_CACHE_DIR (a pod's emptyDir) before it imports numba: a fresh container then loads
+# them (about 0.5 s) instead of compiling them (about 30 s) before it is ready. numba reuses
+# them on a CPU of the build host's model; on another it compiles as without the seed. numba
+# keys its cache by the source files' paths: -P imports the installed package, as `lognn serve`
+# does, not the copy in the working directory.
+RUN NUMBA_CACHE_DIR=/app/numba-cache python -P -m service.serving.kernel_cache /app/model_store \
+    && chmod -R a+rX /app/numba-cache
+
 # The live store is /app/model_store, named here rather than left to the default (the
 # service user's ~/.local/state/lognn/store): writable by the service user, so fine-tuned
 # versions can be published; mount a volume there to keep them across containers.
 ENV LOGNN_HOST=0.0.0.0 \
     LOGNN_PORT=8000 \
-    LOGNN_MODEL_STORE=/app/model_store
+    LOGNN_MODEL_STORE=/app/model_store \
+    LOGNN_NUMBA_CACHE_SEED=/app/numba-cache \
+    NUMBA_CACHE_DIR=/tmp/numba
 
 # Numeric, so that Kubernetes' runAsNonRoot can verify it without a runAsUser (DL3066).
 USER 10001:10001

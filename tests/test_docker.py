@@ -1,5 +1,5 @@
 """The Docker image's recipe: locked dependencies, an init process, a readiness health check,
-a numeric non-root user and OCI labels.
+a numeric non-root user, OCI labels and numba's kernel cache seed.
 
 No Docker engine runs on the development machines, so these check the recipe itself.
 """
@@ -58,3 +58,12 @@ def test_the_oci_labels_agree_with_the_package():
     assert labels["licenses"] == project["license"]["text"]
     (base,) = re.findall(r"^FROM (\S+)$", DOCKERFILE, re.M)
     assert labels["base.name"].endswith(base.split("@")[0])
+
+
+def test_the_image_seeds_numbas_cache_with_the_kernels_of_the_installed_package():
+    """The seed is built where LOGNN_NUMBA_CACHE_SEED points, from the installed package's files
+    (numba keys its cache by their paths; -P keeps /app's copy off the path)."""
+    seed = re.search(r"LOGNN_NUMBA_CACHE_SEED=(\S+)", DOCKERFILE).group(1)
+    build = re.search(r"^RUN NUMBA_CACHE_DIR=(\S+) python -P -m service\.serving\.kernel_cache ", DOCKERFILE, re.M)
+    assert build is not None and build.group(1) == seed
+    assert re.search(r"\bNUMBA_CACHE_DIR=/tmp/\S+$", DOCKERFILE, re.M)  # where a start copies it

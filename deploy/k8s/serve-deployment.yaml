@@ -141,7 +141,9 @@ spec:
                   name: lognn-tokens
                   key: admin-token
             # numba caches its compiled move rounds on disk; the root filesystem is read-only
-            # and without a writable cache directory the import fails.
+            # and without a writable cache directory the import fails. `lognn serve` fills it
+            # at start from the kernels compiled into the image (LOGNN_NUMBA_CACHE_SEED, set by
+            # the image), so a fresh pod loads them rather than compiling them.
             - name: NUMBA_CACHE_DIR
               value: /tmp/numba
           # /healthz answers once uvicorn listens (6-11 s after start on a busy 2-core VM);
@@ -153,7 +155,8 @@ spec:
             periodSeconds: 2
             timeoutSeconds: 2
             failureThreshold: 90
-          # Ready once the active version is loaded and warmed up (33-76 s on that VM); until
+          # Ready once the active version is loaded and warmed up (about 4 s on that VM with the
+          # image's kernel seed, 33-76 s where the kernels compile: a CPU unlike the build host's); until
           # then /allocate would answer with local-search only, so no traffic comes here.
           # Overload is shed by admission (429), not by leaving the Service: a pod whose CPU is
           # saturated may answer a probe late, and removing it would move its load onto the

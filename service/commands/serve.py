@@ -57,11 +57,8 @@ def serve(args: argparse.Namespace) -> int:
     # builds objects that live as long as the process.
     startup.pause()
     memory.map_large_buffers()
-    import uvicorn
-
-    from service.api.app import create_app
-    from service.infra.connections import connection_options
     from service.infra.logs import configure_logging
+    from service.serving.kernel_cache import seed_numba_cache
 
     overrides = {
         name: value
@@ -70,6 +67,13 @@ def serve(args: argparse.Namespace) -> int:
     }
     settings = Settings(**overrides)
     configure_logging(settings.log_level)
+    # Before numba is imported, and once for all the workers.
+    seed_numba_cache(settings.numba_cache_seed, os.environ.get("NUMBA_CACHE_DIR"))
+    import uvicorn
+
+    from service.api.app import create_app
+    from service.infra.connections import connection_options
+
     options: dict[str, Any] = {
         "host": settings.host,
         "port": settings.port,

@@ -157,6 +157,11 @@ class Settings(BaseSettings):
     )
 
     warmup_sizes: list[tuple[int, int]] = [(6, 2), (30, 10), (90, 30)]
+    numba_cache_seed: Path | None = Field(
+        None,
+        description="a numba kernel cache that `lognn serve` copies into an empty NUMBA_CACHE_DIR before it "
+        "imports numba, so a fresh container loads its kernels rather than compiling them (the image sets it)",
+    )
     log_level: str = "info"
     header_timeout_s: float = Field(
         10.0,

@@ -138,14 +138,18 @@ WARMUP_CELL = (6, 2)
 
 def warm_up_process(solver: str, model_version: str | None) -> None:
     """Solve one small paper cell with ``solver`` in this process (see :meth:`SolverPool.start`)."""
-    scenario = paper_scenario(*WARMUP_CELL, torch.Generator().manual_seed(0))
-    needs_model = SOLVERS[solver].needs_model
-    if needs_model and model_version is None:
+    if SOLVERS[solver].needs_model and model_version is None:
         return
+    solve_request(warm_up_request(solver, model_version))
+    time.sleep(0.2)  # holds this process while the pool's other processes take theirs
+
+
+def warm_up_request(solver: str, model_version: str | None) -> SolveRequest:
+    """A small paper cell for ``solver`` (and ``model_version``, where it needs a model)."""
+    scenario = paper_scenario(*WARMUP_CELL, torch.Generator().manual_seed(0))
     # The solver's default budget: a shorter one would skip the stages (the network's forward
     # pass, the compiled move rounds) whose first run is the slow one.
-    solve_request(SolveRequest(scenario, solver, model_version if needs_model else None))
-    time.sleep(0.2)  # holds this process while the pool's other processes take theirs
+    return SolveRequest(scenario, solver, model_version if SOLVERS[solver].needs_model else None)
 
 
 def _log_failed_warm_up(future: Future) -> None:
