@@ -46,9 +46,11 @@ RUN pip install -c constraints.txt . \
     && rm -rf /app/model_store/jobs \
     && chown -R lognn:lognn /app/model_store
 
-# Bytecode for every installed module, so that no start compiles any: PYTHONDONTWRITEBYTECODE
-# keeps a start from writing what it compiled, and a read-only root could not keep it either.
-RUN python -m compileall -q -j 0 "$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+# Bytecode for the standard library and every installed module. The base image ships the
+# standard library without its .pyc files, and PYTHONDONTWRITEBYTECODE (like a read-only root)
+# keeps a start from saving what it compiled, so each start compiled about 90 modules again
+# (about 0.25 s). A file that does not compile (some packages' test data) is left as it is.
+RUN python -c "import compileall, sysconfig; compileall.compile_dir(sysconfig.get_paths()['stdlib'], quiet=2, workers=0)"
 
 # numba's kernels, compiled once here into a seed that `lognn serve` copies into an empty
 # NUMBA_CACHE_DIR (a pod's emptyDir) before it imports numba: a fresh container then loads
