@@ -37,14 +37,21 @@ def seed_numba_cache(seed: Path | None, cache_dir: str | None) -> bool:
         return False
     started = time.perf_counter()
     try:
-        # numba rewrites its index files in place later, so the copy must be writable: copy2
-        # keeps the seed's modes, which the image leaves owner-writable.
-        shutil.copytree(seed, target, dirs_exist_ok=True)
+        shutil.copytree(seed, target, copy_function=_copy_whole, dirs_exist_ok=True)
     except OSError as error:
         log.warning("could not copy the numba cache seed %s to %s (%s); the kernels compile", seed, target, error)
         return False
     log.info("seeded numba's cache %s from %s in %.2f s", target, seed, time.perf_counter() - started)
     return True
+
+
+def _copy_whole(source: str, destination: str) -> None:
+    """Copy one file so that it appears whole: a server that starts beside this one with the
+    same cache directory sees each index either complete or absent (then it compiles), never
+    cut short (which numba's loader would raise on)."""
+    partial = f"{destination}.{os.getpid()}.partial"
+    shutil.copy2(source, partial)
+    os.replace(partial, destination)
 
 
 def compile_every_kernel(store_root: Path) -> None:

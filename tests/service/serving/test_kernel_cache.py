@@ -111,3 +111,12 @@ def test_lognn_serve_seeds_an_empty_cache_with_the_images_kernels(tmp_path, star
     assert "seeded numba's cache" in server.log()
     counts = run_python(WARM_UP + COUNT_SERVICE_KERNELS, cache, REPO_ROOT)
     assert counts["misses"] == 0 and counts["hits"] > 0, counts
+
+
+def test_the_copy_leaves_no_partial_file(tmp_path):
+    seed, cache = tmp_path / "seed", tmp_path / "cache"
+    (seed / "module_dir").mkdir(parents=True)
+    for name in ("kernel.nbi", "kernel-1.nbc"):
+        (seed / "module_dir" / name).write_bytes(name.encode())
+    assert seed_numba_cache(seed, str(cache))
+    assert sorted(path.name for path in (cache / "module_dir").iterdir()) == ["kernel-1.nbc", "kernel.nbi"]
