@@ -146,7 +146,7 @@ spec:
             # the image), so a fresh pod loads them rather than compiling them.
             - name: NUMBA_CACHE_DIR
               value: /tmp/numba
-          # /healthz answers once uvicorn listens (6-11 s after start on a busy 2-core VM);
+          # /healthz answers once uvicorn listens (about 2.5 s after start on the 2-core VM);
           # the allowance is 3 minutes for slower nodes.
           startupProbe:
             httpGet:
