@@ -73,7 +73,9 @@ async def require_api_token(settings: SettingsDep, credentials: Annotated[Creden
         _check(credentials, [settings.api_token], "api")
 
 
-async def require_admin_token(settings: SettingsDep, credentials: Annotated[Credentials, Security(ADMIN_SCHEME)]) -> None:
+async def require_admin_token(
+    settings: SettingsDep, credentials: Annotated[Credentials, Security(ADMIN_SCHEME)]
+) -> None:
     if settings.admin_token is not None:
         _check(credentials, [settings.admin_token], "admin")
 
