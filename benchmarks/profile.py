@@ -2,7 +2,7 @@
 
 For each payload of ``lognn bench http`` it runs the request path's own functions one stage at
 a time, on one torch thread, and prints the median milliseconds of each stage:
-parse (strict pydantic JSON mode), scenario (the contract's checks and the tensors), the
+parse (msgspec into the structs generated from the pydantic models), scenario (the contract's checks and the tensors), the
 stages of the service's own decision (normalise, forward, post-processing: association,
 moves, floor, KKT CPU; denormalise), timed through its stage callback, check (feasibility
 and the exact objective of the returned numbers), answer (the response body) and serialise
@@ -55,9 +55,8 @@ def one_request(raw: bytes, service: Service, model: Scorer, times: dict[str, li
     """The /allocate path for ``raw`` (lognn), stage by stage; each stage's seconds go to
     ``times``. The decision is the service's own :func:`~service.core.postprocess.decide`,
     which names its stages as it ends them."""
-    from service.api.allocate import parse_body, prepare_cell
+    from service.api.allocate import parse_cell, prepare_cell
     from service.api.answers import response_body
-    from service.api.schemas import AllocateRequest
     from service.core.evaluation import check
     from service.core.postprocess import decide
     from service.serving.solve import Solution
@@ -70,7 +69,7 @@ def one_request(raw: bytes, service: Service, model: Scorer, times: dict[str, li
             times[stage].append(now - clock[0])
         clock[0] = now
 
-    body = parse_body(raw, AllocateRequest)
+    body = parse_cell(raw)
     lap("parse")
     parsed = prepare_cell(service, body)
     batch = parsed.scenario.as_batch()

@@ -1,6 +1,6 @@
 """The allocate routes (docs/API.md). Each one checks, delegates to :class:`service.serving.runtime.Service`, answers.
 
-Request bodies are read by :func:`read_raw_body` and :func:`parse_body` (:mod:`.bodies`).
+Request bodies are read by :func:`read_raw_body`, :func:`parse_cell` and :func:`parse_body` (:mod:`.bodies`).
 """
 
 from __future__ import annotations
@@ -29,13 +29,14 @@ from .bodies import (
     count_entries_if_large,
     errors,
     parse_body,
+    parse_cell,
     parse_first,
     parsed_counts,
     read_raw_body,
 )
 from .deps import ServiceDep, require_api_token
 from .errors import ApiError, error_body, invalid, validation_problems
-from .scenarios import ParsedScenario, check_solver, limit_problems, read_scenario
+from .scenarios import Cell, ParsedScenario, check_solver, limit_problems, read_scenario
 from .schemas import AllocateRequest, AllocateResponse, BatchResponse, ErrorResponse
 
 router = APIRouter()
@@ -115,12 +116,12 @@ def _prepare(service: Service, raw: bytes) -> ParsedScenario:
     bytes before it is parsed (:mod:`.bodies`)."""
     settings = service.settings
     if count_entries_if_large(raw, settings, scan=False) is None:  # too small to be over a limit
-        return prepare_cell(service, parse_body(raw, AllocateRequest))
+        return prepare_cell(service, parse_cell(raw))
     if not parse_first(raw, settings):
         _refuse_over_limits(count_entries(raw), settings)
-        return prepare_cell(service, parse_body(raw, AllocateRequest))
+        return prepare_cell(service, parse_cell(raw))
     try:
-        body = parse_body(raw, AllocateRequest)
+        body = parse_cell(raw)
     except ApiError:
         _refuse_over_limits(count_entries(raw), settings)
         raise
@@ -134,7 +135,7 @@ def _refuse_over_limits(counts: EntryCounts, settings: Settings) -> None:
         raise invalid(problems, status=413)
 
 
-def prepare_cell(service: Service, body: AllocateRequest, prefix: str = "") -> ParsedScenario:
+def prepare_cell(service: Service, body: Cell, prefix: str = "") -> ParsedScenario:
     """The cell's solve request and ids, after every check that needs no solver."""
     check_solver(body.solver, list(service.solvers), field=f"{prefix}solver")
     parsed = read_scenario(body, service.settings, prefix)

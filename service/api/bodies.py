@@ -6,14 +6,18 @@ any parsing, and every failure gets the error body of docs/API.md. The users, se
 of a large body are counted from its bytes (:func:`count_entries`) before it is parsed: a
 15 MB body of 400k small objects would otherwise be refused only after pydantic had built
 them all, at 1-4 s and hundreds of MB (docs/RELIABILITY.md, "Nothing left behind").
+An /allocate body is decoded by msgspec into structs generated from the pydantic models
+(:func:`parse_cell`, :mod:`.fast_schemas`), and by pydantic only when msgspec refuses it.
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Any, TypeVar, cast
 
+import msgspec
 import numpy as np
 from fastapi import Request
 from pydantic import BaseModel, ValidationError
@@ -21,8 +25,9 @@ from pydantic import BaseModel, ValidationError
 from service.infra.settings import Settings
 
 from .errors import invalid, validation_problems
-from .scenarios import bad_request
-from .schemas import ErrorResponse
+from .fast_schemas import FastCell
+from .scenarios import Cell, bad_request
+from .schemas import AllocateRequest, ErrorResponse
 
 Body = TypeVar("Body", bound=BaseModel)
 
@@ -80,6 +85,20 @@ def parse_body(raw: bytes, model: type[Body], allow_empty: bool = False) -> Body
         raise invalid(validation_problems(error.errors())) from None
 
 
+_decode_cell = msgspec.json.Decoder(FastCell).decode
+
+
+def parse_cell(raw: bytes) -> Cell:
+    """An /allocate body as a :class:`FastCell` (several times faster than pydantic); a body
+    msgspec refuses, for any reason, is parsed by pydantic, whose 422 it gets."""
+    try:
+        return cast(Cell, _decode_cell(raw))  # FastCell has AllocateRequest's fields (fast_schemas)
+    # Not only DecodeError: bytes that are not UTF-8 raise UnicodeDecodeError. Whatever msgspec
+    # refuses, pydantic answers.
+    except Exception:
+        return parse_body(raw, AllocateRequest)
+
+
 @dataclass(frozen=True)
 class EntryCounts:
     """The users, servers and links of every cell of a body together; ``links`` counts the
@@ -134,7 +153,9 @@ def parse_first(raw: bytes, settings: Settings) -> bool:
     return objects <= limits + _VALUES_MARGIN and objects + raw.count(b",") <= values + _VALUES_MARGIN
 
 
-def parsed_counts(users: int, servers: int, links: list | None, channel_gains: list[list] | None) -> EntryCounts:
+def parsed_counts(
+    users: int, servers: int, links: Sequence[Any] | None, channel_gains: Sequence[Sequence[Any]] | None
+) -> EntryCounts:
     """What :func:`count_entries` gives for the bytes of a body that parsed into these fields:
     a matrix's entries are its commas plus one, so an empty row counts as one."""
     dense = sum(max(len(row), 1) for row in channel_gains) if channel_gains else 0
