@@ -27,6 +27,7 @@ from .bodies import (
     EntryCounts,
     count_entries,
     count_entries_if_large,
+    decode_batch,
     errors,
     parse_body,
     parse_cell,
@@ -256,22 +257,24 @@ def _item_body(service: Service, parsed: ParsedScenario, result: Solution | Exce
 
 def _prepare_batch(service: Service, raw: bytes) -> tuple[dict[int, ParsedScenario], list]:
     """Every cell parsed and checked: (the good cells by index, the results list with each bad
-    cell's error body in place). The envelope is parsed first and each cell on its own, so one
-    malformed cell is that cell's error. A batch over the size limits is refused from a byte
-    count before it is parsed."""
+    cell's error body in place). A batch msgspec reads whole is read once; otherwise the
+    envelope is parsed first and each cell on its own, so one malformed cell is that cell's
+    error. A batch over the size limits is refused from a byte count before it is parsed."""
     counts = count_entries_if_large(raw, service.settings)
     if counts is not None:
         problems = batch_limit_problems(counts.users, counts.servers, counts.links, service.settings)
         if problems:
             raise invalid(problems, status=413)
-    envelope = parse_body(raw, RawBatch)
-    check_batch_limits(envelope.cells, service.settings)
-    results: list = [None] * len(envelope.cells)
+    decoded = decode_batch(raw)
+    raw_cells = parse_body(raw, RawBatch).cells if decoded is None else list(map(_counted_fields, decoded))
+    check_batch_limits(raw_cells, service.settings)
+    results: list = [None] * len(raw_cells)
     cells: dict[int, ParsedScenario] = {}
-    for index, raw_cell in enumerate(envelope.cells):
+    for index, raw_cell in enumerate(raw_cells):
         prefix = f"cells[{index}]."
         try:
-            cells[index] = prepare_cell(service, read_cell(raw_cell, prefix), prefix)
+            body = read_cell(raw_cell, prefix) if decoded is None else decoded[index]
+            cells[index] = prepare_cell(service, body, prefix)
         except ApiError as error:
             results[index] = error_body(error)
     return cells, results
@@ -293,13 +296,18 @@ def read_cell(raw: Any, prefix: str) -> AllocateRequest:
         raise invalid(validation_problems(error.errors(), prefix)) from None
 
 
+def _counted_fields(cell: Cell) -> dict[str, Any]:
+    """The fields of a decoded cell that :func:`check_batch_limits` counts, as in a raw cell."""
+    return {"users": cell.users, "servers": cell.servers, "channel_gains": cell.channel_gains, "links": cell.links}
+
+
 def _count(value: Any) -> int:
     return len(value) if isinstance(value, list) else 0
 
 
 def check_batch_limits(raw_cells: list[Any], settings: Settings) -> None:
     """413 when the batch as a whole is over the users, servers or links limits (counted on the
-    raw cells, before any of them is validated)."""
+    raw cells, before any of them is validated, or on the fields of decoded ones)."""
     cells = [cell for cell in raw_cells if isinstance(cell, dict)]
     users = sum(_count(cell.get("users")) for cell in cells)
     servers = sum(_count(cell.get("servers")) for cell in cells)

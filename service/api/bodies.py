@@ -6,14 +6,15 @@ any parsing, and every failure gets the error body of docs/API.md. The users, se
 of a large body are counted from its bytes (:func:`count_entries`) before it is parsed: a
 15 MB body of 400k small objects would otherwise be refused only after pydantic had built
 them all, at 1-4 s and hundreds of MB (docs/RELIABILITY.md, "Nothing left behind").
-An /allocate body is decoded by msgspec into structs generated from the pydantic models
-(:func:`parse_cell`, :mod:`.fast_schemas`), and by pydantic only when msgspec refuses it.
+An /allocate body, and a batch of them, is decoded by msgspec into structs generated from
+the pydantic models (:func:`parse_cell`, :func:`decode_batch`, :mod:`.fast_schemas`), and by
+pydantic only when msgspec refuses it.
 """
 
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar, cast
 
@@ -25,9 +26,9 @@ from pydantic import BaseModel, ValidationError
 from service.infra.settings import Settings
 
 from .errors import invalid, validation_problems
-from .fast_schemas import FastCell
+from .fast_schemas import FastCell, struct_of
 from .scenarios import Cell, bad_request
-from .schemas import AllocateRequest, ErrorResponse
+from .schemas import AllocateRequest, BatchRequest, ErrorResponse
 
 Body = TypeVar("Body", bound=BaseModel)
 
@@ -97,6 +98,19 @@ def parse_cell(raw: bytes) -> Cell:
     # refuses, pydantic answers.
     except Exception:
         return parse_body(raw, AllocateRequest)
+
+
+# Typed Any: the struct's fields are BatchRequest's, which mypy cannot see in a generated type.
+_decode_batch: Callable[[bytes], Any] = msgspec.json.Decoder(struct_of(BatchRequest)).decode
+
+
+def decode_batch(raw: bytes) -> list[Cell] | None:
+    """A batch's cells as :class:`FastCell` when msgspec accepts every one of them, else None:
+    the batch is then read cell by cell by pydantic, each bad cell its own error."""
+    try:
+        return _decode_batch(raw).cells
+    except Exception:  # whatever msgspec refuses, as in parse_cell
+        return None
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """The msgspec structs generated from the request models (service.api.fast_schemas) and the
-fast parse of /allocate (service.api.bodies.parse_cell): they cover every field of the models,
-accept exactly the bodies pydantic accepts, with the same values, and a refused body gets
-pydantic's own 422."""
+fast parse of /allocate and of /allocate/batch (service.api.bodies.parse_cell, decode_batch):
+they cover every field of the models, accept exactly the bodies pydantic accepts, with the
+same values, and a refused body gets pydantic's own 422."""
 
 from __future__ import annotations
 
@@ -17,7 +17,8 @@ from pydantic import BaseModel, Field, field_validator
 from pydantic_core import PydanticUndefined
 from typing_extensions import TypedDict, is_typeddict
 
-from service.api.bodies import parse_body, parse_cell
+from service.api.allocate import RawBatch, read_cell
+from service.api.bodies import decode_batch, parse_body, parse_cell
 from service.api.errors import ApiError
 from service.api.fast_schemas import FastCell, NoFastForm, struct_of
 from service.api.schemas import AllocateRequest, RequestModel
@@ -245,3 +246,44 @@ def test_both_parsers_accept_the_same_bodies_with_the_same_values(body):
 )
 def test_both_parsers_agree_on_malformed_bytes(raw):
     assert_parsers_agree(raw)
+
+
+# -- Batches -----------------------------------------------------------------------------------
+
+
+def _cells_of_todays_path(raw: bytes) -> list[AllocateRequest] | None:
+    """A batch's cells as the batch route reads them when msgspec does not: the envelope, then
+    each cell on its own; None when the envelope or any cell is refused."""
+    try:
+        envelope = parse_body(raw, RawBatch)
+        return [read_cell(cell, f"cells[{index}].") for index, cell in enumerate(envelope.cells)]
+    except ApiError:
+        return None
+
+
+@st.composite
+def batches(draw) -> dict:
+    """A batch of generated cells; now and then with an unknown field or no cells."""
+    body: dict[str, Any] = {"cells": draw(st.lists(cells(), min_size=1, max_size=3))}
+    mutation = draw(st.sampled_from([None, None, None, None, "extra", "empty", "not a list"]))
+    if mutation == "extra":
+        body["extra"] = draw(NASTY)
+    elif mutation == "empty":
+        body["cells"] = []
+    elif mutation == "not a list":
+        body["cells"] = draw(NASTY)
+    return body
+
+
+@given(batches())
+@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
+@example({"cells": [dense_body(3, 2), sparse_from_dense(dense_body(2, 2))]})
+@example({"cells": [dense_body(3, 2), {**dense_body(2, 2), "solver": 1}]})
+def test_a_batch_is_decoded_whole_exactly_when_every_cell_is_valid(body):
+    """decode_batch reads a batch whole exactly when the batch route's cell-by-cell reading
+    accepts every cell, with the same values; else that reading runs, as before."""
+    raw = json.dumps(body).encode()
+    expected, decoded = _cells_of_todays_path(raw), decode_batch(raw)
+    assert (decoded is None) == (expected is None)
+    if decoded is not None and expected is not None:
+        assert [_values(cell) for cell in decoded] == [_values(cell) for cell in expected]
