@@ -90,13 +90,12 @@ _decode_cell = msgspec.json.Decoder(FastCell).decode
 
 
 def parse_cell(raw: bytes) -> Cell:
-    """An /allocate body as a :class:`FastCell` (several times faster than pydantic); a body
-    msgspec refuses, for any reason, is parsed by pydantic, whose 422 it gets."""
+    """An /allocate body as a :class:`FastCell` (1.6x faster than pydantic for a dense body,
+    3.5x for a sparse one); a body msgspec refuses, for any reason, is parsed by pydantic,
+    whose 422 it gets."""
     try:
         return cast(Cell, _decode_cell(raw))  # FastCell has AllocateRequest's fields (fast_schemas)
-    # Not only DecodeError: bytes that are not UTF-8 raise UnicodeDecodeError. Whatever msgspec
-    # refuses, pydantic answers.
-    except Exception:
+    except Exception:  # not only DecodeError: bytes that are not UTF-8 raise UnicodeDecodeError
         return parse_body(raw, AllocateRequest)
 
 

@@ -67,19 +67,19 @@ def _constrained(kind: Any, constraints: dict[str, Any]) -> Any:
     return Annotated[kind, msgspec.Meta(**constraints)] if constraints else kind
 
 
-def fast_type(annotation: Any, constraints: dict[str, Any] | None = None) -> Any:
+def _fast_type(annotation: Any, constraints: dict[str, Any] | None = None) -> Any:
     """The msgspec type of a pydantic field's type, with ``constraints`` on it."""
     constraints = constraints or {}
     origin = get_origin(annotation)
     if origin is Annotated:
         inner, *metadata = get_args(annotation)
-        return fast_type(inner, {**constraints, **_constraints(metadata)})
+        return _fast_type(inner, {**constraints, **_constraints(metadata)})
     if origin in (Union, types.UnionType) and not constraints:
-        branches = tuple(_NONE if branch is _NONE else fast_type(branch) for branch in get_args(annotation))
+        branches = tuple(_NONE if branch is _NONE else _fast_type(branch) for branch in get_args(annotation))
         return Union[branches]  # noqa: UP007 (the branches are only known here)
     if origin is list:
         (item,) = get_args(annotation)
-        return _constrained(types.GenericAlias(list, (fast_type(item),)), constraints)
+        return _constrained(types.GenericAlias(list, (_fast_type(item),)), constraints)
     if annotation is float:
         return _constrained(float, _finite(constraints))
     if annotation is str:
@@ -100,31 +100,37 @@ def _check_config(name: str, config: Any) -> None:
 @functools.cache
 def struct_of(model: Any) -> type[msgspec.Struct]:
     """The struct of a request model (a BaseModel or a TypedDict): its fields, their defaults, its rules."""
-    if is_typeddict(model):
-        _check_config(model.__name__, getattr(model, "__pydantic_config__", {}))
-        if model.__required_keys__ != frozenset(model.__annotations__):
-            raise NoFastForm(f"{model.__name__} has optional keys")
-        fields = [(name, fast_type(hint)) for name, hint in get_type_hints(model, include_extras=True).items()]
-    else:
-        _check_config(model.__name__, model.model_config)
-        decorators = model.__pydantic_decorators__
-        if (
-            decorators.validators
-            or decorators.field_validators
-            or decorators.root_validators
-            or decorators.model_validators
-        ):
-            raise NoFastForm(f"{model.__name__} has validators")
-        fields = [_struct_field(model.__name__, name, field) for name, field in model.model_fields.items()]
-    # kw_only: a field with a default may come before one without, as in the model.
+    fields = _typed_dict_fields(model) if is_typeddict(model) else _model_fields(model)
+    # kw_only: a field with a default may come before one without, as in the model. gc=False:
+    # a decoded body holds no reference cycles, and untracked structs are faster to build.
     return msgspec.defstruct(model.__name__, fields, kw_only=True, forbid_unknown_fields=True, gc=False)
+
+
+def _typed_dict_fields(model: Any) -> list[tuple[Any, ...]]:
+    _check_config(model.__name__, getattr(model, "__pydantic_config__", {}))
+    if model.__required_keys__ != frozenset(model.__annotations__):
+        raise NoFastForm(f"{model.__name__} has optional keys")
+    return [(name, _fast_type(hint)) for name, hint in get_type_hints(model, include_extras=True).items()]
+
+
+def _model_fields(model: type[BaseModel]) -> list[tuple[Any, ...]]:
+    _check_config(model.__name__, model.model_config)
+    decorators = model.__pydantic_decorators__
+    if (
+        decorators.validators
+        or decorators.field_validators
+        or decorators.root_validators
+        or decorators.model_validators
+    ):
+        raise NoFastForm(f"{model.__name__} has validators")
+    return [_struct_field(model.__name__, name, field) for name, field in model.model_fields.items()]
 
 
 def _struct_field(model: str, name: str, field: FieldInfo) -> tuple[Any, ...]:
     """(name, type) of a required field, (name, type, default) of one with a default."""
-    if field.alias is not None or field.validation_alias is not None:
-        raise NoFastForm(f"{model}.{name} has an alias")
-    kind = fast_type(field.annotation, _constraints(field.metadata))
+    if field.alias is not None or field.validation_alias is not None or field.discriminator is not None:
+        raise NoFastForm(f"{model}.{name} has an alias or a discriminator")
+    kind = _fast_type(field.annotation, _constraints(field.metadata))
     if field.default_factory is not None:
         return name, kind, msgspec.field(default_factory=field.default_factory)  # type: ignore[arg-type]
     return (name, kind) if field.default is PydanticUndefined else (name, kind, field.default)

@@ -184,6 +184,11 @@ def cells(draw) -> dict:
     return body
 
 
+# Bodies of long ids and several cells now and then overrun hypothesis's buffer: those are
+# dropped, which is no reason to fail (nor is a slow example on a shared machine).
+LARGE_AND_SLOW = [HealthCheck.too_slow, HealthCheck.data_too_large]
+
+
 def _values(parsed: Any) -> bytes:
     """Every field's value, types included (1 and 1.0 differ), of either parsed form."""
     values = parsed.model_dump() if isinstance(parsed, BaseModel) else msgspec.to_builtins(parsed)
@@ -216,7 +221,7 @@ def assert_parsers_agree(raw: bytes) -> None:
 
 
 @given(cells())
-@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
+@settings(max_examples=1500, deadline=None, suppress_health_check=LARGE_AND_SLOW, database=None)
 @example(dense_body(3, 2))
 @example(sparse_from_dense(dense_body(3, 2, params={"p_max": 2}, warm_start=[{"user": "u0", "server": None}])))
 @example({**dense_body(2, 2), "links": []})
@@ -276,7 +281,7 @@ def batches(draw) -> dict:
 
 
 @given(batches())
-@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
+@settings(max_examples=500, deadline=None, suppress_health_check=LARGE_AND_SLOW, database=None)
 @example({"cells": [dense_body(3, 2), sparse_from_dense(dense_body(2, 2))]})
 @example({"cells": [dense_body(3, 2), {**dense_body(2, 2), "solver": 1}]})
 def test_a_batch_is_decoded_whole_exactly_when_every_cell_is_valid(body):
