@@ -11,6 +11,7 @@ from typing import Annotated, Any, get_args, get_type_hints
 import msgspec
 import orjson
 import pytest
+import torch
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel, Field, field_validator
@@ -21,7 +22,9 @@ from service.api.allocate import RawBatch, read_cell
 from service.api.bodies import decode_batch, parse_body, parse_cell
 from service.api.errors import ApiError
 from service.api.fast_schemas import FastCell, NoFastForm, struct_of
+from service.api.scenarios import read_scenario
 from service.api.schemas import AllocateRequest, RequestModel
+from service.infra.settings import Settings
 from tests.service.api.payloads import dense_body, sparse_from_dense
 
 
@@ -292,3 +295,75 @@ def test_a_batch_is_decoded_whole_exactly_when_every_cell_is_valid(body):
     assert (decoded is None) == (expected is None)
     if decoded is not None and expected is not None:
         assert [_values(cell) for cell in decoded] == [_values(cell) for cell in expected]
+
+
+# -- One builder for both forms ----------------------------------------------------------------
+
+
+def _both_forms(body: dict) -> tuple[AllocateRequest, Any]:
+    raw = json.dumps(body).encode()
+    return AllocateRequest.model_validate_json(raw), msgspec.json.decode(raw, type=FastCell)
+
+
+def _built(cell: Any) -> Any:
+    """What read_scenario makes of a cell: its solve request's tensors and options and the ids, or its error."""
+    try:
+        parsed = read_scenario(cell, Settings())
+    except ApiError as error:
+        return error.status, error.message, error.details
+    request, scenario = parsed.request, parsed.scenario
+    tensors = [scenario.task_size, scenario.cpu, scenario.local_cpu, scenario.link_user, scenario.link_server]
+    tensors += [
+        scenario.gain,
+        parsed.link_origin,
+        request.warm_start if request.warm_start is not None else torch.empty(0),
+    ]
+    options = (request.solver, request.model_version, request.time_budget_s, scenario.params)
+    return [t.tolist() for t in tensors], options, parsed.user_ids, parsed.unserved, parsed.user_positions
+
+
+def _sparse(body: dict, **changes: Any) -> dict:
+    return {**sparse_from_dense(body), **changes}
+
+
+BUILDER_CELLS = {
+    "dense": dense_body(5, 3),
+    "sparse, options": _sparse(
+        dense_body(5, 3),
+        params={"p_max": 2, "bandwidth": 3},
+        solver="ga",
+        model_version="v1",
+        time_budget_ms=20,
+        warm_start=[{"user": "u1", "server": "s2"}, {"user": "u3", "server": None}, {"user": "x", "server": "s0"}],
+    ),
+    "unserved and local": {
+        "users": [
+            {"id": "a", "task_size": 1},
+            {"id": "b", "task_size": 2, "local_cpu": 3},
+            {"id": "c", "task_size": 1},
+        ],
+        "servers": [{"id": "x", "cpu": 1}],
+        "links": [{"user": "c", "server": "x", "gain": 0.5}, {"user": "a", "server": "x", "gain": 0}],
+    },
+    "unknown ends and a repeated pair": _sparse(
+        dense_body(3, 2),
+        links=[
+            {"user": "u0", "server": "s0", "gain": 1},
+            {"user": "u9", "server": "s0", "gain": 1},
+            {"user": "u0", "server": "s9", "gain": 1},
+            {"user": "u0", "server": "s0", "gain": 2},
+        ],
+    ),
+    "repeated ids": {**dense_body(3, 2), "users": [{"id": "u", "task_size": 1}] * 3},
+    "ragged": {**dense_body(3, 2), "channel_gains": [[0.5, 0.1], [0.2], [0.3, 0.4]]},
+    "both forms": {**dense_body(3, 2), "links": []},
+    "neither form": {key: value for key, value in dense_body(3, 2).items() if key != "channel_gains"},
+}
+
+
+@pytest.mark.parametrize("body", BUILDER_CELLS.values(), ids=BUILDER_CELLS.keys())
+def test_the_builder_reads_both_forms_alike(body):
+    """read_scenario makes the same solve request, ids and errors of a pydantic model (batch
+    cells that msgspec refused, /finetune's scenarios) as of the struct of the same body."""
+    model, struct = _both_forms(body)
+    assert _built(struct) == _built(model)
