@@ -249,6 +249,10 @@ def test_both_parsers_accept_the_same_bodies_with_the_same_values(body):
         b'{"users": [{"id": "u", "task_size": 1}], "servers": [{"id": "s", "cpu": 1}], "links": [[[[[[1]]]]]]}',
         b'\xef\xbb\xbf{"users": [{"id": "u", "task_size": 1}], "servers": [{"id": "s", "cpu": 1}]}',
         b'{"users": [{"id": "\xff", "task_size": 1}], "servers": [{"id": "s", "cpu": 1}]}',
+        b'{"users": [{"\\u0069d": "\\u00e9\\n", "task_size": 1.0e0}], "servers": [{"id": "s", "cpu": 1E-3}], "links": []}',
+        b'{"users": [{"id": "u", "task_size": 01}], "servers": [{"id": "s", "cpu": 1}], "links": []}',
+        b'{"users": [{"id": "u", "task_size": 1.}], "servers": [{"id": "s", "cpu": 1}], "links": []}',
+        b' \n{"users": [{"id": "u", "task_size": 1}], "servers": [{"id": "s", "cpu": 1}], "links": []}\n',
     ],
     ids=lambda raw: raw[:40].decode("utf-8", "replace"),
 )
