@@ -3,7 +3,7 @@ import random
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from service.core.problem.feasibility import allocation_from_choice
@@ -242,8 +242,26 @@ def exact_at_choice(batch, choice, power):
     )
 
 
+def _slowest_inverse_rate(batch, exact) -> float:
+    """max over users that send of 1 / rate (their one-hot transmission delay over their task)."""
+    carrying = exact.transmission > 0
+    return float((exact.transmission[carrying] / batch.task_size[carrying]).max()) if bool(carrying.any()) else 0.0
+
+
+def _idle_cpu_weight(batch, allocation, sqrt_eps: float) -> float:
+    """max over servers with a carrying link of (idle links) sqrt(eps) / (carrying links' sum of sqrt(d))."""
+    idle = allocation.offload == 0
+    root = batch.task_size[batch.link_user].sqrt()
+    carried = torch.zeros(batch.num_servers, dtype=root.dtype).index_add_(0, batch.link_server, root * ~idle)
+    idle_links = torch.zeros(batch.num_servers, dtype=root.dtype).index_add_(0, batch.link_server, idle.to(root.dtype))
+    served = carried > 0
+    return float((idle_links[served] * math.sqrt(sqrt_eps) / carried[served]).max()) if bool(served.any()) else 0.0
+
+
 @PROPERTY
 @given(seed=st.integers(0, 2**31), scenarios=st.integers(1, 3))
+@example(seed=38938, scenarios=2)
+@example(seed=0, scenarios=3)
 def test_relaxation_equals_the_exact_objective_at_one_hot_offloads(seed, scenarios):
     batch = random_batch(seed, scenarios)
     rng = random.Random(seed + 3)
@@ -252,9 +270,15 @@ def test_relaxation_equals_the_exact_objective_at_one_hot_offloads(seed, scenari
     relaxed = relaxed_user_delays(batch, allocation.offload, allocation.local_offload, power, 0.0, 0.0)
     assert relaxed.transmission.tolist() == pytest.approx(exact.transmission.tolist(), rel=1e-12)
     assert relaxed.computing.tolist() == pytest.approx(exact.computing.tolist(), rel=1e-12)
-    # With the training floors it stays within their size of the exact value.
-    floored = relaxed_user_delays(batch, allocation.offload, allocation.local_offload, power, 1e-9, 1e-12)
-    assert floored.mean().tolist() == pytest.approx(exact.mean().tolist(), rel=1e-5)
+    # With the training floors it stays within their size of the exact value. The rate floor
+    # moves a user's transmission delay d / r by at most floor / r of it (seed 38938: a nearly
+    # starved link, r = 1e-4, so 1e-5). The square root's epsilon gives each idle link a CPU
+    # weight sqrt(eps) beside the carrying links' sum of sqrt(d), so a server's computing
+    # delays grow by at most (its idle links) sqrt(eps) / (that sum) (seed 0: 6e-7).
+    rate_floor, sqrt_eps = 1e-9, 1e-12
+    floored = relaxed_user_delays(batch, allocation.offload, allocation.local_offload, power, rate_floor, sqrt_eps)
+    bound = rate_floor * _slowest_inverse_rate(batch, exact) + _idle_cpu_weight(batch, allocation, sqrt_eps) + 1e-12
+    assert floored.mean().tolist() == pytest.approx(exact.mean().tolist(), rel=bound)
 
 
 def test_relaxation_weights_interference_by_offload():
