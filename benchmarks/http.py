@@ -61,7 +61,9 @@ def register(kinds: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run)
 
 
-def _timed_posts(client: httpx.Client, body: bytes, count: int, inference: list[float] | None = None) -> list[float]:
+def timed_posts(client: httpx.Client, body: bytes, count: int, inference: list[float] | None = None) -> list[float]:
+    """Seconds of each of ``count`` /allocate posts of ``body`` (each answer's ``inference_ms``
+    into ``inference`` when given); an answer other than 200 raises."""
     headers = {"Content-Type": "application/json"}
     times = []
     for _ in range(count):
@@ -75,7 +77,8 @@ def _timed_posts(client: httpx.Client, body: bytes, count: int, inference: list[
     return times
 
 
-def _summary(times: list[float]) -> dict:
+def latency_summary(times: list[float]) -> dict:
+    """n, p50, p99 and mean (ms) of ``times`` (seconds)."""
     ordered = sorted(times)
     return {
         "n": len(ordered),
@@ -142,15 +145,15 @@ def _payload_rows(ours: httpx.Client, base: httpx.Client, args: argparse.Namespa
         body = request_bytes(scenario, dense)
         count = max(10, int(args.requests * REQUEST_SHARE[name]))
         per_round = max(1, count // args.rounds)
-        _timed_posts(ours, body, min(10, per_round))
-        _timed_posts(base, body, min(10, per_round))
+        timed_posts(ours, body, min(10, per_round))
+        timed_posts(base, body, min(10, per_round))
         ours_times: list[float] = []
         base_times: list[float] = []
         inference: list[float] = []
         for _ in range(args.rounds):
-            base_times += _timed_posts(base, body, per_round)
-            ours_times += _timed_posts(ours, body, per_round, inference)
-        floor, allocate = _summary(base_times), _summary(ours_times)
+            base_times += timed_posts(base, body, per_round)
+            ours_times += timed_posts(ours, body, per_round, inference)
+        floor, allocate = latency_summary(base_times), latency_summary(ours_times)
         row = {
             "payload": name,
             "links": scenario.num_links,
@@ -166,7 +169,7 @@ def _payload_rows(ours: httpx.Client, base: httpx.Client, args: argparse.Namespa
     return rows
 
 
-def _answers_per_s(url: str, body: bytes, clients: int, seconds: float) -> float:
+def answers_per_s(url: str, body: bytes, clients: int, seconds: float) -> float:
     """Requests per second that ``clients`` threads, one connection each, get answered in ``seconds``."""
     import httpx
 
@@ -215,8 +218,8 @@ def _throughput(ours_url: str, base_url: str, args: argparse.Namespace) -> dict:
     body = request_bytes(dense_cell(90, 30), True)
     floor, allocate = [], []
     for _ in range(2):
-        floor.append(_answers_per_s(base_url, body, args.clients, args.throughput_s))
-        allocate.append(_answers_per_s(ours_url, body, args.clients, args.throughput_s))
+        floor.append(answers_per_s(base_url, body, args.clients, args.throughput_s))
+        allocate.append(answers_per_s(ours_url, body, args.clients, args.throughput_s))
     result = {
         "clients": args.clients,
         "floor_per_s": statistics.median(floor),
@@ -257,10 +260,10 @@ def _isolation(url: str, count: int) -> dict:
     with httpx.Client(base_url=url, timeout=60) as client:
         times: list[float] = []
         while any(thread.is_alive() for thread in threads) and len(times) < count:
-            times += _timed_posts(client, small, 1)
+            times += timed_posts(client, small, 1)
     for thread in threads:
         thread.join(180)
-    return {"lognn_6x2": _summary(times), "background": finished}
+    return {"lognn_6x2": latency_summary(times), "background": finished}
 
 
 def _during_finetune(client: httpx.Client, body: bytes, count: int, scenarios: list[dict]) -> tuple[list[float], dict]:
@@ -275,7 +278,7 @@ def _during_finetune(client: httpx.Client, body: bytes, count: int, scenarios: l
     time.sleep(IDLE_TRAINING_S)
     alone = (client.get(url).json()["progress"]["step"] - alone) / IDLE_TRAINING_S
     first_step, started = client.get(url).json()["progress"]["step"], time.perf_counter()
-    times = _timed_posts(client, body, count)
+    times = timed_posts(client, body, count)
     record, elapsed = client.get(url).json(), time.perf_counter() - started
     client.delete(url)
     if record["status"] != "running":
@@ -310,15 +313,15 @@ def run(args: argparse.Namespace) -> int:
         ):
             rows = _payload_rows(ours, base, args)
             throughput = _throughput(ours_url, base_url, args)
-            idle = _summary(_timed_posts(ours, dense_body, args.finetune_requests))
+            idle = latency_summary(timed_posts(ours, dense_body, args.finetune_requests))
             memory = _memory_mb(ours_url)
             isolation = _isolation(ours_url, 2000)
             print("  isolation done", flush=True)
             tuning_times, tuning = _during_finetune(ours, dense_body, args.finetune_requests, scenarios)
-            idle_after = _summary(_timed_posts(ours, dense_body, args.finetune_requests))
+            idle_after = latency_summary(timed_posts(ours, dense_body, args.finetune_requests))
     finally:
         servers.remove_store(store)
-    during_finetune = {**_summary(tuning_times), **tuning}
+    during_finetune = {**latency_summary(tuning_times), **tuning}
     results = {
         "payloads": rows,
         "throughput_90x30": throughput,

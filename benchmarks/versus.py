@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 from benchmarks import servers
 from benchmarks.cells import dense_cell, request_bytes
 from benchmarks.harness import add_results_option, write_results
-from benchmarks.http import _answers_per_s, _summary, _timed_posts
+from benchmarks.http import answers_per_s, latency_summary, timed_posts
 
 if TYPE_CHECKING:
     import httpx
@@ -74,15 +74,15 @@ def _measure(urls: dict[str, str], clients: dict[str, httpx.Client], body: bytes
     per_round = max(1, args.requests // args.rounds)
     times: dict[str, list[float]] = {name: [] for name in SERVERS}
     for name in SERVERS:
-        _timed_posts(clients[name], body, 10)
+        timed_posts(clients[name], body, 10)
     for _ in range(args.rounds):
         for name in SERVERS:
-            times[name] += _timed_posts(clients[name], body, per_round)
+            times[name] += timed_posts(clients[name], body, per_round)
     rates: dict[str, list[float]] = {name: [] for name in SERVERS}
     for _ in range(2):
         for name in SERVERS:
-            rates[name].append(_answers_per_s(urls[name], body, args.clients, args.throughput_s))
-    latency = {name: _summary(times[name]) for name in SERVERS}
+            rates[name].append(answers_per_s(urls[name], body, args.clients, args.throughput_s))
+    latency = {name: latency_summary(times[name]) for name in SERVERS}
     floor_p50, floor_rate = latency["floor"]["p50_ms"], statistics.median(rates["floor"])
     rows = {}
     for name in SERVERS:
